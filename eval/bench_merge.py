@@ -1,0 +1,142 @@
+"""Benchmark: the cost of one merge step against one So400m-sized transformer layer.
+
+Both are timed in the same process and run, jitted, at N = 256, 1296 and 5329 tokens
+(224, 512 and 1024 px with patch 14; openpi's VALID patch conv floors 512/14 and
+1024/14 to 36 and 73). Each step removes about half of the tokens (N/2, or ToMe's cap
+on an odd grid): local-window ST-Merge with stride (1, 2, 2) (sigma 1, the window that covers its prior, so it matches
+exactly what the dense matcher matches), the same prior with the dense matcher, and
+ToMe's dense bipartite matching.
+
+  python -m eval.bench_merge                     # full sizes, about 3 minutes on 2 cores
+  python -m eval.bench_merge --smoke             # tiny sizes, seconds (CI)
+  python -m eval.bench_merge --readme README.md  # also refresh the table in the README
+"""
+
+from __future__ import annotations
+
+import eval  # noqa: F401  (XLA flags before jax)
+
+import argparse
+import dataclasses
+import json
+import pathlib
+import re
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from tqdm import tqdm
+
+import stmerge_jax as sm
+from eval.timing import machine_info, time_call
+
+
+@dataclasses.dataclass(frozen=True)
+class Sizes:
+    width: int
+    mlp: int
+    heads: int
+    grids: dict  # label -> (T, H, W)
+    repeats: int
+
+
+FULL = Sizes(width=1152, mlp=4304, heads=16, grids={"224px": (1, 16, 16), "512px": (1, 36, 36), "1024px": (1, 73, 73)},
+             repeats=5)
+SMOKE = Sizes(width=64, mlp=128, heads=4, grids={"smoke-a": (1, 8, 8), "smoke-b": (1, 16, 16)}, repeats=2)
+
+README_START, README_END = "<!-- bench_merge:start -->", "<!-- bench_merge:end -->"
+
+
+class Layer(nn.Module):
+    """A pre-LayerNorm ViT encoder layer (SigLIP's shape) from flax's own modules."""
+
+    width: int
+    mlp: int
+    heads: int
+
+    @nn.compact
+    def __call__(self, x):
+        y = nn.LayerNorm()(x)
+        x = x + nn.MultiHeadDotProductAttention(num_heads=self.heads)(y)
+        y = nn.LayerNorm()(x)
+        return x + nn.Dense(self.width)(nn.gelu(nn.Dense(self.mlp)(y)))
+
+
+def methods(grid) -> dict[str, tuple[sm.MergeConfig, int]]:
+    """The merge steps to time: name -> (config, r), all removing the same r (about N/2)."""
+    state = sm.init_state(1, grid)
+    prior = sm.MergeConfig(stride=(1, 2, 2), sigma=1.0)
+    configs = {
+        "st-merge window": dataclasses.replace(prior, window=sm.covering_window(prior, grid)),
+        "st-merge dense": prior,
+        "tome dense": sm.tome_config(),
+    }
+    r = min(state.num_tokens // 2, *(sm.max_merge(state, c) for c in configs.values()))
+    return {name: (config, r) for name, config in configs.items()}
+
+
+def run(sizes: Sizes) -> dict:
+    layer = Layer(sizes.width, sizes.mlp, sizes.heads)
+    head_dim = sizes.width // sizes.heads
+    rows = []
+    for label, grid in tqdm(sizes.grids.items(), desc="bench_merge", unit="size"):
+        n = grid[0] * grid[1] * grid[2]
+        kx, kk, kp = jax.random.split(jax.random.key(n), 3)
+        x = jax.random.normal(kx, (1, n, sizes.width), jnp.float32)
+        keys = jax.random.normal(kk, (1, n, sizes.heads, head_dim), jnp.float32)
+        params = layer.init(kp, x)
+        row = {"resolution": label, "grid": list(grid), "tokens": n,
+               "layer_ms": time_call(jax.jit(layer.apply), params, x, repeats=sizes.repeats)}
+        state = sm.init_state(1, grid)
+        for name, (config, r) in methods(grid).items():
+            step = jax.jit(lambda x, k, s, config=config, r=r: sm.merge(x, k, s, r, config)[0])
+            ms = time_call(step, x, keys, state, repeats=sizes.repeats)
+            row[name] = {"ms": ms, "percent_of_layer": 100.0 * ms / row["layer_ms"], "us_per_token": 1e3 * ms / n,
+                         "r": r, "window": config.window}
+        rows.append(row)
+    return {"sizes": dataclasses.asdict(sizes), "machine": machine_info(), "rows": rows}
+
+
+def markdown(result: dict) -> str:
+    names = [k for k in result["rows"][0] if isinstance(result["rows"][0][k], dict)]
+    head = "| resolution | N | layer ms | " + " | ".join(f"{n} ms (% of layer, us/token)" for n in names) + " |"
+    lines = [head, "|" + "---|" * (3 + len(names))]
+    for row in result["rows"]:
+        cells = [f"{row[n]['ms']:.1f} ({row[n]['percent_of_layer']:.1f}%, {row[n]['us_per_token']:.2f})" for n in names]
+        lines.append(f"| {row['resolution']} | {row['tokens']} | {row['layer_ms']:.1f} | " + " | ".join(cells) + " |")
+    m, s = result["machine"], result["sizes"]
+    lines.append("")
+    lines.append(
+        f"Layer: width {s['width']}, mlp {s['mlp']}, {s['heads']} heads, float32, batch 1; each step removes "
+        f"about N/2 tokens; median of {s['repeats']} calls; jax {m['jax']} on {m['backend']} ({m['cpu']}), {m['date']}."
+    )
+    return "\n".join(lines) + "\n"
+
+
+def update_readme(path: pathlib.Path, table: str) -> None:
+    text = path.read_text()
+    pattern = re.compile(re.escape(README_START) + ".*?" + re.escape(README_END), re.S)
+    if not pattern.search(text):
+        raise ValueError(f"{path} has no {README_START} ... {README_END} block to replace")
+    path.write_text(pattern.sub(lambda _: f"{README_START}\n{table}{README_END}", text))
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--smoke", action="store_true", help="tiny sizes, for CI")
+    parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("results"), help="folder for JSON and markdown")
+    parser.add_argument("--readme", type=pathlib.Path, help="README whose benchmark block to refresh")
+    args = parser.parse_args(argv)
+    result = run(SMOKE if args.smoke else FULL)
+    stem = "bench_merge_smoke" if args.smoke else "bench_merge"
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / f"{stem}.json").write_text(json.dumps(result, indent=1))
+    table = markdown(result)
+    (args.out / f"{stem}.md").write_text(table)
+    if args.readme:
+        update_readme(args.readme, table)
+    print(table)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,29 @@
+"""stmerge_jax: ST-Merge spatio-temporal visual token merging for JAX/Flax VLA stacks."""
+
+from stmerge_jax.merge import (
+    MergeState,
+    attention_bias,
+    covering_window,
+    init_state,
+    max_merge,
+    merge,
+    unmerge,
+)
+from stmerge_jax.positions import grid_coords, merged_rope, rope_2d
+from stmerge_jax.schedule import MergeConfig, ablation_configs, tome_config
+
+__all__ = [
+    "MergeConfig",
+    "MergeState",
+    "ablation_configs",
+    "attention_bias",
+    "covering_window",
+    "grid_coords",
+    "init_state",
+    "max_merge",
+    "merge",
+    "merged_rope",
+    "rope_2d",
+    "tome_config",
+    "unmerge",
+]

@@ -1,0 +1,122 @@
+"""Plain NumPy references of the merge algorithms, written from their definitions with loops.
+
+Everything is float64 and per example; the JAX ops must reproduce these exactly
+(same merges, features to float32 precision).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+
+
+def ceil_div(a: int, b: int) -> int:
+    return -(-a // b)
+
+
+def unit_keys(keys: np.ndarray) -> np.ndarray:
+    """(N, C) or (N, H, Dh) keys -> (N, C) head-averaged, L2-normalised float64."""
+    k = np.asarray(keys, np.float64)
+    if k.ndim == 3:
+        k = k.mean(axis=1)
+    norms = np.sqrt((k * k).sum(-1, keepdims=True))
+    return k / np.maximum(norms, 1e-12)
+
+
+def reference_step(example: dict, grid, spacing, r: int, config, offset=None) -> tuple[dict, tuple]:
+    """One merge step of one example.
+
+    example: dict of x (N, D), keys, size (N,), pos (N, 3), root (N,), source (N0,).
+    offset: anchor offset in the cell of the current lattice; None: the cell centre.
+    Returns the new example dict and the new spacing.
+    """
+    x = np.asarray(example["x"], np.float64)
+    size = np.asarray(example["size"], np.float64)
+    pos = np.asarray(example["pos"], np.float64)
+    root = np.asarray(example["root"])
+    source = np.asarray(example["source"])
+    n = len(x)
+    if r == 0:
+        return {**example, "x": x, "size": size, "pos": pos}, spacing
+    lattice = [ceil_div(g, s) for g, s in zip(grid, spacing)]
+    stride = [a // b for a, b in zip(config.stride, spacing)]  # on the current lattice
+    assert all(a == b * c for a, b, c in zip(config.stride, spacing, stride))
+    if offset is None:
+        offset = [s // 2 for s in stride]
+    new_lattice = [ceil_div(l, s) for l, s in zip(lattice, stride)]
+    new_spacing = tuple(config.stride)
+
+    anchors = []
+    for cell in itertools.product(*[range(c) for c in new_lattice]):
+        t, y, xx = (min(c * s + o, l - 1) for c, s, o, l in zip(cell, stride, offset, lattice))
+        anchors.append((t * lattice[1] + y) * lattice[2] + xx)
+    anchor_set = set(anchors)
+    candidates = [i for i in range(math.prod(lattice)) if i not in anchor_set] + list(range(math.prod(lattice), n))
+
+    k = unit_keys(example["keys"])
+    best = np.empty(len(candidates))
+    choice = np.empty(len(candidates), int)
+    for ci, c in enumerate(candidates):
+        home = [v // s for v, s in zip(np.unravel_index(root[c], grid), new_spacing)]
+        best[ci], choice[ci] = -np.inf, -1
+        for ai, a in enumerate(anchors):
+            cell = np.unravel_index(ai, new_lattice)
+            if config.window is not None and any(abs(h - q) > w for h, q, w in zip(home, cell, config.window)):
+                continue
+            d = pos[c] - pos[a]
+            score = float(k[c] @ k[a])
+            if config.sigma is not None:
+                score -= (d[1] ** 2 + d[2] ** 2) / (2 * config.sigma**2)
+            if config.sigma_t is not None:
+                score -= d[0] ** 2 / (2 * config.sigma_t**2)
+            if config.separate_frames and d[0] != 0:
+                score = -np.inf
+            if np.isnan(score):
+                score = -np.inf
+            if choice[ci] < 0 or score > best[ci]:
+                best[ci], choice[ci] = score, ai
+    order = np.argsort(-best, kind="stable")
+    merged = set(order[:r].tolist())
+
+    sum_x = [x[a] * size[a] for a in anchors]
+    sum_p = [pos[a] * size[a] for a in anchors]
+    sum_s = [size[a] for a in anchors]
+    for ci in sorted(merged):
+        c, a = candidates[ci], choice[ci]
+        sum_x[a] = sum_x[a] + x[c] * size[c]
+        sum_p[a] = sum_p[a] + pos[c] * size[c]
+        sum_s[a] = sum_s[a] + size[c]
+    kept = [c for ci, c in enumerate(candidates) if ci not in merged]
+    new_index = {a: i for i, a in enumerate(anchors)}
+    new_index.update({candidates[ci]: choice[ci] for ci in merged})
+    new_index.update({c: len(anchors) + i for i, c in enumerate(kept)})
+    out = {
+        "x": np.concatenate([np.stack([sx / s for sx, s in zip(sum_x, sum_s)]), x[kept].reshape(-1, x.shape[1])]),
+        "size": np.concatenate([np.asarray(sum_s), size[kept]]),
+        "pos": np.concatenate([np.stack([sp / s for sp, s in zip(sum_p, sum_s)]), pos[kept].reshape(-1, 3)]),
+        "root": np.concatenate([root[anchors], root[kept]]).astype(int),
+        "source": np.asarray([new_index[int(s)] for s in source]),
+    }
+    return out, new_spacing
+
+
+def tome_step(x: np.ndarray, keys: np.ndarray, r: int) -> list[tuple[frozenset, np.ndarray]]:
+    """ToMe's bipartite soft matching on one sequence, as its paper defines it.
+
+    Even positions are sources, odd positions destinations; each source takes its most
+    similar destination, the r best edges merge by size-weighted (all sizes 1) means.
+    Returns the output tokens as (set of original positions, feature) pairs.
+    """
+    k = unit_keys(keys)
+    a, b = np.arange(0, len(x), 2), np.arange(1, len(x), 2)
+    scores = k[a] @ k[b].T
+    node_max, node_idx = scores.max(-1), scores.argmax(-1)
+    edges = np.argsort(-node_max, kind="stable")
+    groups = {int(j): [int(j)] for j in b}
+    for e in edges[:r]:
+        groups[int(b[node_idx[e]])].append(int(a[e]))
+    out = [(frozenset([int(a[e])]), np.asarray(x[a[e]], np.float64)) for e in edges[r:]]
+    out += [(frozenset(g), np.asarray(x[g], np.float64).mean(0)) for g in groups.values()]
+    return out
