@@ -334,6 +334,12 @@ def _check_merge_args(x, keys, state, r, config, rng) -> None:
         raise ValueError(f"keys {keys.shape} and x {x.shape} must agree on (B, N)")
     if state.size.shape != x.shape[:2]:
         raise ValueError(f"state holds (B, N) = {state.size.shape} tokens but x is {x.shape}")
+    b, n = x.shape[:2]
+    expected = {"pos": (b, n, 3), "root": (b, n), "source": (b, math.prod(state.grid))}
+    for name, shape in expected.items():
+        if getattr(state, name).shape != shape:
+            raise ValueError(f"state.{name} must be {shape} for x {x.shape} on grid {state.grid}, "
+                             f"got {getattr(state, name).shape}")
     if isinstance(r, bool) or not isinstance(r, (int, np.integer)):
         raise ValueError(f"r must be a static Python int, got {r!r}")
     cap = max_merge(state, config)

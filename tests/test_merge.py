@@ -374,6 +374,14 @@ class TestBadInput:
         with pytest.raises(ValueError, match=r"\(B, N, D\)"):
             sm.merge(jnp.zeros((16, 8)), jnp.zeros((16, 8)), self.state, 1, sm.MergeConfig())
 
+    def test_state_coordinates_must_fit(self):
+        bad = dataclasses.replace(self.state, pos=self.state.pos[:, :, :2])
+        with pytest.raises(ValueError, match=r"state.pos must be \(2, 16, 3\)"):
+            sm.merge(self.x, self.x, bad, 1, sm.MergeConfig())
+        bad = dataclasses.replace(self.state, source=self.state.source[:, :10])
+        with pytest.raises(ValueError, match=r"state.source must be \(2, 16\)"):
+            sm.merge(self.x, self.x, bad, 1, sm.MergeConfig())
+
     def test_non_floating_inputs(self):
         with pytest.raises(ValueError, match="x must be a floating"):
             sm.merge(self.x.astype(jnp.int32), self.x, self.state, 1, sm.MergeConfig())

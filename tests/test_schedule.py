@@ -1,0 +1,34 @@
+"""stmerge_jax.schedule: merge configs and the ablation presets."""
+
+import dataclasses
+
+import pytest
+
+import stmerge_jax as sm
+
+
+def test_config_normalises_and_counts_queues():
+    config = sm.MergeConfig(stride=[2, 3, 3], window=1, sigma=2)
+    assert config.stride == (2, 3, 3) and config.window == (1, 1, 1) and config.sigma == 2.0
+    assert config.num_queues == 18
+    assert sm.tome_config().num_queues == 2
+    hash(config)  # static under jit
+
+
+def test_ablation_stages_add_one_thing_each():
+    stages = sm.ablation_configs(stride=(2, 2, 2), sigma=1.5, sigma_t=1.0, window=2)
+    assert list(stages) == ["tome", "+queues", "+prior", "+poscorr"]
+    assert stages["tome"] == sm.tome_config()
+    changed = []
+    names = list(stages)
+    for before, after in zip(names, names[1:]):
+        a, b = dataclasses.asdict(stages[before]), dataclasses.asdict(stages[after])
+        changed.append(sorted(k for k in a if a[k] != b[k]))
+    assert changed == [["stride"], ["sigma", "sigma_t", "window"], ["positional_correction"]]
+
+
+def test_bool_is_not_an_int():
+    with pytest.raises(ValueError, match="stride must be an int or three ints"):
+        sm.MergeConfig(stride=True)
+    with pytest.raises(ValueError, match="sigma must be a finite number"):
+        sm.MergeConfig(sigma=True)
