@@ -40,7 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from stmerge_jax.positions import check_grid, grid_coords
-from stmerge_jax.schedule import MergeConfig, Triple
+from stmerge_jax.schedule import MergeConfig, Triple, anchor_count, lattice_stride
 
 
 @dataclasses.dataclass(frozen=True)
@@ -185,21 +185,10 @@ def window_match(kc, pc, home, ka, pa, lattice: Triple, config: MergeConfig) -> 
     return jnp.take_along_axis(score, best, axis=-1)[:, 0], jnp.take_along_axis(near, best, axis=-1)[:, 0]
 
 
-def lattice_stride(state: MergeState, config: MergeConfig) -> Triple:
-    """The step's stride on the current lattice: config.stride / state.spacing per axis."""
-    if any(s % p for s, p in zip(config.stride, state.spacing)):
-        raise ValueError(
-            f"stride {config.stride} must be a multiple of the current anchor spacing {state.spacing}: "
-            "a later merge step keeps or coarsens the anchor lattice, it cannot refine it"
-        )
-    return tuple(s // p for s, p in zip(config.stride, state.spacing))
-
-
 def max_merge(state: MergeState, config: MergeConfig) -> int:
     """The largest r that one step with this config can take from this state."""
-    stride = lattice_stride(state, config)
-    anchors = math.prod(-(-size // step) for size, step in zip(state.lattice, stride))
-    return state.num_tokens - anchors
+    lattice_stride(state.spacing, config.stride)
+    return state.num_tokens - anchor_count(state.grid, config.stride)
 
 
 def merge(
@@ -227,7 +216,7 @@ def merge(
 @functools.partial(jax.jit, static_argnames=("r", "config"))
 def _merge(x, keys, state: MergeState, r: int, config: MergeConfig, rng):
     """`merge` after validation; compiled once per shape, r and config when called eagerly."""
-    stride = lattice_stride(state, config)
+    stride = lattice_stride(state.spacing, config.stride)
     if config.random_anchor:
         offset = jax.random.randint(rng, (3,), 0, jnp.asarray(stride))
     else:

@@ -1,14 +1,17 @@
-"""Merge configuration: how tokens are partitioned and matched at a merge step.
+"""Merge configuration and schedules: how a step matches tokens, and which layers merge.
 
-A `MergeConfig` is static Python data (hashable, fixed at trace time); the number of
-tokens a step removes, r, is passed beside it because it changes from layer to layer
-while the matching rule usually does not.
+A `MergeConfig` is static Python data (hashable, fixed at trace time) that says how one
+step partitions and matches tokens; a `MergeSchedule` says at which layers of an
+encoder a step runs, with which config and how many tokens (r) it removes. The
+static layout arithmetic (how many anchors a stride keeps) lives here too, so that a
+schedule can be checked against a grid before anything is traced.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
 
 Triple = tuple[int, int, int]
 
@@ -116,3 +119,117 @@ def ablation_configs(
         "+prior": prior,
         "+poscorr": dataclasses.replace(prior, positional_correction=True),
     }
+
+
+def lattice_stride(spacing: Triple, stride: Triple) -> Triple:
+    """A step's stride on the current anchor lattice: stride / spacing per axis."""
+    if any(s % p for s, p in zip(stride, spacing)):
+        raise ValueError(
+            f"stride {stride} must be a multiple of the current anchor spacing {spacing}: "
+            "a later merge step keeps or coarsens the anchor lattice, it cannot refine it"
+        )
+    return tuple(s // p for s, p in zip(stride, spacing))
+
+
+def anchor_count(grid: Triple, stride: Triple) -> int:
+    """Anchors that a stride keeps on a grid: one per (possibly partial) cell."""
+    return math.prod(-(-g // s) for g, s in zip(grid, stride))
+
+
+@dataclasses.dataclass(frozen=True)
+class MergeStep:
+    """Merge r tokens in `layer` (between its attention and its MLP) with `config`."""
+
+    layer: int
+    r: int
+    config: MergeConfig
+
+    def __post_init__(self):
+        for name in ("layer", "r"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ValueError(f"MergeStep.{name} must be an int >= 0, got {value!r}")
+        if not isinstance(self.config, MergeConfig):
+            raise ValueError(f"MergeStep.config must be a MergeConfig, got {type(self.config).__name__}")
+
+
+@dataclasses.dataclass(frozen=True)
+class MergeSchedule:
+    """Which layers merge, how many tokens each removes and how (static, hashable)."""
+
+    steps: tuple[MergeStep, ...] = ()
+
+    def __post_init__(self):
+        steps = tuple(self.steps)
+        if not all(isinstance(s, MergeStep) for s in steps):
+            raise ValueError("MergeSchedule.steps must be MergeStep instances")
+        layers = [s.layer for s in steps]
+        if layers != sorted(set(layers)):
+            raise ValueError(f"merge layers must be strictly increasing, got {layers}")
+        object.__setattr__(self, "steps", steps)
+
+    @classmethod
+    def uniform(cls, config: MergeConfig, layers: Sequence[int], r: int | Sequence[int]) -> MergeSchedule:
+        """The same config at each of `layers`, with one r for all or one r per layer."""
+        layers = list(layers)
+        rs = [r] * len(layers) if isinstance(r, int) else list(r)
+        if len(rs) != len(layers):
+            raise ValueError(f"got {len(rs)} values of r for {len(layers)} layers")
+        return cls(tuple(MergeStep(layer, ri, config) for layer, ri in zip(layers, rs)))
+
+    def at(self, layer: int) -> MergeStep | None:
+        """The step that runs in `layer`, if any."""
+        return next((s for s in self.steps if s.layer == layer and s.r > 0), None)
+
+    def plan(self, grid: Triple, depth: int) -> tuple[tuple[int, int], ...]:
+        """Token counts (into attention, into the MLP) of every layer; checks every step.
+
+        Raises ValueError for a layer outside [0, depth), r above a step's cap, or a
+        stride that would refine the anchor lattice.
+        """
+        tokens, spacing = math.prod(grid), (1, 1, 1)
+        for step in self.steps:
+            if step.layer >= depth:
+                raise ValueError(f"merge layer {step.layer} is out of range for an encoder of depth {depth}")
+        counts = []
+        for layer in range(depth):
+            before = tokens
+            step = self.at(layer)
+            if step is not None:
+                lattice_stride(spacing, step.config.stride)
+                cap = tokens - anchor_count(grid, step.config.stride)
+                if step.r > cap:
+                    raise ValueError(
+                        f"layer {layer}: r={step.r} is above the cap {cap} ({tokens} tokens, "
+                        f"{tokens - cap} anchors for stride {step.config.stride} on grid {grid})"
+                    )
+                tokens, spacing = tokens - step.r, step.config.stride
+            counts.append((before, tokens))
+        return tuple(counts)
+
+
+def keep_ratio_schedule(grid: Triple, keep: float, config: MergeConfig, layers: Sequence[int]) -> MergeSchedule:
+    """A schedule that leaves round(keep * N) of the N = prod(grid) tokens after `layers`.
+
+    The removal is split as evenly as possible over the layers; where a step's stride
+    cannot remove its share (too few candidates left), the stride is coarsened by the
+    config's own stride (e.g. (1, 2, 2) -> (1, 4, 4); ToMe's (1, 1, 2) -> (1, 1, 4)).
+    """
+    if isinstance(keep, bool) or not isinstance(keep, (int, float)) or not 0.0 < keep <= 1.0:
+        raise ValueError(f"keep must be a fraction in (0, 1], got {keep!r}")
+    layers = list(layers)
+    if not layers:
+        raise ValueError("layers must name at least one layer")
+    n = math.prod(grid)
+    remove = n - max(1, round(keep * n))
+    shares = [remove // len(layers) + (i < remove % len(layers)) for i in range(len(layers))]
+    steps, tokens, stride = [], n, config.stride
+    for layer, r in zip(layers, shares):
+        while r > tokens - anchor_count(grid, stride):
+            coarser = tuple(s * b for s, b in zip(stride, config.stride))
+            if coarser == stride or anchor_count(grid, coarser) == anchor_count(grid, stride):
+                raise ValueError(f"keep={keep} is out of reach for stride {config.stride} on grid {grid} in {len(layers)} layers")
+            stride = coarser
+        steps.append(MergeStep(layer, r, dataclasses.replace(config, stride=stride)))
+        tokens -= r
+    return MergeSchedule(tuple(steps))

@@ -1,0 +1,102 @@
+"""Analytic FLOPs of a ViT encoder under a merge schedule (2 FLOPs per multiply-add).
+
+Per layer with n tokens entering attention and m entering the MLP (m = n - r where
+the layer merges): Q, K, V and output projections 8 n D^2, attention logits and
+weighted values 4 n^2 D, the MLP 4 m D M; plus the patch embedding, the head and the
+merge step's matching (dense: 2 Nc Na C; local window: 2 Nc W C). Normalisation,
+softmax and activations count one FLOP per element and step (LayerNorm ~8, softmax
+~4 per logit, GELU ~8 per hidden unit): small beside the matrix products, but they
+keep the model close to XLA's own count at small widths.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+from stmerge_jax.schedule import MergeSchedule, Triple, anchor_count, keep_ratio_schedule
+
+
+@dataclasses.dataclass(frozen=True)
+class ViTSize:
+    """The sizes that set a ViT's FLOPs."""
+
+    width: int
+    depth: int
+    mlp_dim: int
+    num_heads: int
+    patch: tuple[int, int]
+    num_classes: int | None = None
+    channels: int = 3
+
+
+def layer_flops(size: ViTSize, n: int, m: int) -> float:
+    """One encoder layer: n tokens through attention, m through the MLP."""
+    d, mlp = size.width, size.mlp_dim
+    matmul = 8 * n * d * d + 4 * n * n * d + 4 * m * d * mlp
+    elementwise = 8 * n * d + 8 * m * d + 4 * size.num_heads * n * n + 8 * m * mlp
+    return float(matmul + elementwise)
+
+
+def merge_flops(n: int, anchors: int, key_dim: int, window_cells: int | None) -> float:
+    """Matching cost of one step: every candidate against all anchors or its window."""
+    candidates = n - anchors
+    return float(2 * candidates * (anchors if window_cells is None else window_cells) * key_dim)
+
+
+def vit_flops(size: ViTSize, grid: Triple, schedule: MergeSchedule | None = None) -> dict:
+    """FLOPs of one forward pass of one example (all T frames of the grid in one sequence).
+
+    Returns a dict with "total", "embed", "layers" (list), "merge", "head".
+    """
+    schedule = schedule or MergeSchedule()
+    plan = schedule.plan(grid, size.depth)
+    n0 = math.prod(grid)
+    ph, pw = size.patch
+    embed = 2.0 * n0 * ph * pw * size.channels * size.width
+    layers = [layer_flops(size, n, m) for n, m in plan]
+    merge = 0.0
+    for step in schedule.steps:
+        if step.r == 0:
+            continue
+        n = plan[step.layer][0]
+        config = step.config
+        window = None if config.window is None else math.prod(2 * w + 1 for w in config.window)
+        merge += merge_flops(n, anchor_count(grid, config.stride), size.width // size.num_heads, window)
+    out_tokens = plan[-1][1] if plan else n0
+    head = 2.0 * out_tokens * size.width * size.num_classes if size.num_classes else 0.0
+    final_norm = 8.0 * out_tokens * size.width
+    total = embed + sum(layers) + merge + head + final_norm
+    return {"total": total, "embed": embed, "layers": layers, "merge": merge, "head": head}
+
+
+def budget_schedule(size: ViTSize, grid: Triple, budget: float, config, layers) -> MergeSchedule:
+    """The schedule that keeps the most tokens within `budget` x the unmerged encoder's FLOPs.
+
+    Tokens are removed at `layers` as `schedule.keep_ratio_schedule` spreads them; the
+    kept count is found by bisection (FLOPs grow with it).
+    """
+    if isinstance(budget, bool) or not isinstance(budget, (int, float)) or not 0.0 < budget <= 1.0:
+        raise ValueError(f"budget must be a fraction of the unmerged FLOPs in (0, 1], got {budget!r}")
+    n = math.prod(grid)
+    limit = budget * vit_flops(size, grid)["total"]
+
+    def schedule_for(kept: int):
+        try:
+            return keep_ratio_schedule(grid, kept / n, config, layers)
+        except ValueError:
+            return None  # out of reach for this stride and these layers
+
+    lo, hi, best = 1, n, None
+    while lo <= hi:
+        mid = (lo + hi) // 2
+        schedule = schedule_for(mid)
+        if schedule is None:  # too few tokens kept for the stride to reach
+            lo = mid + 1
+        elif vit_flops(size, grid, schedule)["total"] <= limit:
+            best, lo = schedule, mid + 1
+        else:
+            hi = mid - 1
+    if best is None:
+        raise ValueError(f"no schedule at layers {list(layers)} with stride {config.stride} fits {budget} of the FLOPs")
+    return best

@@ -1,0 +1,62 @@
+"""stmerge_jax.flops against XLA's own count, and the schedule helpers that use it."""
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+import stmerge_jax as sm
+from stmerge_jax.flops import ViTSize, budget_schedule, vit_flops
+from stmerge_jax.models import siglip
+from stmerge_jax.schedule import MergeSchedule, keep_ratio_schedule
+
+
+def _xla_flops(model, shape):
+    image = jnp.zeros(shape, jnp.float32)
+    params = jax.eval_shape(model.init, jax.random.key(0), image)
+    params = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), params)
+    analysis = jax.jit(lambda p, x: model.apply(p, x)[0]).lower(params, image).compile().cost_analysis()
+    return (analysis[0] if isinstance(analysis, list) else analysis)["flops"]
+
+
+@pytest.mark.parametrize("schedule", ["none", "dense", "window"])
+def test_model_matches_xla_cost_analysis(schedule):
+    # Unrolled layers: XLA counts a scan's body once, whatever its trip count.
+    grid = (1, 24, 24)
+    steps = {
+        "none": MergeSchedule(),
+        "dense": MergeSchedule.uniform(sm.MergeConfig(sigma=1.0), [0, 2], [300, 100]),
+        "window": MergeSchedule.uniform(sm.MergeConfig(sigma=1.0, window=1), [1], [400]),
+    }[schedule]
+    model = siglip.Module(num_classes=32, patch_size=(14, 14), width=128, depth=3, mlp_dim=512, num_heads=4,
+                          pool_type="none", scan=False, schedule=steps)
+    predicted = vit_flops(model.size, grid, steps)["total"]
+    assert abs(predicted / _xla_flops(model, (1, 336, 336, 3)) - 1) < 0.10
+
+
+def test_keep_ratio_schedule_hits_its_target_and_coarsens():
+    grid = (1, 73, 73)
+    for keep in (0.5, 0.3, 0.1):
+        for config in (sm.MergeConfig(sigma=1.0), sm.tome_config()):
+            schedule = keep_ratio_schedule(grid, keep, config, layers=[0, 1, 2, 3])
+            plan = schedule.plan(grid, depth=6)
+            assert plan[-1][1] == round(keep * 73 * 73)
+    tome = keep_ratio_schedule(grid, 0.1, sm.tome_config(), layers=[0, 1, 2, 3])
+    assert [s.config.stride for s in tome.steps] == [(1, 1, 2), (1, 1, 2), (1, 1, 4), (1, 1, 16)]
+    with pytest.raises(ValueError, match="out of reach"):
+        keep_ratio_schedule((1, 4, 4), 0.01, sm.MergeConfig(stride=(1, 1, 1)), layers=[0])
+    with pytest.raises(ValueError, match=r"keep must be a fraction in \(0, 1\]"):
+        keep_ratio_schedule(grid, 1.5, sm.MergeConfig(), layers=[0])
+
+
+def test_budget_schedule_is_the_largest_that_fits():
+    size = ViTSize(width=768, depth=12, mlp_dim=3072, num_heads=12, patch=(16, 16))
+    grid = (1, 32, 32)
+    base = vit_flops(size, grid)["total"]
+    for budget in (0.6, 0.3):
+        schedule = budget_schedule(size, grid, budget, sm.MergeConfig(stride=(1, 3, 3), sigma=1.0), layers=[0, 1])
+        kept = schedule.plan(grid, 12)[-1][1]
+        assert vit_flops(size, grid, schedule)["total"] <= budget * base
+        bigger = keep_ratio_schedule(grid, (kept + 1) / 1024, sm.MergeConfig(stride=(1, 3, 3), sigma=1.0), [0, 1])
+        assert vit_flops(size, grid, bigger)["total"] > budget * base
+    with pytest.raises(ValueError, match="budget must be a fraction"):
+        budget_schedule(size, grid, 0.0, sm.MergeConfig(), layers=[0])
