@@ -1,4 +1,4 @@
-"""Benchmark: the cost of one merge step against one So400m-sized transformer layer.
+"""Benchmark: the cost of one merge step against one So400m-sized SigLIP layer.
 
 Both are timed in the same process and run, jitted, at N = 256, 1296 and 5329 tokens
 (224, 512 and 1024 px with patch 14; openpi's VALID patch conv floors 512/14 and
@@ -18,17 +18,16 @@ import eval  # noqa: F401  (XLA flags before jax)
 
 import argparse
 import dataclasses
-import json
 import pathlib
-import re
 
-import flax.linen as nn
 import jax
 import jax.numpy as jnp
 from tqdm import tqdm
 
 import stmerge_jax as sm
+from eval.report import write_results
 from eval.timing import machine_info, time_call
+from stmerge_jax.models.siglip import Encoder1DBlock
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,24 +43,6 @@ FULL = Sizes(width=1152, mlp=4304, heads=16, grids={"224px": (1, 16, 16), "512px
              repeats=5)
 SMOKE = Sizes(width=64, mlp=128, heads=4, grids={"smoke-a": (1, 8, 8), "smoke-b": (1, 16, 16)}, repeats=2)
 
-README_START, README_END = "<!-- bench_merge:start -->", "<!-- bench_merge:end -->"
-
-
-class Layer(nn.Module):
-    """A pre-LayerNorm ViT encoder layer (SigLIP's shape) from flax's own modules."""
-
-    width: int
-    mlp: int
-    heads: int
-
-    @nn.compact
-    def __call__(self, x):
-        y = nn.LayerNorm()(x)
-        x = x + nn.MultiHeadDotProductAttention(num_heads=self.heads)(y)
-        y = nn.LayerNorm()(x)
-        return x + nn.Dense(self.width)(nn.gelu(nn.Dense(self.mlp)(y)))
-
-
 def methods(grid) -> dict[str, tuple[sm.MergeConfig, int]]:
     """The merge steps to time: name -> (config, r), all removing the same r (about N/2)."""
     state = sm.init_state(1, grid)
@@ -76,7 +57,7 @@ def methods(grid) -> dict[str, tuple[sm.MergeConfig, int]]:
 
 
 def run(sizes: Sizes) -> dict:
-    layer = Layer(sizes.width, sizes.mlp, sizes.heads)
+    layer = Encoder1DBlock(mlp_dim=sizes.mlp, num_heads=sizes.heads)  # one SigLIP layer
     head_dim = sizes.width // sizes.heads
     rows = []
     for label, grid in tqdm(sizes.grids.items(), desc="bench_merge", unit="size"):
@@ -86,7 +67,7 @@ def run(sizes: Sizes) -> dict:
         keys = jax.random.normal(kk, (1, n, sizes.heads, head_dim), jnp.float32)
         params = layer.init(kp, x)
         row = {"resolution": label, "grid": list(grid), "tokens": n,
-               "layer_ms": time_call(jax.jit(layer.apply), params, x, repeats=sizes.repeats)}
+               "layer_ms": time_call(jax.jit(lambda p, x: layer.apply(p, x)[0]), params, x, repeats=sizes.repeats)}
         state = sm.init_state(1, grid)
         for name, (config, r) in methods(grid).items():
             step = jax.jit(lambda x, k, s, config=config, r=r: sm.merge(x, k, s, r, config)[0])
@@ -113,14 +94,6 @@ def markdown(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def update_readme(path: pathlib.Path, table: str) -> None:
-    text = path.read_text()
-    pattern = re.compile(re.escape(README_START) + ".*?" + re.escape(README_END), re.S)
-    if not pattern.search(text):
-        raise ValueError(f"{path} has no {README_START} ... {README_END} block to replace")
-    path.write_text(pattern.sub(lambda _: f"{README_START}\n{table}{README_END}", text))
-
-
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--smoke", action="store_true", help="tiny sizes, for CI")
@@ -129,14 +102,7 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     result = run(SMOKE if args.smoke else FULL)
     stem = "bench_merge_smoke" if args.smoke else "bench_merge"
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / f"{stem}.json").write_text(json.dumps(result, indent=1))
-    table = markdown(result)
-    (args.out / f"{stem}.md").write_text(table)
-    if args.readme:
-        update_readme(args.readme, table)
-    print(table)
-
+    write_results(args.out, stem, result, markdown(result), args.readme, "bench_merge")
 
 if __name__ == "__main__":
     main()

@@ -180,7 +180,7 @@ class TestBadInput:
         with pytest.raises(ValueError, match="strictly increasing"):
             MergeSchedule.uniform(sm.MergeConfig(), [2, 1], [10, 10])
         with pytest.raises(ValueError, match="schedule must be a MergeSchedule"):
-            self._init(siglip.Module(**SMALL, schedule={1: 10}), (1, 224, 224, 3))
+            self._init(siglip.Module(**SMALL, schedule="layer 1, r 10"), (1, 224, 224, 3))
 
     def test_variants(self):
         assert siglip.decode_variant("So400m/14") == {"width": 1152, "depth": 27, "mlp_dim": 4304, "num_heads": 16,

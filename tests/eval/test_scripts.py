@@ -2,7 +2,9 @@
 
 import json
 
-from eval import bench_merge, demo
+import pytest
+
+from eval import bench_merge, bench_siglip, demo, report
 
 
 def test_bench_merge_smoke(tmp_path):
@@ -17,18 +19,15 @@ def test_bench_merge_smoke(tmp_path):
     assert table.count("\n| smoke-") == 2
 
 
-def test_bench_merge_refreshes_the_readme_block(tmp_path):
+def test_readme_blocks_are_replaced(tmp_path):
     readme = tmp_path / "README.md"
-    readme.write_text(f"intro\n{bench_merge.README_START}\nold\n{bench_merge.README_END}\nrest\n")
-    bench_merge.update_readme(readme, "| new |\n")
-    assert readme.read_text() == f"intro\n{bench_merge.README_START}\n| new |\n{bench_merge.README_END}\nrest\n"
+    start, end = report.markers("bench_merge")
+    readme.write_text(f"intro\n{start}\nold\n{end}\nrest\n")
+    report.replace_block(readme, "bench_merge", "| new |\n")
+    assert readme.read_text() == f"intro\n{start}\n| new |\n{end}\nrest\n"
     readme.write_text("no block\n")
-    try:
-        bench_merge.update_readme(readme, "x")
-    except ValueError as err:
-        assert "no <!-- bench_merge:start -->" in str(err)
-    else:
-        raise AssertionError("a README without the block must be refused")
+    with pytest.raises(ValueError, match="no <!-- bench_merge:start -->"):
+        report.replace_block(readme, "bench_merge", "x")
 
 
 def test_demo_writes_the_merge_maps(tmp_path, capsys):
@@ -41,3 +40,23 @@ def test_demo_writes_the_merge_maps(tmp_path, capsys):
     # ST-Merge keeps every merge local: its spread is below ToMe's at both budgets.
     assert float(rows["ST-Merge, keep 50%"][2]) < float(rows["ToMe, keep 50%"][2])
     assert float(rows["ST-Merge, keep 25% (1 step)"][2]) < float(rows["ToMe, keep 25% (2 steps)"][2])
+
+
+def test_bench_siglip_smoke(tmp_path):
+    bench_siglip.main(["--smoke", "--out", str(tmp_path)])
+    result = json.loads((tmp_path / "bench_siglip_smoke.json").read_text())
+    rows = {(r["resolution"], r["method"]): r for r in result["rows"]}
+    assert len(rows) == 2 * 5
+    for res, per_view in ((112, 64), (224, 256)):
+        assert rows[(res, "baseline")]["tokens_per_view"] == per_view and rows[(res, "baseline")]["cosine"] > 0.999
+        for method in ("tome", "st-merge"):
+            assert rows[(res, f"{method} 20%")]["tokens_per_view"] == round(0.2 * per_view)
+            assert rows[(res, f"{method} 50%")]["predicted_speedup"] > 1.0
+            assert 0.0 < rows[(res, f"{method} 50%")]["cosine"] <= 1.0 + 1e-6
+
+
+def test_bench_siglip_rejects_bad_arguments():
+    with pytest.raises(ValueError, match="unknown variant"):
+        bench_siglip.main(["--variant", "Q/14"])
+    with pytest.raises(SystemExit, match="--keeps must be fractions"):
+        bench_siglip.main(["--keeps", "1.5"])

@@ -1,0 +1,157 @@
+"""Benchmark: SigLIP encoder latency and fidelity with ToMe and ST-Merge, 224 to 1024 px.
+
+In one process and one run, per resolution: the encoder on a batch of three camera
+views (as pi0.5 feeds it) without merging, and with ToMe and ST-Merge schedules that
+keep 50%, 30% and 10% of the tokens (removed in the first layers, as the paper merges
+in shallow layers). For each: latency per batch, speed-up over the baseline, the
+speed-up the FLOPs model predicts, and measured / predicted. Fidelity is measured
+apart, with the weights of openpi's small SigLIP fixture (the only trained-shaped
+weights here until the evaluation trains one) on structured tabletop images: the mean
+cosine similarity between the merged encoder's tokens, unmerged to the patch grid, and
+the baseline's tokens.
+
+  python -m eval.bench_siglip                          # B/14 at 224, 512, 1024 px (~10 min)
+  python -m eval.bench_siglip --variant So400m/14 --resolutions 224 512
+  python -m eval.bench_siglip --smoke                  # tiny, for CI
+  python -m eval.bench_siglip --readme README.md       # refresh the README table
+"""
+
+from __future__ import annotations
+
+import eval  # noqa: F401  (XLA flags before jax)
+
+import argparse
+import dataclasses
+import pathlib
+
+import flax
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+import stmerge_jax as sm
+from eval.demo import tabletop
+from eval.report import write_results
+from eval.timing import machine_info, time_call
+from stmerge_jax.flops import vit_flops
+from stmerge_jax.models import siglip
+from stmerge_jax.schedule import MergeSchedule, keep_ratio_schedule
+
+FIXTURE = pathlib.Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "openpi_siglip_small.npz"
+FIXTURE_SIZE = dict(num_classes=32, patch_size=(14, 14), width=64, depth=6, mlp_dim=128, num_heads=4)
+
+
+def methods(grid, keeps, layers) -> dict[str, MergeSchedule]:
+    """name -> schedule: the baseline, then ToMe and ST-Merge at each keep ratio."""
+    st_merge = sm.MergeConfig(stride=(1, 2, 2), sigma=1.5)
+    st_merge = dataclasses.replace(st_merge, window=sm.covering_window(st_merge, grid))
+    out = {"baseline": MergeSchedule()}
+    for keep in keeps:
+        out[f"tome {keep:.0%}"] = keep_ratio_schedule(grid, keep, sm.tome_config(), layers)
+        out[f"st-merge {keep:.0%}"] = keep_ratio_schedule(grid, keep, st_merge, layers)
+    return out
+
+
+def views(resolution: int, count: int) -> np.ndarray:
+    """(1, count, res, res, 3) structured images in [-1, 1]: tabletops seen from different seeds."""
+    return np.stack([tabletop(resolution, seed=v) * 2 - 1 for v in range(count)])[None].astype(np.float32)
+
+
+def random_params(model, shape, seed=0):
+    """Parameters of the right tree without running `init` (a forward pass at full size)."""
+    tree = jax.eval_shape(model.init, jax.random.key(seed), jax.ShapeDtypeStruct(shape, jnp.float32))["params"]
+    leaves, treedef = jax.tree.flatten(tree)
+    keys = jax.random.split(jax.random.key(seed), len(leaves))
+    return treedef.unflatten([0.02 * jax.random.normal(k, leaf.shape, leaf.dtype) for k, leaf in zip(keys, leaves)])
+
+
+def fidelity(resolution: int, schedules: dict, count: int) -> dict[str, float]:
+    """Mean cosine similarity of unmerged merged tokens with the baseline's, fixture weights."""
+    data = np.load(FIXTURE)
+    params = flax.traverse_util.unflatten_dict({tuple(k.split("/")[1:]): data[k] for k in data.files
+                                                if k.startswith("params/")})
+    images = views(resolution, count)[0]
+    out = {}
+    base = None
+    for name, schedule in schedules.items():
+        model = siglip.Module(**FIXTURE_SIZE, pool_type="none", scan=True, schedule=schedule)
+        tokens, aux = jax.jit(model.apply)({"params": params}, images)
+        dense = np.asarray(sm.unmerge(tokens, aux["merge_state"]))
+        if base is None:
+            base = dense
+        cos = np.sum(dense * base, -1) / (np.linalg.norm(dense, axis=-1) * np.linalg.norm(base, axis=-1))
+        out[name] = float(cos.mean())
+    return out
+
+
+def run(variant: str, resolutions, keeps, layers, count: int, repeats: int) -> dict:
+    rows = []
+    for resolution in tqdm(resolutions, desc="bench_siglip", unit="res"):
+        probe = siglip.Module(variant=variant, pool_type="none", scan=True)
+        grid = probe.grid((1, count, resolution, resolution, 3))
+        images = jnp.asarray(views(resolution, count))
+        schedules = methods(grid, keeps, layers)
+        params = random_params(probe, images.shape)
+        scores = fidelity(resolution, schedules, count)
+        base_ms = base_flops = None
+        for name, schedule in tqdm(schedules.items(), desc=f"{resolution}px", unit="method", leave=False):
+            model = siglip.Module(variant=variant, pool_type="none", scan=True, schedule=schedule)
+            ms = time_call(jax.jit(lambda p, x, model=model: model.apply({"params": p}, x)[0]), params, images,
+                           repeats=repeats)
+            flops = count * vit_flops(model.size, grid, schedule)["total"]
+            base_ms, base_flops = (ms, flops) if base_ms is None else (base_ms, base_flops)
+            tokens = schedule.plan(grid, model.depth)[-1][1]
+            rows.append({
+                "resolution": resolution, "method": name, "tokens_per_view": tokens, "ms": ms,
+                "speedup": base_ms / ms, "predicted_speedup": base_flops / flops,
+                "measured_over_predicted": (base_ms / ms) / (base_flops / flops), "gflops": flops / 1e9,
+                "cosine": scores[name], "schedule": [(s.layer, s.r, s.config.stride) for s in schedule.steps],
+            })
+    return {"variant": variant, "views": count, "layers": list(layers), "repeats": repeats,
+            "machine": machine_info(), "rows": rows}
+
+
+def markdown(result: dict) -> str:
+    lines = ["| px | method | tokens/view | ms per 3 views | speed-up | predicted (FLOPs) | measured/predicted "
+             "| cosine to baseline |", "|---|---|---|---|---|---|---|---|"]
+    for r in result["rows"]:
+        lines.append(f"| {r['resolution']} | {r['method']} | {r['tokens_per_view']} | {r['ms']:.0f} | "
+                     f"{r['speedup']:.2f}x | {r['predicted_speedup']:.2f}x | {r['measured_over_predicted']:.2f} | "
+                     f"{r['cosine']:.3f} |")
+    m = result["machine"]
+    lines += ["", f"{result['variant']}, {result['views']} views per batch, float32, merges in layers "
+              f"{result['layers']}; median of {result['repeats']} calls after one compile call; jax {m['jax']} on "
+              f"{m['backend']} ({m['cpu']}), {m['date']}. Cosine: openpi's small SigLIP fixture weights on tabletop "
+              "images, merged tokens unmerged to the patch grid."]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--variant", default="B/14", help="ViT variant, e.g. B/14, So400m/14 (default B/14)")
+    parser.add_argument("--resolutions", type=int, nargs="+", default=[224, 512, 1024])
+    parser.add_argument("--keeps", type=float, nargs="+", default=[0.5, 0.3, 0.1], help="fractions of tokens kept")
+    parser.add_argument("--layers", type=int, nargs="+", default=[0, 1, 2], help="layers that merge")
+    parser.add_argument("--views", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--smoke", action="store_true", help="tiny sizes, for CI")
+    parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("results"))
+    parser.add_argument("--readme", type=pathlib.Path, help="README whose benchmark block to refresh")
+    args = parser.parse_args(argv)
+    if args.smoke:
+        args.variant, args.resolutions, args.keeps, args.layers, args.repeats = "mu/14", [112, 224], [0.5, 0.2], [0], 1
+    siglip.decode_variant(args.variant)  # a clear error before any compute
+    for name, values, low in (("resolutions", args.resolutions, 14), ("views", [args.views], 1),
+                              ("repeats", [args.repeats], 1)):
+        if min(values) < low:
+            raise SystemExit(f"--{name} must be >= {low}, got {values}")
+    if not all(0 < k <= 1 for k in args.keeps):
+        raise SystemExit(f"--keeps must be fractions in (0, 1], got {args.keeps}")
+    result = run(args.variant, args.resolutions, args.keeps, args.layers, args.views, args.repeats)
+    stem = "bench_siglip_smoke" if args.smoke else "bench_siglip"
+    write_results(args.out, stem, result, markdown(result), args.readme, "bench_siglip")
+
+
+if __name__ == "__main__":
+    main()
