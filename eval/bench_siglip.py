@@ -14,6 +14,7 @@ the baseline's tokens.
   python -m eval.bench_siglip --variant So400m/14 --resolutions 224 512
   python -m eval.bench_siglip --smoke                  # tiny, for CI
   python -m eval.bench_siglip --readme README.md       # refresh the README table
+  python -m eval.bench_siglip --variant So400m/14 --resolutions 224 512 --readme README.md --block bench_siglip_so400m
 """
 
 from __future__ import annotations
@@ -138,6 +139,7 @@ def main(argv=None) -> None:
     parser.add_argument("--smoke", action="store_true", help="tiny sizes, for CI")
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("results"))
     parser.add_argument("--readme", type=pathlib.Path, help="README whose benchmark block to refresh")
+    parser.add_argument("--block", default="bench_siglip", help="name of that README block (default bench_siglip)")
     args = parser.parse_args(argv)
     if args.smoke:
         args.variant, args.resolutions, args.keeps, args.layers, args.repeats = "mu/14", [112, 224], [0.5, 0.2], [0], 1
@@ -149,8 +151,8 @@ def main(argv=None) -> None:
     if not all(0 < k <= 1 for k in args.keeps):
         raise SystemExit(f"--keeps must be fractions in (0, 1], got {args.keeps}")
     result = run(args.variant, args.resolutions, args.keeps, args.layers, args.views, args.repeats)
-    stem = "bench_siglip_smoke" if args.smoke else "bench_siglip"
-    write_results(args.out, stem, result, markdown(result), args.readme, "bench_siglip")
+    stem = "bench_siglip_smoke" if args.smoke else args.block
+    write_results(args.out, stem, result, markdown(result), args.readme, args.block)
 
 
 if __name__ == "__main__":

@@ -9,7 +9,8 @@ openpi's module computes.
 
 Merging follows ToMe's placement: in a merging layer, after attention and before the
 MLP, with that layer's attention keys. Later layers add log(size) to their attention
-logits when the step's config asks for proportional attention. With `scan=True` the
+logits when the step's config asks for proportional attention; random anchor offsets
+draw from the "merge" RNG stream (`apply(..., rngs={"merge": key})`). With `scan=True` the
 parameters stay stacked on a leading depth axis under `encoderblock`; the layers run
 as `lax.scan` segments between merging layers, each slicing those stacked parameters.
 
