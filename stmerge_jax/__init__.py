@@ -10,16 +10,26 @@ from stmerge_jax.merge import (
     unmerge,
 )
 from stmerge_jax.positions import grid_coords, merged_rope, rope_2d
-from stmerge_jax.schedule import MergeConfig, ablation_configs, tome_config
+from stmerge_jax.schedule import (
+    MergeConfig,
+    MergeSchedule,
+    MergeStep,
+    ablation_configs,
+    keep_ratio_schedule,
+    tome_config,
+)
 
 __all__ = [
     "MergeConfig",
+    "MergeSchedule",
     "MergeState",
+    "MergeStep",
     "ablation_configs",
     "attention_bias",
     "covering_window",
     "grid_coords",
     "init_state",
+    "keep_ratio_schedule",
     "max_merge",
     "merge",
     "merged_rope",

@@ -32,3 +32,15 @@ def test_bool_is_not_an_int():
         sm.MergeConfig(stride=True)
     with pytest.raises(ValueError, match="sigma must be a finite number"):
         sm.MergeConfig(sigma=True)
+
+
+def test_schedule_construction_errors():
+    with pytest.raises(ValueError, match="got 1 values of r for 2 layers"):
+        sm.MergeSchedule.uniform(sm.MergeConfig(), [0, 1], [3])
+    with pytest.raises(ValueError, match=r"MergeStep.r must be an int >= 0, got -2"):
+        sm.MergeSchedule.uniform(sm.MergeConfig(), [0], -2)
+    with pytest.raises(ValueError, match="MergeStep.config must be a MergeConfig"):
+        sm.MergeStep(0, 3, {"stride": 2})
+    schedule = sm.MergeSchedule.uniform(sm.MergeConfig(), [1, 3], [10, 0])
+    assert schedule.at(1).r == 10 and schedule.at(3) is None and schedule.at(0) is None
+    assert schedule.plan((1, 8, 8), depth=4) == ((64, 64), (64, 54), (54, 54), (54, 54))

@@ -190,6 +190,10 @@ class TestBadInput:
         with pytest.raises(ValueError, match="unknown variant 'B/x'"):
             siglip.Module(variant="B/x")
 
+    def test_convert_layout_needs_a_siglip_tree(self):
+        with pytest.raises(ValueError, match="'Transformer' entry"):
+            siglip.convert_layout({"PaliGemma": {}}, scan=True)
+
     def test_unsupported_options(self):
         with pytest.raises(ValueError, match="pool_type 'map' is not supported"):
             self._init(siglip.Module(**{**SMALL, "pool_type": "map"}), (1, 224, 224, 3))

@@ -102,6 +102,8 @@ def resample_posemb_params(params: dict, new_grid: tuple[int, int], old_grid: tu
 
 def convert_layout(params: dict, scan: bool) -> dict:
     """Convert a parameter tree between the scan (stacked `encoderblock`) and per-layer layouts."""
+    if not isinstance(params, dict) or not isinstance(params.get("Transformer"), dict):
+        raise ValueError("params must be a SigLIP parameter tree with a 'Transformer' entry (the 'img' params)")
     tree = dict(params)
     transformer = dict(tree["Transformer"])
     if scan and "encoderblock" not in transformer:
