@@ -14,7 +14,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
-from stmerge_jax.schedule import MergeSchedule, Triple, anchor_count, keep_ratio_schedule
+from stmerge_jax.schedule import MergeSchedule, Triple, anchor_count, keep_ratio_schedule, window_radius
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,7 +61,8 @@ def vit_flops(size: ViTSize, grid: Triple, schedule: MergeSchedule | None = None
             continue
         n = plan[step.layer][0]
         config = step.config
-        window = None if config.window is None else math.prod(2 * w + 1 for w in config.window)
+        lattice = tuple(-(-g // st) for g, st in zip(grid, config.stride))
+        window = None if config.window is None else math.prod(2 * w + 1 for w in window_radius(config.window, lattice))
         merge += merge_flops(n, anchor_count(grid, config.stride), size.width // size.num_heads, window)
     out_tokens = plan[-1][1] if plan else n0
     head = 2.0 * out_tokens * size.width * size.num_classes if size.num_classes else 0.0

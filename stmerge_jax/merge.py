@@ -40,7 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from stmerge_jax.positions import check_grid, grid_coords
-from stmerge_jax.schedule import MergeConfig, Triple, anchor_count, lattice_stride
+from stmerge_jax.schedule import MergeConfig, Triple, anchor_count, lattice_stride, window_radius
 
 
 @dataclasses.dataclass(frozen=True)
@@ -170,7 +170,7 @@ def window_match(kc, pc, home, ka, pa, lattice: Triple, config: MergeConfig) -> 
     Returns:
       as `dense_match`; the same result wherever the best anchor lies in the window.
     """
-    radius = [min(w, size - 1) for w, size in zip(config.window, lattice)]
+    radius = window_radius(config.window, lattice)
     offsets = np.stack(np.meshgrid(*[np.arange(-w, w + 1) for w in radius], indexing="ij"), -1).reshape(-1, 3)
     shape = np.asarray(lattice)
     cells = home[:, None, :] + offsets[None]

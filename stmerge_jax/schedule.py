@@ -136,6 +136,11 @@ def anchor_count(grid: Triple, stride: Triple) -> int:
     return math.prod(-(-g // s) for g, s in zip(grid, stride))
 
 
+def window_radius(window: Triple, lattice: Triple) -> Triple:
+    """The local window's radius per axis, clipped to the anchor lattice it scans."""
+    return tuple(min(w, size - 1) for w, size in zip(window, lattice))
+
+
 @dataclasses.dataclass(frozen=True)
 class MergeStep:
     """Merge r tokens in `layer` (between its attention and its MLP) with `config`."""
