@@ -1,4 +1,4 @@
-"""Analytic FLOPs of a ViT encoder under a merge schedule (2 FLOPs per multiply-add).
+"""Analytic FLOPs of a ViT encoder under a merge schedule, and of a pi0.5 policy (2 FLOPs per multiply-add).
 
 Per layer with n tokens entering attention and m entering the MLP (m = n - r where
 the layer merges): Q, K, V and output projections 8 n D^2, attention logits and
@@ -7,6 +7,12 @@ merge step's matching (dense: 2 Nc Na C; local window: 2 Nc W C). Normalisation,
 softmax and activations count one FLOP per element and step (LayerNorm ~8, softmax
 ~4 per logit, GELU ~8 per hidden unit): small beside the matrix products, but they
 keep the model close to XLA's own count at small widths.
+
+The decoder (Gemma, two experts with shared attention) per layer and expert with n
+tokens: Q/K/V/output projections 2 n D H (2 N + 2 K), the gated MLP 6 n D M; attention
+of T queries over S keys 4 T S N H. A policy is its cameras' encoders, one decoder pass
+over the prefix (filling the KV cache) and num_steps passes of the action expert over the
+action tokens against the cached prefix.
 """
 
 from __future__ import annotations
@@ -101,3 +107,40 @@ def budget_schedule(size: ViTSize, grid: Triple, budget: float, config, layers) 
     if best is None:
         raise ValueError(f"no schedule at layers {list(layers)} with stride {config.stride} fits {budget} of the FLOPs")
     return best
+
+
+def decoder_layer_flops(experts, keys: int) -> float:
+    """One decoder layer: `experts` is a sequence of (GemmaConfig-like, n tokens); queries see `keys` keys."""
+    total, queries = 0.0, 0
+    for c, n in experts:
+        d, h = c.width, c.head_dim
+        matmul = 2 * n * d * h * (2 * c.num_heads + 2 * c.num_kv_heads) + 6 * n * d * c.mlp_dim
+        elementwise = 16 * n * d + 10 * n * c.mlp_dim  # two RMSNorms and residuals; GELU and the gate
+        total += matmul + elementwise
+        queries += n
+    first = experts[0][0]
+    total += 4 * queries * keys * first.num_heads * first.head_dim + 4 * first.num_heads * queries * keys
+    return float(total)
+
+
+def policy_flops(vision: ViTSize, lm, expert, grid: Triple, cameras: int, prompt_len: int, action_dim: int,
+                 horizon: int, num_steps: int, schedule: MergeSchedule | None = None) -> dict:
+    """FLOPs of one pi0.5 `sample_actions` for one example.
+
+    vision: the SigLIP size (num_classes = lm width); lm, expert: GemmaConfig-like sizes;
+    grid: one camera's (1, h, w); cameras: cameras in the prefix; prompt_len: prompt
+    tokens (max_token_len). Returns "vision" (all cameras), "prefix", "action_expert" (all
+    steps), "tokens_per_camera", "prefix_tokens" and "total".
+    """
+    encoder = vit_flops(vision, grid, schedule)
+    plan = (schedule or MergeSchedule()).plan(grid, vision.depth)
+    per_camera = plan[-1][1] if plan else math.prod(grid)
+    prefix_tokens = cameras * per_camera + prompt_len
+    prefix = lm.depth * decoder_layer_flops([(lm, prefix_tokens)], prefix_tokens)
+    w = expert.width
+    step_io = 2 * horizon * w * 2 * action_dim + 2 * 2 * w * w + 2 * lm.depth * 2 * w * 3 * w  # projections, time MLP, adaRMS
+    step = expert.depth * decoder_layer_flops([(expert, horizon)], prefix_tokens + horizon) + step_io
+    action = num_steps * step
+    total = cameras * encoder["total"] + prefix + action
+    return {"vision": cameras * encoder["total"], "prefix": prefix, "action_expert": action,
+            "tokens_per_camera": per_camera, "prefix_tokens": prefix_tokens, "total": total}

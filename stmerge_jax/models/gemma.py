@@ -1,0 +1,291 @@
+"""The two-expert Gemma decoder of pi0 / pi0.5, with openpi's parameter tree.
+
+Several experts (pi0.5: the PaliGemma LM and the action expert) each hold their own
+weights but run as one transformer: every layer concatenates the experts' tokens for
+one shared attention (GQA/MQA with RoPE), then gives each expert's tokens back to its own
+norms and MLP. Expert 0's parameters carry Gemma's names (`attn/q_einsum`, `mlp`,
+`pre_attention_norm`, ...), so a PaliGemma checkpoint loads into them; expert i > 0's carry
+the suffix `_i`. Experts conditioned by adaRMS (pi0.5's action expert, on the flow-matching
+time) replace each RMSNorm's `scale` with a zero-initialised `Dense_0` that yields scale,
+shift and a gate on the residual branch.
+
+Layers are stacked on a leading depth axis under `layers` (openpi's `nn.scan`) and are
+rematerialised in the backward pass. The key/value cache is the per-layer (K, V) of the
+tokens seen so far, (depth, B, S, num_kv_heads, head_dim) each, RoPE already applied.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+PALIGEMMA_VOCAB_SIZE = 257_152
+
+
+@dataclasses.dataclass(frozen=True)
+class GemmaConfig:
+    """Sizes of one expert. Experts of one decoder share depth, heads and head_dim."""
+
+    width: int
+    depth: int
+    mlp_dim: int
+    num_heads: int
+    num_kv_heads: int
+    head_dim: int
+
+    def __post_init__(self):
+        for field in dataclasses.fields(self):
+            value = getattr(self, field.name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"GemmaConfig.{field.name} must be an int >= 1, got {value!r}")
+        if self.num_heads % self.num_kv_heads:
+            raise ValueError(f"num_heads {self.num_heads} must be a multiple of num_kv_heads {self.num_kv_heads}")
+        if self.head_dim % 2:
+            raise ValueError(f"head_dim must be even for RoPE, got {self.head_dim}")
+
+
+# openpi's named shapes (`openpi.models.gemma.get_config`) and smaller ones of ours for CPU work.
+VARIANTS = {
+    "dummy": GemmaConfig(width=64, depth=4, mlp_dim=128, num_heads=8, num_kv_heads=1, head_dim=16),
+    "gemma_300m": GemmaConfig(width=1024, depth=18, mlp_dim=4096, num_heads=8, num_kv_heads=1, head_dim=256),
+    "gemma_2b": GemmaConfig(width=2048, depth=18, mlp_dim=16_384, num_heads=8, num_kv_heads=1, head_dim=256),
+    # CPU-sized pair: the same proportions as gemma_2b / gemma_300m (MQA, 8 heads, expert at half width).
+    "cpu_lm": GemmaConfig(width=256, depth=6, mlp_dim=2048, num_heads=8, num_kv_heads=1, head_dim=32),
+    "cpu_expert": GemmaConfig(width=128, depth=6, mlp_dim=512, num_heads=8, num_kv_heads=1, head_dim=32),
+}
+
+
+def get_config(variant: str | GemmaConfig) -> GemmaConfig:
+    """A named variant's sizes (a GemmaConfig passes through)."""
+    if isinstance(variant, GemmaConfig):
+        return variant
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown Gemma variant {variant!r}: use one of {sorted(VARIANTS)} or a GemmaConfig"
+                         " (LoRA variants are not supported)")
+    return VARIANTS[variant]
+
+
+def _name(base: str, expert: int) -> str:
+    return base if expert == 0 else f"{base}_{expert}"
+
+
+def apply_rope(x: jax.Array, positions: jax.Array, max_wavelength: float = 10_000.0) -> jax.Array:
+    """Rotary embedding of x (B, L, heads, H) at integer positions (B, L); halves pair up.
+
+    Computed in float32 and returned in x's dtype.
+    """
+    half = x.shape[-1] // 2
+    timescale = max_wavelength ** (jnp.arange(half, dtype=jnp.float32) * (2.0 / x.shape[-1]))
+    angles = (positions[..., None].astype(jnp.float32) / timescale)[..., None, :]  # (B, L, 1, half)
+    sin, cos = jnp.sin(angles), jnp.cos(angles)
+    first, second = x[..., :half], x[..., half:]
+    return jnp.concatenate([first * cos - second * sin, second * cos + first * sin], axis=-1).astype(x.dtype)
+
+
+class RMSNorm(nn.Module):
+    """RMSNorm with a learned (1 + scale), or adaRMS: (1 + scale) and shift from `cond`, plus a gate."""
+
+    @nn.compact
+    def __call__(self, x, cond):
+        """x: (B, L, D); cond: (B, C) or None. Returns (normed x in x's dtype, gate (B, 1, D) or None)."""
+        var = jnp.mean(jnp.square(x.astype(jnp.float32)), axis=-1, keepdims=True)
+        normed = x * jax.lax.rsqrt(var + 1e-6)  # float32
+        if cond is None:
+            scale = self.param("scale", nn.initializers.zeros_init(), (x.shape[-1],))
+            return (normed * (1 + scale)).astype(x.dtype), None
+        modulation = nn.Dense(3 * x.shape[-1], kernel_init=nn.initializers.zeros, dtype=x.dtype)(cond)
+        scale, shift, gate = jnp.split(modulation[:, None, :], 3, axis=-1)
+        return (normed * (1 + scale) + shift).astype(x.dtype), gate
+
+
+class Embedder(nn.Module):
+    """Token embedding table shared with the (unused here) output head."""
+
+    vocab_size: int
+    width: int
+
+    @nn.compact
+    def __call__(self, tokens):
+        table = self.param("input_embedding", nn.initializers.normal(), (self.vocab_size, self.width))
+        return table[tokens] * jnp.sqrt(float(self.width)).astype(table.dtype)
+
+
+class _Einsum(nn.Module):
+    """A weight `w` of a given shape applied by an einsum equation (Gemma's projections)."""
+
+    shape: tuple[int, ...]
+    init: nn.initializers.Initializer
+
+    @nn.compact
+    def __call__(self, equation, x):
+        return jnp.einsum(equation, x, self.param("w", self.init, self.shape).astype(x.dtype))
+
+
+class Attention(nn.Module):
+    """Attention over the concatenated tokens of all experts, each with its own projections."""
+
+    configs: tuple[GemmaConfig, ...]
+
+    @nn.compact
+    def __call__(self, xs, positions, mask, kv_cache):
+        """xs: per expert (B, L_i, D_i) or None; positions (B, L); mask (B, 1, L, S_cache + L).
+
+        Returns per expert (B, L_i, D_i) or None, and this layer's (K, V) over cache + new tokens.
+        """
+        lecun = nn.initializers.lecun_normal
+        qs, ks, vs = [], [], []
+        for i, (x, c) in enumerate(zip(xs, self.configs)):
+            if x is None:
+                continue
+            if c.num_kv_heads == c.num_heads:
+                qkv = _Einsum((3, c.num_heads, c.width, c.head_dim), lecun(in_axis=-2, out_axis=-1, batch_axis=(0, 1)),
+                              name=_name("qkv_einsum", i))("bld,sndh->sblnh", x)
+                q, k, v = qkv
+            else:
+                q = _Einsum((c.num_heads, c.width, c.head_dim), lecun(in_axis=-2, out_axis=-1, batch_axis=(0,)),
+                            name=_name("q_einsum", i))("bld,ndh->blnh", x)
+                k, v = _Einsum((2, c.num_kv_heads, c.width, c.head_dim),
+                               lecun(in_axis=-2, out_axis=-1, batch_axis=(0, 1)),
+                               name=_name("kv_einsum", i))("bld,skdh->sblkh", x)
+            qs.append(q), ks.append(k), vs.append(v)
+        q, k, v = (jnp.concatenate(t, axis=1) for t in (qs, ks, vs))
+        head_dim, kv_heads = self.configs[0].head_dim, self.configs[0].num_kv_heads
+        q = apply_rope(q, positions) * jnp.asarray(head_dim**-0.5, q.dtype)
+        k = apply_rope(k, positions)
+        if kv_cache is not None:
+            k = jnp.concatenate([kv_cache[0], k], axis=1)
+            v = jnp.concatenate([kv_cache[1], v], axis=1)
+        if mask.shape != (q.shape[0], 1, q.shape[1], k.shape[1]):
+            raise ValueError(f"attention mask {mask.shape} does not fit {q.shape[1]} queries over {k.shape[1]} keys")
+
+        b, length, heads, _ = q.shape
+        q = q.reshape(b, length, kv_heads, heads // kv_heads, head_dim)  # query heads grouped by their kv head
+        logits = jnp.einsum("btkgh,bskh->bkgts", q, k, preferred_element_type=jnp.float32)
+        logits = jnp.where(mask[:, :, None], logits, jnp.finfo(jnp.float32).min)
+        probs = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
+        encoded = jnp.einsum("bkgts,bskh->btkgh", probs, v).reshape(b, length, heads, head_dim)
+
+        out, start = [], 0
+        for i, (x, c) in enumerate(zip(xs, self.configs)):
+            if x is None:
+                out.append(None)
+                continue
+            proj = _Einsum((c.num_heads, c.head_dim, c.width), lecun(in_axis=(-3, -2), out_axis=-1),
+                           name=_name("attn_vec_einsum", i))
+            out.append(proj("blnh,nhd->bld", encoded[:, start:start + x.shape[1]]))
+            start += x.shape[1]
+        return out, (k, v)
+
+
+class FeedForward(nn.Module):
+    """Gated GELU MLP: gelu(x W_gate) * (x W_up), then W_down."""
+
+    width: int
+    hidden: int
+
+    @nn.compact
+    def __call__(self, x):
+        lecun = nn.initializers.lecun_normal
+        gating = self.param("gating_einsum", lecun(in_axis=-2, out_axis=-1, batch_axis=(0,)),
+                            (2, self.width, self.hidden)).astype(x.dtype)
+        down = self.param("linear", lecun(in_axis=-2, out_axis=-1), (self.hidden, self.width)).astype(x.dtype)
+        return (nn.gelu(x @ gating[0]) * (x @ gating[1])) @ down
+
+
+def _residual(x, y, gate):
+    if x is None:
+        return None
+    return x + y if gate is None else x + y * gate
+
+
+class Block(nn.Module):
+    """One decoder layer over all experts: norms, shared attention, gated residuals, per-expert MLPs."""
+
+    configs: tuple[GemmaConfig, ...]
+
+    @nn.compact
+    def __call__(self, xs, kv_cache, positions, mask, adarms_cond):
+        normed, gates = [], []
+        for i, (x, cond) in enumerate(zip(xs, adarms_cond)):
+            y, gate = (None, None) if x is None else RMSNorm(name=_name("pre_attention_norm", i))(x, cond)
+            normed.append(y), gates.append(gate)
+        attended, kv = Attention(self.configs, name="attn")(normed, positions, mask, kv_cache)
+        xs = [_residual(x, y, g) for x, y, g in zip(xs, attended, gates)]
+
+        out = []
+        for i, (x, c, cond) in enumerate(zip(xs, self.configs, adarms_cond)):
+            if x is None:
+                out.append(None)
+                continue
+            y, gate = RMSNorm(name=_name("pre_ffw_norm", i))(x, cond)
+            out.append(_residual(x, FeedForward(c.width, c.mlp_dim, name=_name("mlp", i))(y), gate))
+        return out, kv
+
+
+class Module(nn.Module):
+    """The decoder: `embed` turns tokens into expert 0's embeddings; `__call__` runs the experts.
+
+    Attributes:
+      configs: one GemmaConfig per expert (same depth, heads, kv heads and head_dim).
+      adarms: per expert, whether its norms are adaRMS (conditioned) ones.
+      embed_dtype: dtype of the activations ("float32" or "bfloat16").
+      vocab_size: rows of the embedding table (PaliGemma's 257152).
+    """
+
+    configs: tuple[GemmaConfig, ...]
+    adarms: tuple[bool, ...]
+    embed_dtype: str = "float32"
+    vocab_size: int = PALIGEMMA_VOCAB_SIZE
+
+    def setup(self):
+        first = self.configs[0]
+        for c in self.configs[1:]:
+            if (c.depth, c.num_heads, c.num_kv_heads, c.head_dim) != (
+                    first.depth, first.num_heads, first.num_kv_heads, first.head_dim):
+                raise ValueError(f"experts must share depth, num_heads, num_kv_heads and head_dim, got {self.configs}")
+        if len(self.adarms) != len(self.configs):
+            raise ValueError(f"adarms needs one flag per expert, got {self.adarms} for {len(self.configs)} experts")
+        self.embedder = Embedder(self.vocab_size, first.width)
+        block = nn.remat(Block, prevent_cse=False, policy=jax.checkpoint_policies.nothing_saveable)
+        self.layers = nn.scan(block, variable_axes={"params": 0}, split_rngs={"params": True},
+                              in_axes=(0, nn.broadcast, nn.broadcast, nn.broadcast), length=first.depth)(self.configs)
+        self.final_norms = [RMSNorm(name=_name("final_norm", i)) for i in range(len(self.configs))]
+
+    def embed(self, tokens: jax.Array) -> jax.Array:
+        """(B, L) int token ids -> (B, L, D_0) embeddings scaled by sqrt(D_0)."""
+        return self.embedder(tokens).astype(self.embed_dtype)
+
+    def __call__(self, xs: Sequence[jax.Array | None], positions: jax.Array, mask: jax.Array,
+                 adarms_cond: Sequence[jax.Array | None] | None = None, kv_cache=None):
+        """Run the experts whose tokens are given.
+
+        Args:
+          xs: per expert, its tokens (B, L_i, D_i) or None (not run this call).
+          positions: (B, L) RoPE positions of the given tokens, L = sum of the L_i.
+          mask: (B, L, S) bool, which of the S = cached + L keys each query sees.
+          adarms_cond: per expert, (B, C) conditioning of its adaRMS norms or None.
+          kv_cache: (K, V) from an earlier call, each (depth, B, S_cache, kv_heads, head_dim).
+
+        Returns:
+          per expert its output tokens (after the final norm) or None, and the (K, V) cache
+          over cached + given tokens.
+        """
+        if adarms_cond is None:
+            adarms_cond = [None] * len(self.configs)
+        for i, (flag, cond) in enumerate(zip(self.adarms, adarms_cond)):
+            if flag != (cond is not None) and xs[i] is not None:
+                raise ValueError(f"expert {i} {'needs' if flag else 'takes no'} adarms_cond")
+        xs = [None if x is None else jnp.asarray(x, self.embed_dtype) for x in xs]
+        xs, kv_cache = self.layers(xs, kv_cache, positions, jnp.asarray(mask)[:, None], list(adarms_cond))
+        return [None if x is None else norm(x, c)[0] for norm, x, c in zip(self.final_norms, xs, adarms_cond)], kv_cache
+
+    def init_all(self):
+        """Touches every parameter (for `init(..., method="init_all")`)."""
+        self.embed(jnp.zeros((1, 1), jnp.int32))
+        n = len(self.configs)
+        self([jnp.zeros((1, 1, c.width), self.embed_dtype) for c in self.configs], jnp.zeros((1, n), jnp.int32),
+             jnp.ones((1, n, n), bool), [jnp.zeros((1, c.width)) if a else None for a, c in zip(self.adarms, self.configs)])

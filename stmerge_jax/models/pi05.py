@@ -1,0 +1,473 @@
+"""The pi0.5 policy of openpi (`Pi0` with `pi05=True`), with ST-Merge inside its SigLIP.
+
+The parameter tree is openpi's: `PaliGemma/img` (SigLIP, scan layout, head to the LM's
+width), `PaliGemma/llm` (the two-expert decoder of `gemma.py`: PaliGemma's LM and the
+action expert), `action_in_proj`, `time_mlp_in`, `time_mlp_out`, `action_out_proj`. An
+openpi pi05 checkpoint's params load as they are (`checkpoints.restore_params`).
+
+The prefix is every camera's image tokens (after SigLIP and its merge schedule), then the
+prompt's embeddings; all of it attends to all of it (ar_mask False), masked cameras and
+prompt padding excluded. The suffix is one token per action step, projected from the
+noisy actions; it attends to the prefix and to itself. The flow-matching time conditions
+the action expert's norms through adaRMS. Conventions as openpi's: t = 1 is noise, t = 0
+the data; x_t = t * noise + (1 - t) * actions; the network predicts u = noise - actions;
+sampling takes Euler steps dt = -1/num_steps from t = 1, reusing the prefix's KV cache.
+
+Merging shrinks each camera's tokens to a count fixed by the schedule (static per
+compile); masks, positions (cumsum(mask) - 1) and the KV cache follow from that count. A
+camera listed in `masked_cameras` is statically masked for the whole configuration
+(openpi's LIBERO configs feed a zero right-wrist image with mask False): it is left out
+of the prefix, which is exact, since masked tokens are never attended to and do not move
+the positions of the others.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from collections.abc import Mapping
+
+import flax.linen as nn
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from stmerge_jax.flops import ViTSize, policy_flops
+from stmerge_jax.models import gemma, siglip
+from stmerge_jax.schedule import MergeSchedule
+
+IMAGE_KEYS = ("base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb")
+CHECKPOINT_RESOLUTION = (224, 224)  # openpi's; the position embedding keeps its grid at every resolution
+
+
+@flax.struct.dataclass
+class Observation:
+    """A batch of model inputs, as openpi's `Observation` (its objects work here as they are).
+
+    images: camera name -> (B, H, W, 3) float in [-1, 1]; image_masks: name -> (B,) bool
+    (True: the image is valid; a missing mask means valid); state: (B, action_dim) (pi0.5
+    reads the state from the prompt's tokens, so it only sets the batch);
+    tokenized_prompt / tokenized_prompt_mask: (B, L) int / bool, or both None.
+    """
+
+    images: dict
+    image_masks: dict
+    state: jax.Array
+    tokenized_prompt: jax.Array | None = None
+    tokenized_prompt_mask: jax.Array | None = None
+
+    @classmethod
+    def from_dict(cls, data: Mapping) -> Observation:
+        """openpi's dict form ({"image", "image_mask", "state", "tokenized_prompt", ...}); uint8 images -> [-1, 1]."""
+        missing = {"image", "state"} - set(data)
+        if missing:
+            raise ValueError(f"observation dict lacks {sorted(missing)}; it has {sorted(data)}")
+        if ("tokenized_prompt" in data) != ("tokenized_prompt_mask" in data):
+            raise ValueError("tokenized_prompt and tokenized_prompt_mask must be given together")
+        return cls(images={k: _to_float_image(v) for k, v in data["image"].items()},
+                   image_masks=dict(data.get("image_mask", {})), state=data["state"],
+                   tokenized_prompt=data.get("tokenized_prompt"),
+                   tokenized_prompt_mask=data.get("tokenized_prompt_mask"))
+
+
+def _to_float_image(image):
+    if np.dtype(image.dtype) == np.uint8:
+        return jnp.asarray(image, jnp.float32) / 255.0 * 2.0 - 1.0
+    return image
+
+
+@dataclasses.dataclass(frozen=True)
+class Pi05Config:
+    """Sizes and static settings of a pi0.5 policy (openpi's `Pi0Config(pi05=True)` plus ours).
+
+    Attributes:
+      vision: SigLIP variant ("So400m/14", as pi0.5) or a ViTSize (its num_classes is
+        ignored: the head always maps to the LM's width).
+      paligemma_variant, action_expert_variant: Gemma variant names (`gemma.VARIANTS`) or
+        GemmaConfigs.
+      action_dim, action_horizon, max_token_len: as openpi's (state has action_dim entries).
+      dtype: activations' dtype, "bfloat16" (openpi's default) or "float32".
+      vocab_size: rows of the token embedding (PaliGemma's 257152).
+      cameras: image keys in prefix order.
+      resolution: (H, W) of every camera image; the SigLIP position embedding stays at
+        openpi's 224-px grid in the parameters and is resampled to this one on the fly.
+      schedule: ST-Merge / ToMe schedule inside SigLIP (empty: openpi's model exactly).
+      masked_cameras: cameras whose mask is False for every input of this configuration;
+        they are left out of the prefix (exact) and their images may be omitted.
+    """
+
+    vision: str | ViTSize = "So400m/14"
+    paligemma_variant: str | gemma.GemmaConfig = "gemma_2b"
+    action_expert_variant: str | gemma.GemmaConfig = "gemma_300m"
+    action_dim: int = 32
+    action_horizon: int = 50
+    max_token_len: int = 200
+    dtype: str = "bfloat16"
+    vocab_size: int = gemma.PALIGEMMA_VOCAB_SIZE
+    cameras: tuple[str, ...] = IMAGE_KEYS
+    resolution: tuple[int, int] = CHECKPOINT_RESOLUTION
+    schedule: MergeSchedule = MergeSchedule()
+    masked_cameras: tuple[str, ...] = ()
+
+    def __post_init__(self):
+        for name in ("action_dim", "action_horizon", "max_token_len", "vocab_size"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be an int >= 1, got {value!r}")
+        if self.dtype not in ("float32", "bfloat16"):
+            raise ValueError(f"dtype must be 'float32' or 'bfloat16', got {self.dtype!r}")
+        object.__setattr__(self, "cameras", tuple(self.cameras))
+        object.__setattr__(self, "masked_cameras", tuple(self.masked_cameras))
+        object.__setattr__(self, "resolution", tuple(self.resolution))
+        if not self.cameras or len(set(self.cameras)) != len(self.cameras) or not all(
+                isinstance(c, str) for c in self.cameras):
+            raise ValueError(f"cameras must be distinct names, at least one, got {self.cameras!r}")
+        unknown = set(self.masked_cameras) - set(self.cameras)
+        if unknown:
+            raise ValueError(f"masked_cameras {sorted(unknown)} are not among cameras {self.cameras}")
+        if len(self.resolution) != 2 or not all(isinstance(v, int) and not isinstance(v, bool) for v in self.resolution):
+            raise ValueError(f"resolution must be (H, W) ints, got {self.resolution!r}")
+        if not isinstance(self.schedule, MergeSchedule):
+            raise ValueError(f"schedule must be a MergeSchedule, got {type(self.schedule).__name__}")
+        if not isinstance(self.vision, (str, ViTSize)):
+            raise ValueError(f"vision must be a SigLIP variant name or a ViTSize, got {self.vision!r}")
+        lm, expert = self.lm, self.expert  # resolves and checks the variants
+        if (lm.depth, lm.num_heads, lm.num_kv_heads, lm.head_dim) != (
+                expert.depth, expert.num_heads, expert.num_kv_heads, expert.head_dim):
+            raise ValueError(f"the LM {lm} and the action expert {expert} must share depth, heads and head_dim")
+        ph, pw = self.vision_size.patch
+        if self.resolution[0] < ph or self.resolution[1] < pw:
+            raise ValueError(f"resolution {self.resolution} is smaller than one {ph}x{pw} patch")
+        try:
+            self.schedule.plan(self.grid, self.vision_size.depth)
+        except ValueError as e:
+            raise ValueError(f"the merge schedule does not fit {self.resolution} px (grid {self.grid}): {e}") from None
+
+    @property
+    def lm(self) -> gemma.GemmaConfig:
+        return gemma.get_config(self.paligemma_variant)
+
+    @property
+    def expert(self) -> gemma.GemmaConfig:
+        return gemma.get_config(self.action_expert_variant)
+
+    @property
+    def vision_size(self) -> ViTSize:
+        if isinstance(self.vision, str):
+            sizes = siglip.decode_variant(self.vision)
+            if "patch_size" not in sizes:
+                raise ValueError(f"vision variant {self.vision!r} needs a patch size, e.g. 'So400m/14'")
+            size = ViTSize(sizes["width"], sizes["depth"], sizes["mlp_dim"], sizes["num_heads"], sizes["patch_size"])
+        else:
+            size = self.vision
+        return dataclasses.replace(size, num_classes=self.lm.width)
+
+    @property
+    def grid(self) -> tuple[int, int, int]:
+        """One camera's (1, h, w) patch grid."""
+        ph, pw = self.vision_size.patch
+        return (1, self.resolution[0] // ph, self.resolution[1] // pw)
+
+    @property
+    def prefix_cameras(self) -> tuple[str, ...]:
+        return tuple(c for c in self.cameras if c not in self.masked_cameras)
+
+    def flops(self, num_steps: int = 10) -> dict:
+        """Analytic FLOPs of one example's `sample_actions` (`flops.policy_flops`), prompt at max_token_len."""
+        return policy_flops(self.vision_size, self.lm, self.expert, self.grid, len(self.prefix_cameras),
+                            self.max_token_len, self.action_dim, self.action_horizon, num_steps, self.schedule)
+
+    @property
+    def tokens_per_camera(self) -> int:
+        plan = self.schedule.plan(self.grid, self.vision_size.depth)
+        return plan[-1][1] if plan else math.prod(self.grid)
+
+
+def make_attn_mask(input_mask: jax.Array, ar_mask: jax.Array) -> jax.Array:
+    """big_vision's prefix-LM mask: token i sees valid token j iff cumsum(ar)[j] <= cumsum(ar)[i].
+
+    input_mask: (B, N) bool, False for padding; ar_mask: (N,) or (B, N) bool, True where
+    earlier tokens may not see this one (a new causal block starts). Returns (B, N, N).
+    """
+    ar = jnp.broadcast_to(ar_mask, input_mask.shape)
+    block = jnp.cumsum(ar, axis=1)
+    visible = block[:, None, :] <= block[:, :, None]
+    return visible & input_mask[:, None, :] & input_mask[:, :, None]
+
+
+def time_embedding(t: jax.Array, dim: int, min_period: float = 4e-3, max_period: float = 4.0) -> jax.Array:
+    """Sine-cosine embedding (B, dim) of scalar times t (B,), periods geometric in [min, max]."""
+    fraction = jnp.linspace(0.0, 1.0, dim // 2)
+    period = min_period * (max_period / min_period) ** fraction
+    angles = jnp.einsum("i,j->ij", t, 2 * jnp.pi / period, precision=jax.lax.Precision.HIGHEST)
+    return jnp.concatenate([jnp.sin(angles), jnp.cos(angles)], axis=-1)
+
+
+def _linear(p, x):
+    return jnp.dot(x, p["kernel"]) + p["bias"]
+
+
+def _is_traced(x) -> bool:
+    return isinstance(x, jax.core.Tracer)
+
+
+@dataclasses.dataclass(frozen=True)
+class Pi05:
+    """The policy: pure functions of (params, inputs); hashable, so it is a static jit argument.
+
+    Public methods check their inputs (shapes and dtypes always; value ranges where the
+    values are concrete) and then run jitted code; they also work inside a caller's jit
+    or grad.
+    """
+
+    config: Pi05Config
+
+    @property
+    def img(self) -> nn.Module:
+        c, v = self.config, self.config.vision_size
+        return siglip.Module(num_classes=v.num_classes, patch_size=v.patch, width=v.width, depth=v.depth,
+                             mlp_dim=v.mlp_dim, num_heads=v.num_heads, pool_type="none", scan=True,
+                             dtype_mm=c.dtype, schedule=c.schedule,
+                             posemb_grid=tuple(r // p for r, p in zip(CHECKPOINT_RESOLUTION, v.patch)))
+
+    @property
+    def llm(self) -> nn.Module:
+        c = self.config
+        return gemma.Module(configs=(c.lm, c.expert), adarms=(False, True), embed_dtype=c.dtype,
+                            vocab_size=c.vocab_size)
+
+    def init(self, rng: jax.Array) -> dict:
+        """Freshly initialised parameters with openpi's tree, names and initialisers."""
+        return self._init(rng)
+
+    @functools.partial(jax.jit, static_argnums=0)
+    def _init(self, rng):
+        c = self.config
+        keys = jax.random.split(rng, 6)
+        image = jnp.zeros((1, *c.resolution, 3), jnp.float32)
+        img = self.img.init({"params": keys[0], "merge": keys[0]}, image)["params"]
+        llm = self.llm.init(keys[1], method="init_all")["params"]
+        width = c.expert.width
+
+        def dense(key, n_in, n_out):
+            return nn.Dense(n_out).init(key, jnp.zeros((1, n_in)))["params"]
+
+        return {
+            "PaliGemma": {"img": img, "llm": llm},
+            "action_in_proj": dense(keys[2], c.action_dim, width),
+            "time_mlp_in": dense(keys[3], width, width),
+            "time_mlp_out": dense(keys[4], width, width),
+            "action_out_proj": dense(keys[5], width, c.action_dim),
+        }
+
+    # -- inputs -------------------------------------------------------------------------------------------------
+
+    def check_observation(self, obs) -> Observation:
+        """Validated inputs for the prefix cameras: images float32, masks bool; raises ValueError."""
+        c = self.config
+        if isinstance(obs, Mapping):
+            obs = Observation.from_dict(obs)
+        for field in ("images", "image_masks", "state"):
+            if not hasattr(obs, field):
+                raise ValueError(f"observation has no {field!r}: pass an Observation or openpi's dict form")
+        images, masks = dict(obs.images), dict(obs.image_masks or {})
+        state = obs.state
+        if np.ndim(state) != 2 or np.shape(state)[1] != c.action_dim:
+            raise ValueError(f"state must be (B, {c.action_dim}), got shape {np.shape(state)}")
+        batch = np.shape(state)[0]
+        missing = [k for k in c.prefix_cameras if k not in images]
+        unknown = sorted(set(images) - set(c.cameras))
+        if missing or unknown:
+            raise ValueError(f"images must have keys {list(c.prefix_cameras)} (optionally {list(c.masked_cameras)}); "
+                             f"got {sorted(images)}: missing {missing}, unknown {unknown}")
+        unknown = sorted(set(masks) - set(images))
+        if unknown:
+            raise ValueError(f"image_masks {unknown} name no image; images are {sorted(images)}")
+        for key in c.masked_cameras:
+            if key in masks and not _is_traced(masks[key]) and np.any(np.asarray(masks[key])):
+                raise ValueError(f"camera {key!r} is in masked_cameras but its image_mask is True for some example")
+        out_images, out_masks = {}, {}
+        for key in c.prefix_cameras:
+            out_images[key] = self._check_image(key, images[key], batch)
+            mask = masks.get(key)
+            if mask is None:
+                mask = jnp.ones((batch,), bool)  # openpi: a missing mask means valid
+            if np.shape(mask) != (batch,) or np.dtype(mask.dtype) != np.bool_:
+                raise ValueError(f"image_masks[{key!r}] must be bool ({batch},), got {np.dtype(mask.dtype)} "
+                                 f"{np.shape(mask)}")
+            out_masks[key] = jnp.asarray(mask)
+        prompt, prompt_mask = obs.tokenized_prompt, obs.tokenized_prompt_mask
+        if (prompt is None) != (prompt_mask is None):
+            raise ValueError("tokenized_prompt and tokenized_prompt_mask must be given together")
+        if prompt is not None:
+            if np.ndim(prompt) != 2 or np.shape(prompt)[0] != batch or not np.issubdtype(prompt.dtype, np.integer):
+                raise ValueError(f"tokenized_prompt must be int ({batch}, L), got {prompt.dtype} {np.shape(prompt)}")
+            if np.shape(prompt)[1] > c.max_token_len:
+                raise ValueError(f"the prompt has {np.shape(prompt)[1]} tokens, more than max_token_len="
+                                 f"{c.max_token_len}")
+            if np.shape(prompt_mask) != np.shape(prompt) or np.dtype(prompt_mask.dtype) != np.bool_:
+                raise ValueError(f"tokenized_prompt_mask must be bool {np.shape(prompt)}, got "
+                                 f"{np.dtype(prompt_mask.dtype)} {np.shape(prompt_mask)}")
+            if not _is_traced(prompt) and np.size(prompt) and (np.min(prompt) < 0 or np.max(prompt) >= c.vocab_size):
+                raise ValueError(f"token ids must be in [0, {c.vocab_size}), got [{np.min(prompt)}, {np.max(prompt)}]")
+            prompt, prompt_mask = jnp.asarray(prompt, jnp.int32), jnp.asarray(prompt_mask)
+        return Observation(out_images, out_masks, jnp.asarray(state, jnp.float32), prompt, prompt_mask)
+
+    def _check_image(self, key, image, batch):
+        c = self.config
+        shape = (batch, *c.resolution, 3)
+        if np.shape(image) != shape:
+            raise ValueError(f"images[{key!r}] must be {shape} (B, H, W, 3) at the configured resolution, "
+                             f"got {np.shape(image)}")
+        dtype = np.dtype(image.dtype)
+        if dtype == np.uint8:
+            return _to_float_image(image)
+        if not np.issubdtype(dtype, np.floating) and dtype != jnp.bfloat16:
+            raise ValueError(f"images[{key!r}] must be float in [-1, 1] or uint8, got {dtype}")
+        if not _is_traced(image):
+            values = np.asarray(image)  # host-side, also while a caller's jit traces around concrete inputs
+            lo, hi = float(values.min()), float(values.max())
+            if not (-1.0 - 1e-5 <= lo and hi <= 1.0 + 1e-5):
+                raise ValueError(f"images[{key!r}] must be in [-1, 1], got values in [{lo:.4g}, {hi:.4g}]")
+        return jnp.asarray(image, jnp.float32)
+
+    def _check_actions(self, name, actions, batch):
+        c = self.config
+        shape = (batch, c.action_horizon, c.action_dim)
+        if np.shape(actions) != shape or not jnp.issubdtype(actions.dtype, jnp.floating):
+            raise ValueError(f"{name} must be float {shape} (B, action_horizon, action_dim), got "
+                             f"{getattr(actions, 'dtype', type(actions).__name__)} {np.shape(actions)}")
+        return jnp.asarray(actions, jnp.float32)
+
+    # -- prefix and suffix ---------------------------------------------------------------------------------------
+
+    def embed_prefix(self, params, obs, rng=None):
+        """Tokens (B, P, D), input mask (B, P) and ar_mask (P,) of the prefix (openpi's `embed_prefix`).
+
+        rng seeds the schedule's random anchors (needed only if a step draws them).
+        """
+        return self._embed_prefix(params, self.check_observation(obs), self._merge_rng(rng), False)
+
+    def _merge_rng(self, rng):
+        if rng is None and any(s.config.random_anchor for s in self.config.schedule.steps):
+            raise ValueError("the merge schedule draws random anchors: pass an rng")
+        return jax.random.key(0) if rng is None else rng
+
+    @functools.partial(jax.jit, static_argnums=(0, 4))
+    def _embed_prefix(self, params, obs, rng, train):
+        c = self.config
+        tokens, masks = [], []
+        if c.prefix_cameras:
+            views = jnp.stack([obs.images[k] for k in c.prefix_cameras], axis=1)  # (B, C, H, W, 3)
+            # train=True checkpoints SigLIP's layer activations for the backward pass (pi0.5 has no dropout)
+            image_tokens, _ = self.img.apply({"params": params["PaliGemma"]["img"]}, views, train=train,
+                                             rngs={"merge": rng})
+            tokens.append(image_tokens)
+            n = c.tokens_per_camera
+            masks += [jnp.repeat(obs.image_masks[k][:, None], n, axis=1) for k in c.prefix_cameras]
+        if obs.tokenized_prompt is not None:
+            tokens.append(self.llm.apply({"params": params["PaliGemma"]["llm"]}, obs.tokenized_prompt, method="embed"))
+            masks.append(obs.tokenized_prompt_mask)
+        tokens = jnp.concatenate([t.astype(c.dtype) for t in tokens], axis=1)
+        mask = jnp.concatenate(masks, axis=1)
+        return tokens, mask, jnp.zeros(mask.shape[1], bool)
+
+    def _embed_suffix(self, params, x_t, time):
+        """Action tokens (B, A, D_e) and the adaRMS condition (B, D_e) for noisy actions at times (B,)."""
+        tokens = _linear(params["action_in_proj"], x_t)
+        emb = time_embedding(time, tokens.shape[-1])
+        cond = nn.swish(_linear(params["time_mlp_out"], nn.swish(_linear(params["time_mlp_in"], emb))))
+        return tokens, cond
+
+    # -- training ------------------------------------------------------------------------------------------------
+
+    def compute_loss(self, params, rng, obs, actions, *, train: bool = False):
+        """Flow-matching loss per example and action step, (B, action_horizon), as openpi's.
+
+        time ~ Beta(1.5, 1) * 0.999 + 0.001, x_t = time * noise + (1 - time) * actions,
+        target noise - actions; one pass over prefix and suffix. `train` turns on SigLIP's
+        activation checkpointing (image augmentation belongs to the data pipeline).
+        """
+        obs = self.check_observation(obs)
+        actions = self._check_actions("actions", actions, obs.state.shape[0])
+        return self._compute_loss(params, rng, obs, actions, train)
+
+    @functools.partial(jax.jit, static_argnums=(0, 5))
+    def _compute_loss(self, params, rng, obs, actions, train):
+        merge_rng, noise_rng, time_rng = jax.random.split(rng, 3)  # openpi's split (its first key augments)
+        noise = jax.random.normal(noise_rng, actions.shape)
+        time = jax.random.beta(time_rng, 1.5, 1, actions.shape[:1]) * 0.999 + 0.001
+        x_t = time[:, None, None] * noise + (1 - time[:, None, None]) * actions
+        prefix, prefix_mask, prefix_ar = self._embed_prefix(params, obs, merge_rng, train)
+        suffix, cond = self._embed_suffix(params, x_t, time)
+        mask = jnp.concatenate([prefix_mask, jnp.ones(suffix.shape[:2], bool)], axis=1)
+        ar = jnp.concatenate([prefix_ar, self._suffix_ar()])
+        (_, out), _ = self.llm.apply({"params": params["PaliGemma"]["llm"]}, [prefix, suffix],
+                                     jnp.cumsum(mask, axis=1) - 1, make_attn_mask(mask, ar), [None, cond])
+        v_t = _linear(params["action_out_proj"], out)
+        return jnp.mean(jnp.square(v_t - (noise - actions)), axis=-1)
+
+    def _suffix_ar(self):
+        # the action tokens form one new block: the prefix cannot see them, they see each other
+        return jnp.arange(self.config.action_horizon) == 0
+
+    # -- inference -----------------------------------------------------------------------------------------------
+
+    def sample_actions(self, params, rng, obs, *, num_steps: int = 10, noise=None):
+        """Actions (B, action_horizon, action_dim) by num_steps Euler steps from noise at t = 1 to t = 0.
+
+        noise: (B, action_horizon, action_dim), or None to draw it from rng (openpi's use).
+        """
+        if isinstance(num_steps, bool) or not isinstance(num_steps, int) or num_steps < 1:
+            raise ValueError(f"num_steps must be an int >= 1, got {num_steps!r}")
+        obs = self.check_observation(obs)
+        batch = obs.state.shape[0]
+        c = self.config
+        if noise is None:
+            noise = jax.random.normal(rng, (batch, c.action_horizon, c.action_dim))
+        noise = self._check_actions("noise", noise, batch)
+        return self._sample_actions(params, rng, obs, noise, num_steps)
+
+    @functools.partial(jax.jit, static_argnums=(0, 5))
+    def _sample_actions(self, params, rng, obs, noise, num_steps):
+        cache = self._prefill(params, obs, jax.random.fold_in(rng, 1))  # rng itself draws openpi's noise
+        dt = -1.0 / num_steps
+
+        def step(_, carry):
+            x_t, time = carry
+            return x_t + dt * self._velocity(params, cache, x_t, jnp.broadcast_to(time, x_t.shape[:1])), time + dt
+
+        return jax.lax.fori_loop(0, num_steps, step, (noise, jnp.float32(1.0)))[0]
+
+    def prefill(self, params, obs, rng=None):
+        """The prefix's (KV cache, input mask), computed once per observation."""
+        return self._prefill(params, self.check_observation(obs), self._merge_rng(rng))
+
+    @functools.partial(jax.jit, static_argnums=0)
+    def _prefill(self, params, obs, rng):
+        tokens, mask, ar = self._embed_prefix(params, obs, rng, False)
+        _, kv = self.llm.apply({"params": params["PaliGemma"]["llm"]}, [tokens, None], jnp.cumsum(mask, axis=1) - 1,
+                               make_attn_mask(mask, ar))
+        return kv, mask
+
+    def velocity(self, params, cache, x_t, time):
+        """The network's velocity (B, action_horizon, action_dim) at noisy actions x_t and times (B,)."""
+        x_t = self._check_actions("x_t", x_t, cache[1].shape[0])
+        if np.shape(time) != (x_t.shape[0],):
+            raise ValueError(f"time must be ({x_t.shape[0]},), got {np.shape(time)}")
+        return self._velocity(params, cache, x_t, jnp.asarray(time, jnp.float32))
+
+    @functools.partial(jax.jit, static_argnums=0)
+    def _velocity(self, params, cache, x_t, time):
+        kv, prefix_mask = cache
+        suffix, cond = self._embed_suffix(params, x_t, time)
+        batch, length = suffix.shape[:2]
+        suffix_mask = jnp.ones((batch, length), bool)
+        mask = jnp.concatenate([jnp.broadcast_to(prefix_mask[:, None, :], (batch, length, prefix_mask.shape[1])),
+                                make_attn_mask(suffix_mask, self._suffix_ar())], axis=-1)
+        positions = jnp.sum(prefix_mask, axis=-1)[:, None] + jnp.cumsum(suffix_mask, axis=-1) - 1
+        (_, out), _ = self.llm.apply({"params": params["PaliGemma"]["llm"]}, [None, suffix], positions, mask,
+                                     [None, cond], kv_cache=kv)
+        return _linear(params["action_out_proj"], out)

@@ -1,0 +1,96 @@
+"""stmerge_jax.models.gemma: openpi's named shapes, RoPE, the KV cache, the FLOPs model, errors."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from stmerge_jax.flops import decoder_layer_flops
+from stmerge_jax.models import gemma
+
+LM = gemma.GemmaConfig(width=64, depth=2, mlp_dim=128, num_heads=4, num_kv_heads=1, head_dim=16)
+EXPERT = gemma.GemmaConfig(width=32, depth=2, mlp_dim=64, num_heads=4, num_kv_heads=1, head_dim=16)
+
+
+def test_named_shapes_are_openpis():
+    # openpi.models.gemma.get_config
+    assert gemma.get_config("gemma_2b") == gemma.GemmaConfig(2048, 18, 16_384, 8, 1, 256)
+    assert gemma.get_config("gemma_300m") == gemma.GemmaConfig(1024, 18, 4096, 8, 1, 256)
+    assert gemma.get_config("dummy") == gemma.GemmaConfig(64, 4, 128, 8, 1, 16)
+
+
+def test_bad_configs():
+    with pytest.raises(ValueError, match="unknown Gemma variant"):
+        gemma.get_config("gemma_7b")
+    with pytest.raises(ValueError, match="multiple of num_kv_heads"):
+        gemma.GemmaConfig(64, 2, 128, 6, 4, 16)
+    with pytest.raises(ValueError, match="width must be an int"):
+        gemma.GemmaConfig(0, 2, 128, 4, 1, 16)
+    module = gemma.Module((LM, gemma.GemmaConfig(32, 3, 64, 4, 1, 16)), adarms=(False, True))
+    with pytest.raises(ValueError, match="must share depth"):
+        module.init(jax.random.key(0), method="init_all")
+
+
+def test_rope_scores_depend_on_relative_position_only():
+    q, k = jax.random.normal(jax.random.key(0), (2, 1, 1, 1, 16))
+
+    def score(i, j):
+        return jnp.sum(gemma.apply_rope(q, jnp.array([[i]])) * gemma.apply_rope(k, jnp.array([[j]])))
+
+    np.testing.assert_allclose(score(3, 1), score(12, 10), rtol=1e-5)
+    np.testing.assert_allclose(gemma.apply_rope(q, jnp.zeros((1, 1), jnp.int32)), q)
+    assert not np.allclose(score(3, 1), score(1, 3))
+
+
+def _run(module, params, *args, **kw):
+    return module.apply({"params": params}, *args, **kw)
+
+
+def test_kv_cache_equals_one_joint_pass():
+    """Prefix, then suffix against the prefix's cache == prefix and suffix in one pass (pi0's two call patterns)."""
+    module = gemma.Module((LM, EXPERT), adarms=(False, True), vocab_size=100)
+    params = module.init(jax.random.key(0), method="init_all")["params"]
+    params = jax.tree.map(lambda p: p + 0.02 * jax.random.normal(jax.random.key(1), p.shape), params)  # adaRMS on
+    keys = jax.random.split(jax.random.key(2), 3)
+    prefix = jax.random.normal(keys[0], (2, 7, 64))
+    suffix = jax.random.normal(keys[1], (2, 3, 32))
+    cond = jax.random.normal(keys[2], (2, 32))
+    prefix_mask = jnp.array([[1, 1, 1, 1, 1, 0, 0], [1, 1, 1, 1, 1, 1, 1]], bool)
+    n = 10
+    visible = np.zeros((2, n, n), bool)
+    visible[:, :7, :7] = prefix_mask[:, None, :] & prefix_mask[:, :, None]
+    visible[:, 7:, :7] = prefix_mask[:, None, :]
+    visible[:, 7:, 7:] = True
+    mask = jnp.concatenate([prefix_mask, jnp.ones((2, 3), bool)], axis=1)
+    positions = jnp.cumsum(mask, axis=1) - 1
+    (_, joint), _ = _run(module, params, [prefix, suffix], positions, visible, [None, cond])
+    _, cache = _run(module, params, [prefix, None], positions[:, :7], visible[:, :7, :7])
+    assert cache[0].shape == (2, 2, 7, 1, 16)
+    (none, cached), _ = _run(module, params, [None, suffix], positions[:, 7:], visible[:, 7:], [None, cond],
+                             kv_cache=cache)
+    assert none is None
+    np.testing.assert_allclose(cached, joint, rtol=1e-5, atol=1e-5)
+
+
+def test_adarms_condition_is_required_where_configured():
+    module = gemma.Module((LM, EXPERT), adarms=(False, True), vocab_size=100)
+    params = module.init(jax.random.key(0), method="init_all")["params"]
+    assert params["layers"]["pre_attention_norm_1"]["Dense_0"]["kernel"].shape == (2, 32, 96)
+    assert params["layers"]["pre_attention_norm"]["scale"].shape == (2, 64)
+    with pytest.raises(ValueError, match="expert 1 needs adarms_cond"):
+        _run(module, params, [None, jnp.zeros((1, 3, 32))], jnp.zeros((1, 3), jnp.int32), jnp.ones((1, 3, 3), bool))
+
+
+@pytest.mark.parametrize("prefix,suffix,cached", [(300, 0, 0), (0, 10, 300), (200, 10, 0)])
+def test_layer_flops_match_xla(prefix, suffix, cached):
+    block = gemma.Block((LM, EXPERT))
+    xs = [jnp.zeros((1, prefix, 64)) if prefix else None, jnp.zeros((1, suffix, 32)) if suffix else None]
+    cond = [None, jnp.zeros((1, 32)) if suffix else None]
+    kv = (jnp.zeros((1, cached, 1, 16)),) * 2 if cached else None
+    n = prefix + suffix
+    args = (xs, kv, jnp.zeros((1, n), jnp.int32), jnp.ones((1, 1, n, n + cached), bool), cond)
+    params = block.init(jax.random.key(0), *args)
+    cost = jax.jit(lambda p: block.apply(p, *args)).lower(params).compile().cost_analysis()
+    cost = cost[0] if isinstance(cost, list) else cost
+    model = decoder_layer_flops([(c, t) for c, t in ((LM, prefix), (EXPERT, suffix)) if t], n + cached)
+    assert cost["flops"] == pytest.approx(model, rel=0.05)

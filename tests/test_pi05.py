@@ -1,0 +1,262 @@
+"""stmerge_jax.models.pi05: parity with openpi's Pi0(pi05=True), merging, masked cameras, training, checkpoints."""
+
+import dataclasses
+import json
+import pathlib
+
+import flax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import stmerge_jax as sm
+from stmerge_jax import checkpoints
+from stmerge_jax.flops import ViTSize, vit_flops
+from stmerge_jax.models import pi05
+
+FIXTURES = pathlib.Path(__file__).resolve().parents[2] / "shared" / "fixtures"
+WRIST = "right_wrist_0_rgb"
+
+
+@pytest.fixture(scope="module")
+def fixture():
+    data = np.load(FIXTURES / "openpi_pi05_small.npz")
+    meta = json.loads((FIXTURES / "openpi_pi05_small.json").read_text())["config"]
+    params = flax.traverse_util.unflatten_dict(
+        {tuple(k.split("/")[1:]): data[k] for k in data.files if k.startswith("params/")})
+    v = meta["siglip"]
+    config = pi05.Pi05Config(
+        vision=ViTSize(v["width"], v["depth"], v["mlp_dim"], v["num_heads"], tuple(v["patch_size"])),
+        paligemma_variant=meta["paligemma_variant"], action_expert_variant=meta["action_expert_variant"],
+        action_dim=meta["action_dim"], action_horizon=meta["action_horizon"], max_token_len=meta["max_token_len"],
+        dtype=meta["dtype"], vocab_size=meta["vocab_size"])
+    obs = pi05.Observation(
+        images={k: data[f"obs/images/{k}"] for k in pi05.IMAGE_KEYS},
+        image_masks={k: data[f"obs/image_masks/{k}"] for k in pi05.IMAGE_KEYS},
+        state=data["obs/state"], tokenized_prompt=data["obs/tokenized_prompt"],
+        tokenized_prompt_mask=data["obs/tokenized_prompt_mask"])
+    return data, config, params, obs
+
+
+@pytest.fixture(scope="module")
+def merging(fixture):
+    """The fixture's policy with ST-Merge keeping 30% of each camera's tokens after layers 0 and 1."""
+    _, config, params, obs = fixture
+    schedule = sm.keep_ratio_schedule(config.grid, 0.3, sm.MergeConfig(sigma=2.0, window=2), [0, 1])
+    return pi05.Pi05(dataclasses.replace(config, schedule=schedule))
+
+
+def test_tree_is_openpis(fixture):
+    _, config, params, _ = fixture
+    init = pi05.Pi05(config).init(jax.random.key(0))
+    assert jax.tree.structure(init) == jax.tree.structure(params)
+    assert jax.tree.map(np.shape, init) == jax.tree.map(np.shape, params)
+
+
+def test_reproduces_openpi_without_merging(fixture):
+    data, config, params, obs = fixture
+    policy = pi05.Pi05(config)
+    tokens, mask, ar = policy.embed_prefix(params, obs)
+    np.testing.assert_allclose(tokens, data["prefix/tokens"], atol=1e-4, rtol=0)
+    np.testing.assert_array_equal(mask, data["prefix/mask"])
+    np.testing.assert_array_equal(ar, data["prefix/ar_mask"])
+    cache = policy.prefill(params, obs)
+    v_t = policy.velocity(params, cache, data["velocity/x_t"], data["velocity/t"])
+    np.testing.assert_allclose(v_t, data["velocity/v_t"], atol=1e-4, rtol=0)
+    actions = policy.sample_actions(params, jax.random.key(0), obs, noise=data["sample/noise"])
+    np.testing.assert_allclose(actions, data["sample/actions"], atol=1e-4, rtol=0)
+
+
+def test_loss_is_flow_matching_on_the_cached_velocity(fixture):
+    """compute_loss (one pass over prefix + suffix) == |v(x_t, t) - (noise - actions)|^2 via the KV cache."""
+    data, config, params, obs = fixture
+    policy = pi05.Pi05(config)
+    actions = data["sample/actions"]
+    rng = jax.random.key(3)
+    loss = policy.compute_loss(params, rng, obs, actions)
+    _, noise_rng, time_rng = jax.random.split(rng, 3)
+    noise = jax.random.normal(noise_rng, actions.shape)
+    t = jax.random.beta(time_rng, 1.5, 1, (2,)) * 0.999 + 0.001
+    assert 0.001 <= t.min() and t.max() <= 1.0
+    x_t = t[:, None, None] * noise + (1 - t[:, None, None]) * actions
+    v_t = policy.velocity(params, policy.prefill(params, obs), x_t, t)
+    np.testing.assert_allclose(loss, jnp.mean(jnp.square(v_t - (noise - actions)), axis=-1), rtol=1e-4, atol=1e-5)
+
+
+def test_dropping_a_masked_camera_is_exact(fixture):
+    data, config, params, obs = fixture
+    masks = {**obs.image_masks, WRIST: np.zeros(2, bool)}
+    masked = obs.replace(image_masks=masks)
+    dropped = pi05.Pi05(dataclasses.replace(config, masked_cameras=(WRIST,)))
+    assert dropped.embed_prefix(params, masked)[0].shape == (2, 2 * 256 + 16, 64)
+    full = pi05.Pi05(config).sample_actions(params, jax.random.key(0), masked, noise=data["sample/noise"])
+    short = dropped.sample_actions(params, jax.random.key(0), masked, noise=data["sample/noise"])
+    np.testing.assert_allclose(short, full, atol=2e-6, rtol=0)  # the same up to float32 summation order
+    without = obs.replace(images={k: v for k, v in obs.images.items() if k != WRIST},
+                          image_masks={k: v for k, v in masks.items() if k != WRIST})
+    np.testing.assert_array_equal(dropped.sample_actions(params, jax.random.key(0), without, noise=data["sample/noise"]),
+                                  short)
+    with pytest.raises(ValueError, match="in masked_cameras but its image_mask is True"):
+        dropped.sample_actions(params, jax.random.key(0), obs)  # the fixture's second example shows that camera
+
+
+def test_merging_shrinks_the_prefix_and_runs_for_any_batch(fixture, merging):
+    data, _, params, obs = fixture
+    n = merging.config.tokens_per_camera
+    assert n == round(0.3 * 256)
+    tokens, mask, _ = merging.embed_prefix(params, obs)
+    assert tokens.shape == (2, 3 * n + 16, 64)
+    np.testing.assert_array_equal(mask[:, 2 * n:3 * n], np.repeat(data[f"obs/image_masks/{WRIST}"][:, None], n, 1))
+    both = merging.sample_actions(params, jax.random.key(0), obs, noise=data["sample/noise"])
+    first = jax.tree.map(lambda x: x[:1], obs)
+    one = merging.sample_actions(params, jax.random.key(0), first, noise=data["sample/noise"][:1])
+    assert np.isfinite(both).all()
+    np.testing.assert_allclose(one, both[:1], atol=1e-5)  # examples do not interact
+    assert not np.allclose(both, data["sample/actions"], atol=1e-3)  # merging changes the tokens the LM sees
+
+
+def test_loss_and_gradients_with_merging(fixture, merging):
+    data, _, params, obs = fixture
+    loss_fn = jax.jit(lambda p: merging.compute_loss(p, jax.random.key(1), obs, data["sample/actions"],
+                                                     train=True).mean())
+    loss, grads = jax.value_and_grad(loss_fn)(params)
+    assert np.isfinite(loss)
+    assert all(np.isfinite(g).all() for g in jax.tree.leaves(grads))
+    for path in [("PaliGemma", "img", "embedding", "kernel"), ("PaliGemma", "llm", "layers", "mlp", "linear"),
+                 ("action_in_proj", "kernel"), ("time_mlp_in", "kernel")]:
+        g = grads
+        for key in path:
+            g = g[key]
+        assert np.abs(g).max() > 0, path
+
+
+def test_orbax_round_trip_is_bit_identical(fixture, merging, tmp_path):
+    data, _, params, obs = fixture
+    path = checkpoints.save_params(tmp_path / "params", params)
+    restored = checkpoints.restore_params(path)
+    assert jax.tree.structure(restored) == jax.tree.structure(params)
+    before = merging.sample_actions(params, jax.random.key(0), obs, noise=data["sample/noise"])
+    after = merging.sample_actions(restored, jax.random.key(0), obs, noise=data["sample/noise"])
+    np.testing.assert_array_equal(before, after)
+    with pytest.raises(ValueError, match="never overwritten"):
+        checkpoints.save_params(path, params)
+    with pytest.raises(ValueError, match="no checkpoint directory"):
+        checkpoints.restore_params(tmp_path / "missing")
+
+
+def test_high_resolution_loads_224_weights(fixture):
+    _, config, params, obs = fixture
+    schedule = sm.keep_ratio_schedule((1, 36, 36), 0.1, sm.MergeConfig(sigma=2.0, window=2), [0, 1, 2])
+    policy = pi05.Pi05(dataclasses.replace(config, resolution=(512, 512), schedule=schedule))
+    images = {k: jnp.clip(jax.image.resize(v, (2, 512, 512, 3), "bilinear"), -1, 1) for k, v in obs.images.items()}
+    tokens, _, _ = policy.embed_prefix(params, obs.replace(images=images))
+    assert tokens.shape == (2, 3 * 130 + 16, 64)
+    assert np.isfinite(policy.sample_actions(params, jax.random.key(0), obs.replace(images=images))).all()
+
+
+def test_openpi_full_size_shapes():
+    """pi0.5 as openpi ships it (So400m/14, gemma_2b, gemma_300m, bfloat16): tree and outputs, no allocation."""
+    policy = pi05.Pi05(pi05.Pi05Config())
+    params = jax.eval_shape(policy.init, jax.random.key(0))
+    flat = {"/".join(k): v.shape for k, v in flax.traverse_util.flatten_dict(params).items()}
+    expected = {  # openpi's shapes for these parameters
+        "PaliGemma/llm/embedder/input_embedding": (257_152, 2048),
+        "PaliGemma/llm/layers/attn/q_einsum/w": (18, 8, 2048, 256),
+        "PaliGemma/llm/layers/attn/kv_einsum/w": (18, 2, 1, 2048, 256),
+        "PaliGemma/llm/layers/attn/attn_vec_einsum_1/w": (18, 8, 256, 1024),
+        "PaliGemma/llm/layers/mlp/gating_einsum": (18, 2, 2048, 16_384),
+        "PaliGemma/llm/layers/mlp_1/linear": (18, 4096, 1024),
+        "PaliGemma/llm/layers/pre_ffw_norm_1/Dense_0/kernel": (18, 1024, 3072),
+        "PaliGemma/llm/final_norm_1/Dense_0/kernel": (1024, 3072),
+        "PaliGemma/img/head/kernel": (1152, 2048),
+        "PaliGemma/img/pos_embedding": (1, 256, 1152),
+        "action_in_proj/kernel": (32, 1024),
+        "time_mlp_out/kernel": (1024, 1024),
+        "action_out_proj/kernel": (1024, 32),
+    }
+    assert {k: flat[k] for k in expected} == expected
+    siglip_tree = json.loads((FIXTURES / "openpi_siglip_so400m_params.json").read_text())["params"]
+    assert {k[len("PaliGemma/img/"):]: list(v) for k, v in flat.items() if k.startswith("PaliGemma/img/")} == {
+        k: v["shape"] for k, v in siglip_tree.items()}
+    assert sum(np.prod(s) for s in flat.values()) == pytest.approx(3.3e9, rel=0.05)  # pi0.5's ~3.3B parameters
+    obs = _spec_observation(pi05.Pi05Config(), batch=1)
+    actions = jax.eval_shape(lambda p, o: policy.sample_actions(p, jax.random.key(0), o), params, obs)
+    assert actions.shape == (1, 50, 32)
+
+
+def _spec_observation(config, batch):
+    image = jax.ShapeDtypeStruct((batch, *config.resolution, 3), jnp.float32)
+    return pi05.Observation(
+        images=dict.fromkeys(config.cameras, image),
+        image_masks=dict.fromkeys(config.cameras, jax.ShapeDtypeStruct((batch,), jnp.bool_)),
+        state=jax.ShapeDtypeStruct((batch, config.action_dim), jnp.float32),
+        tokenized_prompt=jax.ShapeDtypeStruct((batch, config.max_token_len), jnp.int32),
+        tokenized_prompt_mask=jax.ShapeDtypeStruct((batch, config.max_token_len), jnp.bool_))
+
+
+def test_uint8_dict_observations_as_openpi(fixture):
+    data, config, params, obs = fixture
+    images = {k: np.round((np.asarray(v) + 1) / 2 * 255).astype(np.uint8) for k, v in obs.images.items()}
+    as_dict = {"image": images, "image_mask": obs.image_masks, "state": obs.state,
+               "tokenized_prompt": obs.tokenized_prompt, "tokenized_prompt_mask": obs.tokenized_prompt_mask}
+    policy = pi05.Pi05(config)
+    tokens, _, _ = policy.embed_prefix(params, as_dict)
+    np.testing.assert_allclose(tokens, data["prefix/tokens"], atol=0.5)  # 8-bit quantised images
+
+
+def test_policy_flops_add_up(fixture, merging):
+    _, config, _, _ = fixture
+    base, merged = config.flops(num_steps=10), merging.config.flops(num_steps=10)
+    size = config.vision_size
+    assert base["vision"] == pytest.approx(3 * vit_flops(size, config.grid)["total"])
+    assert merged["vision"] == pytest.approx(3 * vit_flops(size, config.grid, merging.config.schedule)["total"])
+    assert base["prefix_tokens"] == 3 * 256 + 16 and merged["prefix_tokens"] == 3 * 77 + 16
+    assert merged["prefix"] < base["prefix"] / 2.5 and merged["action_expert"] < base["action_expert"]
+    assert base["total"] == pytest.approx(base["vision"] + base["prefix"] + base["action_expert"])
+    full = pi05.Pi05Config().flops()
+    assert 0.7 < full["prefix"] / full["total"] < 0.9  # at 224 px the LM's prefix is most of pi0.5's compute
+
+
+def _bad_inputs(data, obs):
+    images = obs.images
+    return [
+        (dict(obs=obs.replace(images={k: v for k, v in images.items() if k != "base_0_rgb"})), "missing \\['base_0_rgb'\\]"),
+        (dict(obs=obs.replace(images={**images, "top_rgb": images["base_0_rgb"]})), "unknown \\['top_rgb'\\]"),
+        (dict(obs=obs.replace(images={**images, "base_0_rgb": images["base_0_rgb"][0]})), "must be \\(2, 224, 224, 3\\)"),
+        (dict(obs=obs.replace(images={**images, "base_0_rgb": images["base_0_rgb"][:, :112]})), "configured resolution"),
+        (dict(obs=obs.replace(images={**images, "base_0_rgb": images["base_0_rgb"] * 255})), "must be in \\[-1, 1\\]"),
+        (dict(obs=obs.replace(images={**images, "base_0_rgb": images["base_0_rgb"].astype(np.int32)})), "float in"),
+        (dict(obs=obs.replace(image_masks={**obs.image_masks, "base_0_rgb": np.ones(2, np.int32)})), "must be bool"),
+        (dict(obs=obs.replace(state=obs.state[:, :8])), "state must be \\(B, 32\\)"),
+        (dict(obs=obs.replace(tokenized_prompt=np.zeros((2, 20), np.int32),
+                              tokenized_prompt_mask=np.ones((2, 20), bool))), "more than max_token_len=16"),
+        (dict(obs=obs.replace(tokenized_prompt=obs.tokenized_prompt + 2000)), "token ids must be in \\[0, 1024\\)"),
+        (dict(obs=obs.replace(tokenized_prompt_mask=None)), "must be given together"),
+        (dict(noise=data["sample/noise"][:, :, :8]), "noise must be float \\(2, 10, 32\\)"),
+        (dict(num_steps=0), "num_steps must be an int >= 1"),
+    ]
+
+
+def test_bad_inputs_raise_before_compute(fixture):
+    data, config, params, obs = fixture
+    policy = pi05.Pi05(config)
+    for kwargs, message in _bad_inputs(data, obs):
+        kwargs = {"obs": obs, **kwargs}
+        with pytest.raises(ValueError, match=message):
+            policy.sample_actions(params, jax.random.key(0), kwargs.pop("obs"), **kwargs)
+    with pytest.raises(ValueError, match="actions must be float \\(2, 10, 32\\)"):
+        policy.compute_loss(params, jax.random.key(0), obs, data["sample/actions"][:, :5])
+
+
+def test_bad_configs():
+    with pytest.raises(ValueError, match="does not fit \\(224, 224\\) px"):
+        pi05.Pi05Config(schedule=sm.MergeSchedule.uniform(sm.MergeConfig(), [0], [250]))
+    with pytest.raises(ValueError, match="not among cameras"):
+        pi05.Pi05Config(masked_cameras=("top",))
+    with pytest.raises(ValueError, match="must share depth"):
+        pi05.Pi05Config(action_expert_variant="dummy")
+    with pytest.raises(ValueError, match="dtype must be"):
+        pi05.Pi05Config(dtype="float16")
+    with pytest.raises(ValueError, match="needs a patch size"):
+        pi05.Pi05Config(vision="So400m")
