@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import eval  # noqa: F401  (XLA flags before jax)
 
-import argparse
 import dataclasses
 import pathlib
 
@@ -32,6 +31,7 @@ import numpy as np
 from tqdm import tqdm
 
 import stmerge_jax as sm
+from eval.cli import check_schedule_arguments, schedule_parser
 from eval.demo import tabletop
 from eval.report import write_results
 from eval.timing import machine_info, time_call
@@ -129,27 +129,17 @@ def markdown(result: dict) -> str:
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = schedule_parser(__doc__, keeps=[0.5, 0.3, 0.1])
     parser.add_argument("--variant", default="B/14", help="ViT variant, e.g. B/14, So400m/14 (default B/14)")
-    parser.add_argument("--resolutions", type=int, nargs="+", default=[224, 512, 1024])
-    parser.add_argument("--keeps", type=float, nargs="+", default=[0.5, 0.3, 0.1], help="fractions of tokens kept")
-    parser.add_argument("--layers", type=int, nargs="+", default=[0, 1, 2], help="layers that merge")
     parser.add_argument("--views", type=int, default=3)
-    parser.add_argument("--repeats", type=int, default=2)
-    parser.add_argument("--smoke", action="store_true", help="tiny sizes, for CI")
-    parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("results"))
-    parser.add_argument("--readme", type=pathlib.Path, help="README whose benchmark block to refresh")
-    parser.add_argument("--block", default="bench_siglip", help="name of that README block (default bench_siglip)")
+    parser.add_argument("--block", default="bench_siglip", help="name of the README block (default bench_siglip)")
     args = parser.parse_args(argv)
     if args.smoke:
         args.variant, args.resolutions, args.keeps, args.layers, args.repeats = "mu/14", [112, 224], [0.5, 0.2], [0], 1
-    siglip.decode_variant(args.variant)  # a clear error before any compute
-    for name, values, low in (("resolutions", args.resolutions, 14), ("views", [args.views], 1),
-                              ("repeats", [args.repeats], 1)):
-        if min(values) < low:
-            raise SystemExit(f"--{name} must be >= {low}, got {values}")
-    if not all(0 < k <= 1 for k in args.keeps):
-        raise SystemExit(f"--keeps must be fractions in (0, 1], got {args.keeps}")
+    size = siglip.Module(variant=args.variant).size  # a clear error for an unknown variant before any compute
+    check_schedule_arguments(args, size.depth, size.patch[0])
+    if args.views < 1:
+        raise SystemExit(f"--views must be >= 1, got {args.views}")
     result = run(args.variant, args.resolutions, args.keeps, args.layers, args.views, args.repeats)
     stem = "bench_siglip_smoke" if args.smoke else args.block
     write_results(args.out, stem, result, markdown(result), args.readme, args.block)

@@ -72,6 +72,15 @@ def test_kv_cache_equals_one_joint_pass():
     np.testing.assert_allclose(cached, joint, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.parametrize("chunk", [1, 3, 4, 10])
+def test_query_chunks_give_the_same_attention(chunk):
+    keys = jax.random.split(jax.random.key(0), 3)
+    q = jax.random.normal(keys[0], (2, 10, 1, 4, 16))
+    k, v = jax.random.normal(keys[1], (2, 2, 12, 1, 16))
+    mask = jax.random.bernoulli(keys[2], 0.7, (2, 10, 12)).at[:, :, 0].set(True)
+    np.testing.assert_allclose(gemma.attend(q, k, v, mask, chunk), gemma.attend(q, k, v, mask), rtol=1e-6, atol=1e-6)
+
+
 def test_adarms_condition_is_required_where_configured():
     module = gemma.Module((LM, EXPERT), adarms=(False, True), vocab_size=100)
     params = module.init(jax.random.key(0), method="init_all")["params"]

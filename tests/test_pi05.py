@@ -13,7 +13,7 @@ import pytest
 import stmerge_jax as sm
 from stmerge_jax import checkpoints
 from stmerge_jax.flops import ViTSize, vit_flops
-from stmerge_jax.models import pi05
+from stmerge_jax.models import gemma, pi05
 
 FIXTURES = pathlib.Path(__file__).resolve().parents[2] / "shared" / "fixtures"
 WRIST = "right_wrist_0_rgb"
@@ -82,6 +82,23 @@ def test_loss_is_flow_matching_on_the_cached_velocity(fixture):
     x_t = t[:, None, None] * noise + (1 - t[:, None, None]) * actions
     v_t = policy.velocity(params, policy.prefill(params, obs), x_t, t)
     np.testing.assert_allclose(loss, jnp.mean(jnp.square(v_t - (noise - actions)), axis=-1), rtol=1e-4, atol=1e-5)
+
+
+def test_bfloat16_as_openpi_runs_it(fixture):
+    data, config, params, obs = fixture
+    policy = pi05.Pi05(dataclasses.replace(config, dtype="bfloat16"))
+    actions = policy.sample_actions(params, jax.random.key(0), obs, noise=data["sample/noise"])
+    assert actions.dtype == jnp.float32  # the Euler update stays float32, as openpi's
+    np.testing.assert_allclose(actions, data["sample/actions"], atol=0.05, rtol=0)
+
+
+def test_query_chunks_keep_the_actions(fixture):
+    data, config, params, obs = fixture
+    whole = pi05.Pi05(dataclasses.replace(config, query_chunk=None))
+    chunked = pi05.Pi05(dataclasses.replace(config, query_chunk=300))  # 784 prefix queries: 3 blocks, padded
+    np.testing.assert_allclose(chunked.sample_actions(params, jax.random.key(0), obs, noise=data["sample/noise"]),
+                               whole.sample_actions(params, jax.random.key(0), obs, noise=data["sample/noise"]),
+                               atol=1e-5, rtol=0)
 
 
 def test_dropping_a_masked_camera_is_exact(fixture):
@@ -256,6 +273,9 @@ def test_bad_configs():
         pi05.Pi05Config(masked_cameras=("top",))
     with pytest.raises(ValueError, match="must share depth"):
         pi05.Pi05Config(action_expert_variant="dummy")
+    with pytest.raises(ValueError, match="action expert's width must be even"):
+        pi05.Pi05Config(paligemma_variant=gemma.GemmaConfig(64, 2, 128, 4, 1, 16),
+                        action_expert_variant=gemma.GemmaConfig(33, 2, 128, 4, 1, 16))
     with pytest.raises(ValueError, match="dtype must be"):
         pi05.Pi05Config(dtype="float16")
     with pytest.raises(ValueError, match="needs a patch size"):

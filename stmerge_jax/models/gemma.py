@@ -53,9 +53,10 @@ VARIANTS = {
     "dummy": GemmaConfig(width=64, depth=4, mlp_dim=128, num_heads=8, num_kv_heads=1, head_dim=16),
     "gemma_300m": GemmaConfig(width=1024, depth=18, mlp_dim=4096, num_heads=8, num_kv_heads=1, head_dim=256),
     "gemma_2b": GemmaConfig(width=2048, depth=18, mlp_dim=16_384, num_heads=8, num_kv_heads=1, head_dim=256),
-    # CPU-sized pair: the same proportions as gemma_2b / gemma_300m (MQA, 8 heads, expert at half width).
-    "cpu_lm": GemmaConfig(width=256, depth=6, mlp_dim=2048, num_heads=8, num_kv_heads=1, head_dim=32),
-    "cpu_expert": GemmaConfig(width=128, depth=6, mlp_dim=512, num_heads=8, num_kv_heads=1, head_dim=32),
+    # A CPU-sized pair (eval.bench_pi05's stack): MQA with heads x head_dim = the LM's width and mlp
+    # 8x it, as gemma_2b; the expert at half the LM's width with mlp 4x, as gemma_300m.
+    "cpu_lm": GemmaConfig(width=256, depth=4, mlp_dim=2048, num_heads=2, num_kv_heads=1, head_dim=128),
+    "cpu_expert": GemmaConfig(width=128, depth=4, mlp_dim=512, num_heads=2, num_kv_heads=1, head_dim=128),
 }
 
 
@@ -125,10 +126,44 @@ class _Einsum(nn.Module):
         return jnp.einsum(equation, x, self.param("w", self.init, self.shape).astype(x.dtype))
 
 
+def _attend_block(q, k, v, mask):
+    # Heads first, then (queries, head_dim): XLA's CPU matmuls and softmax are several times
+    # faster in this layout than on the (B, T, K, G, H) one.
+    q, k, v = q.transpose(0, 2, 3, 1, 4), k.transpose(0, 2, 1, 3), v.transpose(0, 2, 1, 3)
+    logits = jnp.einsum("bkgth,bksh->bkgts", q, k, preferred_element_type=jnp.float32)
+    logits = jnp.where(mask[:, None, None], logits, jnp.finfo(jnp.float32).min)
+    probs = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
+    return jnp.einsum("bkgts,bksh->bkgth", probs, v).transpose(0, 3, 1, 2, 4)
+
+
+def attend(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array, query_chunk: int | None = None) -> jax.Array:
+    """Masked softmax attention, q (B, T, K, G, H) over k, v (B, S, K, H); mask (B, T, S). Returns (B, T, K, G, H).
+
+    Logits and softmax are float32. With query_chunk, the queries go through in blocks of
+    that many (`lax.map`), so the logits never take more than (B, K, G, query_chunk, S):
+    every query's softmax still spans all its keys, so the result is the same up to float
+    rounding, and a 16k-token prefix does not materialise 16k x 16k logits per head.
+    """
+    length = q.shape[1]
+    if query_chunk is None or length <= query_chunk:
+        return _attend_block(q, k, v, mask)
+    blocks = -(-length // query_chunk)
+    pad = blocks * query_chunk - length  # padded queries see nothing and are cut off again
+    q = jnp.pad(q, ((0, 0), (0, pad), (0, 0), (0, 0), (0, 0)))
+    mask = jnp.pad(mask, ((0, 0), (0, pad), (0, 0)))
+
+    def split(x):  # (B, blocks * chunk, ...) -> (blocks, B, chunk, ...)
+        return jnp.moveaxis(x.reshape(x.shape[0], blocks, query_chunk, *x.shape[2:]), 1, 0)
+
+    out = jax.lax.map(lambda qm: _attend_block(qm[0], k, v, qm[1]), (split(q), split(mask)))
+    return jnp.moveaxis(out, 0, 1).reshape(q.shape)[:, :length]
+
+
 class Attention(nn.Module):
     """Attention over the concatenated tokens of all experts, each with its own projections."""
 
     configs: tuple[GemmaConfig, ...]
+    query_chunk: int | None = None
 
     @nn.compact
     def __call__(self, xs, positions, mask, kv_cache):
@@ -164,10 +199,7 @@ class Attention(nn.Module):
 
         b, length, heads, _ = q.shape
         q = q.reshape(b, length, kv_heads, heads // kv_heads, head_dim)  # query heads grouped by their kv head
-        logits = jnp.einsum("btkgh,bskh->bkgts", q, k, preferred_element_type=jnp.float32)
-        logits = jnp.where(mask[:, :, None], logits, jnp.finfo(jnp.float32).min)
-        probs = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
-        encoded = jnp.einsum("bkgts,bskh->btkgh", probs, v).reshape(b, length, heads, head_dim)
+        encoded = attend(q, k, v, mask[:, 0], self.query_chunk).reshape(b, length, heads, head_dim)
 
         out, start = [], 0
         for i, (x, c) in enumerate(zip(xs, self.configs)):
@@ -206,6 +238,7 @@ class Block(nn.Module):
     """One decoder layer over all experts: norms, shared attention, gated residuals, per-expert MLPs."""
 
     configs: tuple[GemmaConfig, ...]
+    query_chunk: int | None = None
 
     @nn.compact
     def __call__(self, xs, kv_cache, positions, mask, adarms_cond):
@@ -213,7 +246,7 @@ class Block(nn.Module):
         for i, (x, cond) in enumerate(zip(xs, adarms_cond)):
             y, gate = (None, None) if x is None else RMSNorm(name=_name("pre_attention_norm", i))(x, cond)
             normed.append(y), gates.append(gate)
-        attended, kv = Attention(self.configs, name="attn")(normed, positions, mask, kv_cache)
+        attended, kv = Attention(self.configs, self.query_chunk, name="attn")(normed, positions, mask, kv_cache)
         xs = [_residual(x, y, g) for x, y, g in zip(xs, attended, gates)]
 
         out = []
@@ -234,12 +267,14 @@ class Module(nn.Module):
       adarms: per expert, whether its norms are adaRMS (conditioned) ones.
       embed_dtype: dtype of the activations ("float32" or "bfloat16").
       vocab_size: rows of the embedding table (PaliGemma's 257152).
+      query_chunk: queries per attention block (`attend`); None: one block, as openpi.
     """
 
     configs: tuple[GemmaConfig, ...]
     adarms: tuple[bool, ...]
     embed_dtype: str = "float32"
     vocab_size: int = PALIGEMMA_VOCAB_SIZE
+    query_chunk: int | None = None
 
     def setup(self):
         first = self.configs[0]
@@ -252,7 +287,8 @@ class Module(nn.Module):
         self.embedder = Embedder(self.vocab_size, first.width)
         block = nn.remat(Block, prevent_cse=False, policy=jax.checkpoint_policies.nothing_saveable)
         self.layers = nn.scan(block, variable_axes={"params": 0}, split_rngs={"params": True},
-                              in_axes=(0, nn.broadcast, nn.broadcast, nn.broadcast), length=first.depth)(self.configs)
+                              in_axes=(0, nn.broadcast, nn.broadcast, nn.broadcast), length=first.depth)(
+                                  self.configs, self.query_chunk)
         self.final_norms = [RMSNorm(name=_name("final_norm", i)) for i in range(len(self.configs))]
 
     def embed(self, tokens: jax.Array) -> jax.Array:

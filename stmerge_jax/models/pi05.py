@@ -96,6 +96,9 @@ class Pi05Config:
       schedule: ST-Merge / ToMe schedule inside SigLIP (empty: openpi's model exactly).
       masked_cameras: cameras whose mask is False for every input of this configuration;
         they are left out of the prefix (exact) and their images may be omitted.
+      query_chunk: the decoder's attention takes queries in blocks of this many, which
+        bounds its logits' memory at high resolution (`gemma.attend`; the same result up to
+        float rounding); None: all at once, as openpi.
     """
 
     vision: str | ViTSize = "So400m/14"
@@ -110,10 +113,13 @@ class Pi05Config:
     resolution: tuple[int, int] = CHECKPOINT_RESOLUTION
     schedule: MergeSchedule = MergeSchedule()
     masked_cameras: tuple[str, ...] = ()
+    query_chunk: int | None = 2048
 
     def __post_init__(self):
-        for name in ("action_dim", "action_horizon", "max_token_len", "vocab_size"):
+        for name in ("action_dim", "action_horizon", "max_token_len", "vocab_size", "query_chunk"):
             value = getattr(self, name)
+            if name == "query_chunk" and value is None:
+                continue
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be an int >= 1, got {value!r}")
         if self.dtype not in ("float32", "bfloat16"):
@@ -137,6 +143,8 @@ class Pi05Config:
         if (lm.depth, lm.num_heads, lm.num_kv_heads, lm.head_dim) != (
                 expert.depth, expert.num_heads, expert.num_kv_heads, expert.head_dim):
             raise ValueError(f"the LM {lm} and the action expert {expert} must share depth, heads and head_dim")
+        if expert.width % 2:
+            raise ValueError(f"the action expert's width must be even (sine-cosine time embedding), got {expert.width}")
         ph, pw = self.vision_size.patch
         if self.resolution[0] < ph or self.resolution[1] < pw:
             raise ValueError(f"resolution {self.resolution} is smaller than one {ph}x{pw} patch")
@@ -171,6 +179,12 @@ class Pi05Config:
         return (1, self.resolution[0] // ph, self.resolution[1] // pw)
 
     @property
+    def tokens_per_camera(self) -> int:
+        """Image tokens per camera in the prefix (after the schedule)."""
+        plan = self.schedule.plan(self.grid, self.vision_size.depth)
+        return plan[-1][1] if plan else math.prod(self.grid)
+
+    @property
     def prefix_cameras(self) -> tuple[str, ...]:
         return tuple(c for c in self.cameras if c not in self.masked_cameras)
 
@@ -178,11 +192,6 @@ class Pi05Config:
         """Analytic FLOPs of one example's `sample_actions` (`flops.policy_flops`), prompt at max_token_len."""
         return policy_flops(self.vision_size, self.lm, self.expert, self.grid, len(self.prefix_cameras),
                             self.max_token_len, self.action_dim, self.action_horizon, num_steps, self.schedule)
-
-    @property
-    def tokens_per_camera(self) -> int:
-        plan = self.schedule.plan(self.grid, self.vision_size.depth)
-        return plan[-1][1] if plan else math.prod(self.grid)
 
 
 def make_attn_mask(input_mask: jax.Array, ar_mask: jax.Array) -> jax.Array:
@@ -236,7 +245,7 @@ class Pi05:
     def llm(self) -> nn.Module:
         c = self.config
         return gemma.Module(configs=(c.lm, c.expert), adarms=(False, True), embed_dtype=c.dtype,
-                            vocab_size=c.vocab_size)
+                            vocab_size=c.vocab_size, query_chunk=c.query_chunk)
 
     def init(self, rng: jax.Array) -> dict:
         """Freshly initialised parameters with openpi's tree, names and initialisers."""

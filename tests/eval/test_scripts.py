@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from eval import bench_merge, bench_siglip, demo, report
+from eval import bench_merge, bench_pi05, bench_siglip, demo, report
 
 
 def test_bench_merge_smoke(tmp_path):
@@ -60,3 +60,29 @@ def test_bench_siglip_rejects_bad_arguments():
         bench_siglip.main(["--variant", "Q/14"])
     with pytest.raises(SystemExit, match="--keeps must be fractions"):
         bench_siglip.main(["--keeps", "1.5"])
+
+
+def test_bench_pi05_smoke(tmp_path):
+    bench_pi05.main(["--smoke", "--out", str(tmp_path)])
+    result = json.loads((tmp_path / "bench_pi05_smoke.json").read_text())
+    rows = {(r["resolution"], r["method"]): r for r in result["rows"]}
+    assert len(rows) == 2 * 3
+    for res, per_camera in ((112, 64), (224, 256)):
+        base = rows[(res, "baseline")]
+        assert base["tokens_per_camera"] == per_camera and base["prefix_tokens"] == 3 * per_camera + 8
+        assert base["speedup"] == 1.0 and base["ms"] > 0
+        for method in ("tome", "st-merge"):
+            row = rows[(res, f"{method} 30%")]
+            assert row["tokens_per_camera"] == round(0.3 * per_camera)
+            assert row["predicted_speedup"] > 1.0 and row["full_predicted_speedup"] > 1.0
+        shares = result["shares"][str(res)]
+        for kind in ("flops", "full_flops", "measured"):
+            assert sum(shares[kind].values()) == pytest.approx(1.0)
+    assert "full pi0.5 predicted" in (tmp_path / "bench_pi05_smoke.md").read_text()
+
+
+def test_bench_pi05_rejects_bad_arguments():
+    with pytest.raises(SystemExit, match="--layers must be SigLIP layers"):
+        bench_pi05.main(["--layers", "40"])
+    with pytest.raises(SystemExit, match="--keeps must be fractions"):
+        bench_pi05.main(["--keeps", "0"])
