@@ -2,17 +2,23 @@
 
 `restore_params` reads openpi's released checkpoints and the `params` folder of its
 training checkpoints (whose leaves end in an nnx "value" key, removed here) as well as
-what `save_params` writes.
+what `save_params` writes. A policy checkpoint (`save_policy`) is a directory with
+`config.json` (the `Pi05Config`) and `params/` in that layout.
 """
 
 from __future__ import annotations
 
 import pathlib
 
+import dataclasses
+import json
+
 import flax.traverse_util
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
+
+from stmerge_jax.models import pi05
 
 
 def save_params(path: str | pathlib.Path, params: dict) -> pathlib.Path:
@@ -52,3 +58,25 @@ def restore_params(path: str | pathlib.Path, *, dtype=None, as_numpy: bool = Fal
     if flat and all(k[-1] == "value" for k in flat):  # openpi's training checkpoints store nnx.State
         flat = {k[:-1]: v for k, v in flat.items()}
     return flax.traverse_util.unflatten_dict(flat)
+
+
+def save_policy(path: str | pathlib.Path, config: pi05.Pi05Config, params: dict) -> pathlib.Path:
+    """Write a new policy checkpoint directory: config.json and params/."""
+    path = pathlib.Path(path).resolve()
+    if path.exists():
+        raise ValueError(f"{path} exists; choose a new directory (a checkpoint is never overwritten)")
+    text = json.dumps(config.to_dict(), indent=1)  # fails before anything is written
+    path.mkdir(parents=True)
+    save_params(path / "params", params)
+    (path / "config.json").write_text(text)
+    return path
+
+
+def load_policy(path: str | pathlib.Path, **overrides) -> tuple[pi05.Pi05, dict]:
+    """(Pi05 policy, params) of a `save_policy` directory; `overrides` replace config fields (e.g. schedule)."""
+    path = pathlib.Path(path).resolve()
+    if not (path / "config.json").is_file():
+        raise ValueError(f"{path} is not a policy checkpoint (no config.json)")
+    config = pi05.Pi05Config.from_dict(json.loads((path / "config.json").read_text()))
+    config = dataclasses.replace(config, **overrides)
+    return pi05.Pi05(config), restore_params(path / "params")

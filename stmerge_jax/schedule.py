@@ -182,6 +182,18 @@ class MergeSchedule:
             raise ValueError(f"got {len(rs)} values of r for {len(layers)} layers")
         return cls(tuple(MergeStep(layer, ri, config) for layer, ri in zip(layers, rs)))
 
+    def to_dict(self) -> dict:
+        """JSON-ready form: {"steps": [{"layer", "r", "config": {MergeConfig fields}}, ...]}."""
+        return {"steps": [{"layer": s.layer, "r": s.r, "config": dataclasses.asdict(s.config)} for s in self.steps]}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> MergeSchedule:
+        """Inverse of `to_dict`; every field is checked as in the constructors."""
+        try:
+            return cls(tuple(MergeStep(s["layer"], s["r"], MergeConfig(**s["config"])) for s in data["steps"]))
+        except (KeyError, TypeError) as e:
+            raise ValueError(f"not a merge schedule dict ({e}): {data!r}") from None
+
     def at(self, layer: int) -> MergeStep | None:
         """The step that runs in `layer`, if any."""
         return next((s for s in self.steps if s.layer == layer and s.r > 0), None)

@@ -280,3 +280,18 @@ def test_bad_configs():
         pi05.Pi05Config(dtype="float16")
     with pytest.raises(ValueError, match="needs a patch size"):
         pi05.Pi05Config(vision="So400m")
+
+
+def test_policy_checkpoint_round_trip(fixture, merging, tmp_path):
+    data, _, params, obs = fixture
+    path = checkpoints.save_policy(tmp_path / "policy", merging.config, params)
+    policy, restored = checkpoints.load_policy(path)
+    assert policy == merging
+    np.testing.assert_array_equal(policy.sample_actions(restored, jax.random.key(0), obs, noise=data["sample/noise"]),
+                                  merging.sample_actions(params, jax.random.key(0), obs, noise=data["sample/noise"]))
+    unmerged, _ = checkpoints.load_policy(path, schedule=sm.MergeSchedule())
+    assert unmerged.config.tokens_per_camera == 256
+    with pytest.raises(ValueError, match="not a policy checkpoint"):
+        checkpoints.load_policy(tmp_path)
+    with pytest.raises(ValueError, match="unknown Pi05Config fields \\['colour'\\]"):
+        pi05.Pi05Config.from_dict({"colour": 1})

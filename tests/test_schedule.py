@@ -1,6 +1,7 @@
 """stmerge_jax.schedule: merge configs and the ablation presets."""
 
 import dataclasses
+import json
 
 import pytest
 
@@ -44,3 +45,13 @@ def test_schedule_construction_errors():
     schedule = sm.MergeSchedule.uniform(sm.MergeConfig(), [1, 3], [10, 0])
     assert schedule.at(1).r == 10 and schedule.at(3) is None and schedule.at(0) is None
     assert schedule.plan((1, 8, 8), depth=4) == ((64, 64), (64, 54), (54, 54), (54, 54))
+
+
+def test_schedule_dict_round_trip():
+    config = sm.MergeConfig(sigma=1.5, window=2, random_anchor=True)
+    schedule = sm.keep_ratio_schedule((1, 16, 16), 0.1, config, [0, 1, 2])
+    assert sm.MergeSchedule.from_dict(json.loads(json.dumps(schedule.to_dict()))) == schedule
+    with pytest.raises(ValueError, match="not a merge schedule dict"):
+        sm.MergeSchedule.from_dict({"steps": [{"layer": 0}]})
+    with pytest.raises(ValueError, match="sigma must be"):
+        sm.MergeSchedule.from_dict({"steps": [{"layer": 0, "r": 1, "config": {"sigma": -1.0}}]})

@@ -153,6 +153,36 @@ class Pi05Config:
         except ValueError as e:
             raise ValueError(f"the merge schedule does not fit {self.resolution} px (grid {self.grid}): {e}") from None
 
+    def to_dict(self) -> dict:
+        """JSON-ready form (what `checkpoints.save_policy` writes beside the params)."""
+        out = {}
+        for field in dataclasses.fields(self):
+            value = getattr(self, field.name)
+            if isinstance(value, (ViTSize, gemma.GemmaConfig)):
+                value = dataclasses.asdict(value)
+            elif isinstance(value, MergeSchedule):
+                value = value.to_dict()
+            elif isinstance(value, tuple):
+                value = list(value)
+            out[field.name] = value
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict) -> Pi05Config:
+        """Inverse of `to_dict`; unknown keys are an error."""
+        unknown = set(data) - {f.name for f in dataclasses.fields(cls)}
+        if unknown:
+            raise ValueError(f"unknown Pi05Config fields {sorted(unknown)}")
+        kw = dict(data)
+        if isinstance(kw.get("vision"), dict):
+            kw["vision"] = ViTSize(**{**kw["vision"], "patch": tuple(kw["vision"]["patch"])})
+        for name in ("paligemma_variant", "action_expert_variant"):
+            if isinstance(kw.get(name), dict):
+                kw[name] = gemma.GemmaConfig(**kw[name])
+        if "schedule" in kw:
+            kw["schedule"] = MergeSchedule.from_dict(kw["schedule"])
+        return cls(**kw)
+
     @property
     def lm(self) -> gemma.GemmaConfig:
         return gemma.get_config(self.paligemma_variant)
