@@ -1,0 +1,1 @@
+"""Stand-in for openpi in the tests (see ../README.md)."""
