@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import eval  # noqa: F401  (XLA flags before jax)
 
-import dataclasses
 import pathlib
 
 import flax
@@ -37,7 +36,7 @@ from eval.report import write_results
 from eval.timing import machine_info, time_call
 from stmerge_jax.flops import vit_flops
 from stmerge_jax.models import siglip
-from stmerge_jax.schedule import MergeSchedule, keep_ratio_schedule
+from stmerge_jax.schedule import METHODS, MergeSchedule, method_schedule
 
 FIXTURE = pathlib.Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "openpi_siglip_small.npz"
 FIXTURE_SIZE = dict(num_classes=32, patch_size=(14, 14), width=64, depth=6, mlp_dim=128, num_heads=4)
@@ -45,12 +44,10 @@ FIXTURE_SIZE = dict(num_classes=32, patch_size=(14, 14), width=64, depth=6, mlp_
 
 def methods(grid, keeps, layers) -> dict[str, MergeSchedule]:
     """name -> schedule: the baseline, then ToMe and ST-Merge at each keep ratio."""
-    st_merge = sm.MergeConfig(stride=(1, 2, 2), sigma=1.5)
-    st_merge = dataclasses.replace(st_merge, window=sm.covering_window(st_merge, grid))
     out = {"baseline": MergeSchedule()}
     for keep in keeps:
-        out[f"tome {keep:.0%}"] = keep_ratio_schedule(grid, keep, sm.tome_config(), layers)
-        out[f"st-merge {keep:.0%}"] = keep_ratio_schedule(grid, keep, st_merge, layers)
+        for method in METHODS:
+            out[f"{method} {keep:.0%}"] = method_schedule(method, grid, keep, layers)
     return out
 
 

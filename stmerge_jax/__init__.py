@@ -3,7 +3,6 @@
 from stmerge_jax.merge import (
     MergeState,
     attention_bias,
-    covering_window,
     init_state,
     max_merge,
     merge,
@@ -15,7 +14,9 @@ from stmerge_jax.schedule import (
     MergeSchedule,
     MergeStep,
     ablation_configs,
+    covering_window,
     keep_ratio_schedule,
+    method_schedule,
     tome_config,
 )
 
@@ -30,6 +31,7 @@ __all__ = [
     "grid_coords",
     "init_state",
     "keep_ratio_schedule",
+    "method_schedule",
     "max_merge",
     "merge",
     "merged_rope",

@@ -280,33 +280,6 @@ def attention_bias(state: MergeState) -> jax.Array:
     return jnp.log(state.size)[:, None, None, :]
 
 
-def covering_window(config: MergeConfig, grid: Triple) -> Triple:
-    """Smallest window with which `window_match` equals `dense_match` on a fresh grid.
-
-    Beyond the window on an axis with a prior scale sigma_a an anchor is at least
-    w_a * s_a + 1 patches away, and it cannot win once its prior penalty exceeds
-    that of the candidate's own-cell anchor by more than the cosine range (2):
-    (w_a s_a + 1)^2 / sigma_a^2 > 4 + sum_b ((s_b - 1) / sigma_b)^2. Axes without a
-    prior need the whole anchor lattice; frames kept apart need radius 0 in t.
-    """
-    grid = check_grid(grid)
-    scales = (config.sigma_t, config.sigma, config.sigma)
-    near = sum(((s - 1) / sc) ** 2 for s, sc in zip(config.stride, scales) if sc is not None)
-    radius = []
-    for axis, (size, step, scale) in enumerate(zip(grid, config.stride, scales)):
-        cells = -(-size // step)
-        if axis == 0 and config.separate_frames:
-            radius.append(0)
-        elif scale is None:
-            radius.append(cells - 1)
-        else:
-            w = 0
-            while (w * step + 1) ** 2 <= scale**2 * (4.0 + near):
-                w += 1
-            radius.append(min(w, cells - 1))
-    return tuple(radius)
-
-
 def _check_merge_args(x, keys, state, r, config, rng) -> None:
     if not isinstance(config, MergeConfig):
         raise ValueError(f"config must be a MergeConfig, got {type(config).__name__}")

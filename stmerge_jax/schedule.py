@@ -13,6 +13,8 @@ import dataclasses
 import math
 from collections.abc import Sequence
 
+from stmerge_jax.positions import check_grid
+
 Triple = tuple[int, int, int]
 
 
@@ -250,3 +252,48 @@ def keep_ratio_schedule(grid: Triple, keep: float, config: MergeConfig, layers: 
         steps.append(MergeStep(layer, r, dataclasses.replace(config, stride=stride)))
         tokens -= r
     return MergeSchedule(tuple(steps))
+
+
+def covering_window(config: MergeConfig, grid: Triple) -> Triple:
+    """Smallest window with which `window_match` equals `dense_match` on a fresh grid.
+
+    Beyond the window on an axis with a prior scale sigma_a an anchor is at least
+    w_a * s_a + 1 patches away, and it cannot win once its prior penalty exceeds
+    that of the candidate's own-cell anchor by more than the cosine range (2):
+    (w_a s_a + 1)^2 / sigma_a^2 > 4 + sum_b ((s_b - 1) / sigma_b)^2. Axes without a
+    prior need the whole anchor lattice; frames kept apart need radius 0 in t.
+    """
+    grid = check_grid(grid)
+    scales = (config.sigma_t, config.sigma, config.sigma)
+    near = sum(((s - 1) / sc) ** 2 for s, sc in zip(config.stride, scales) if sc is not None)
+    radius = []
+    for axis, (size, step, scale) in enumerate(zip(grid, config.stride, scales)):
+        cells = -(-size // step)
+        if axis == 0 and config.separate_frames:
+            radius.append(0)
+        elif scale is None:
+            radius.append(cells - 1)
+        else:
+            w = 0
+            while (w * step + 1) ** 2 <= scale**2 * (4.0 + near):
+                w += 1
+            radius.append(min(w, cells - 1))
+    return tuple(radius)
+
+
+METHODS = ("tome", "st-merge")
+
+
+def method_config(method: str, grid: Triple) -> MergeConfig:
+    """The reference config of a method: ToMe's, or ST-Merge's (K = 4 queues, sigma 1.5, covering window)."""
+    if method == "tome":
+        return tome_config()
+    if method == "st-merge":
+        config = MergeConfig(stride=(1, 2, 2), sigma=1.5)
+        return dataclasses.replace(config, window=covering_window(config, grid))
+    raise ValueError(f"unknown merge method {method!r}: use one of {METHODS}")
+
+
+def method_schedule(method: str, grid: Triple, keep: float, layers: Sequence[int]) -> MergeSchedule:
+    """`keep_ratio_schedule` with a method's reference config."""
+    return keep_ratio_schedule(grid, keep, method_config(method, grid), layers)
