@@ -113,3 +113,27 @@ def test_higher_resolution_with_224_weights(reference):
         actions = _sample(model, _observation(448))
         tokens, _, _ = model.embed_prefix(_model.preprocess_observation(None, _observation(448)))
     assert tokens.shape == (2, 3 * 1024 + 16, 64) and np.isfinite(actions).all()
+
+
+def test_serving_an_openpi_policy(reference):
+    import asyncio
+    import threading
+
+    import websockets.sync.client
+    from openpi.policies import policy as openpi_policy
+
+    from openpi_patch.policy import OpenpiPolicy
+    from openpi_patch.serve import PolicyServer, packb, unpackb
+
+    model, _, _ = reference
+    served = OpenpiPolicy(openpi_policy.Policy(model, metadata={"name": "dummy pi05"}), CONFIG)
+    server = PolicyServer(served, host="127.0.0.1", port=0)
+    started = threading.Event()
+    threading.Thread(target=lambda: asyncio.run(server.run(started)), daemon=True).start()
+    assert started.wait(300)
+    obs = jax.tree.map(lambda x: np.asarray(x[0]), _observation()).to_dict()
+    with websockets.sync.client.connect(f"ws://127.0.0.1:{server.port}", max_size=None) as ws:
+        assert unpackb(ws.recv()) == {"name": "dummy pi05"}
+        ws.send(packb(obs))
+        reply = unpackb(ws.recv())
+    assert reply["actions"].shape == (10, 32) and "infer_ms" in reply["server_timing"]

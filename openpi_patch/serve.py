@@ -1,0 +1,207 @@
+"""A websocket policy server that speaks openpi's wire protocol (its `openpi-client` works unchanged).
+
+On connect the server sends the policy's metadata (msgpack-numpy); then each binary frame
+is an observation dict, answered with the action dict plus `server_timing` (`infer_ms`,
+and from the second request `prev_total_ms`); an error is answered with a text frame
+holding the traceback, and the connection stays open. `GET /healthz` answers OK.
+
+Where it does better than openpi's server: the policy is compiled (one warm-up call)
+before the port opens; inference runs in a worker thread, so pings and other clients are
+served meanwhile (requests are queued and run one at a time, each answered on its own
+connection); `infer_ms` is measured with the result on the host; a bad request gets an
+error frame and serving goes on.
+
+  python -m openpi_patch.serve --checkpoint runs/pi05_cpu --method st-merge --keep 0.3 --port 8000
+  python -m openpi_patch.serve --openpi-config pi05_libero --openpi-checkpoint <dir> --method st-merge --keep 0.5
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import concurrent.futures
+import http
+import logging
+import time
+import traceback
+
+import msgpack
+import numpy as np
+import websockets
+import websockets.asyncio.server as ws_server
+
+logger = logging.getLogger("openpi_patch.serve")
+
+
+# openpi_client.msgpack_numpy's encoding, so that its client and ours read each other's frames.
+def _pack_default(obj):
+    if isinstance(obj, (np.ndarray, np.generic)) and obj.dtype.kind in "VOc":
+        raise ValueError(f"unsupported dtype {obj.dtype}")
+    if isinstance(obj, np.ndarray):
+        return {b"__ndarray__": True, b"data": obj.tobytes(), b"dtype": obj.dtype.str, b"shape": obj.shape}
+    if isinstance(obj, np.generic):
+        return {b"__npgeneric__": True, b"data": obj.item(), b"dtype": obj.dtype.str}
+    return obj
+
+
+def _unpack_hook(obj):
+    if b"__ndarray__" in obj:
+        return np.ndarray(buffer=obj[b"data"], dtype=np.dtype(obj[b"dtype"]), shape=obj[b"shape"])
+    if b"__npgeneric__" in obj:
+        return np.dtype(obj[b"dtype"]).type(obj[b"data"])
+    return obj
+
+
+def packb(obj) -> bytes:
+    return msgpack.packb(obj, default=_pack_default)
+
+
+def unpackb(data: bytes):
+    return msgpack.unpackb(data, object_hook=_unpack_hook)
+
+
+class PolicyServer:
+    """Serves an object with `infer(obs) -> dict` (and optionally `metadata`, `example()`)."""
+
+    def __init__(self, policy, host: str = "0.0.0.0", port: int = 8000, metadata: dict | None = None):
+        if not callable(getattr(policy, "infer", None)):
+            raise ValueError(f"policy must have an infer(obs) method, got {type(policy).__name__}")
+        self._policy, self._host, self._port = policy, host, port
+        self._metadata = metadata if metadata is not None else dict(getattr(policy, "metadata", {}) or {})
+        self._worker = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="infer")
+        self.port: int | None = None  # the bound port, once serving
+
+    def warm_up(self) -> float:
+        """Compile the policy: its own `warm_up()`, else one `infer` on its `example()`; returns ms."""
+        start = time.monotonic()
+        if callable(getattr(self._policy, "warm_up", None)):
+            self._policy.warm_up()
+        elif callable(getattr(self._policy, "example", None)):
+            self._policy.infer(self._policy.example())
+        else:
+            logger.warning("the policy has neither warm_up() nor example(): the first request will compile it")
+        return (time.monotonic() - start) * 1e3
+
+    def serve_forever(self) -> None:
+        asyncio.run(self.run())
+
+    async def run(self, started=None) -> None:
+        """Warm up, then serve until cancelled; `started.set()` (an asyncio or threading Event) once listening."""
+        ms = self.warm_up()
+        logger.info("warm-up call took %.0f ms", ms)
+        async with ws_server.serve(self._handle, self._host, self._port, compression=None, max_size=None,
+                                   process_request=_health_check) as server:
+            self.port = server.sockets[0].getsockname()[1]
+            logger.info("serving on %s:%d", self._host, self.port)
+            if started is not None:
+                started.set()
+            await server.serve_forever()
+
+    def _infer(self, obs):
+        start = time.monotonic()
+        out = dict(self._policy.infer(obs))
+        out = {k: np.asarray(v) if hasattr(v, "__array__") else v for k, v in out.items()}  # on the host
+        return out, (time.monotonic() - start) * 1e3
+
+    async def _handle(self, websocket) -> None:
+        await websocket.send(packb(self._metadata))
+        loop = asyncio.get_running_loop()
+        prev_total = None
+        while True:
+            try:
+                message = await websocket.recv()
+            except websockets.ConnectionClosed:
+                return
+            start = time.monotonic()
+            try:
+                if isinstance(message, str):
+                    raise ValueError("expected a binary msgpack frame with an observation dict, got a text frame")
+                obs = unpackb(message)
+                action, infer_ms = await loop.run_in_executor(self._worker, self._infer, obs)
+            except Exception:  # the client gets the traceback; the connection and the server go on
+                try:
+                    await websocket.send(traceback.format_exc())
+                except websockets.ConnectionClosed:
+                    return
+                continue
+            action["server_timing"] = {"infer_ms": infer_ms}
+            if prev_total is not None:
+                action["server_timing"]["prev_total_ms"] = prev_total
+            try:
+                await websocket.send(packb(action))
+            except websockets.ConnectionClosed:
+                return
+            prev_total = (time.monotonic() - start) * 1e3
+
+
+def _health_check(connection, request):
+    if request.path == "/healthz":
+        return connection.respond(http.HTTPStatus.OK, "OK\n")
+    return None
+
+
+def _schedule(args, grid):
+    from stmerge_jax.schedule import MergeSchedule, method_schedule
+
+    if args.method == "none":
+        return MergeSchedule()
+    return method_schedule(args.method, grid, args.keep, args.layers)
+
+
+def build_policy(args):
+    """The policy the command line names: a stmerge_jax checkpoint or an openpi one."""
+    if args.checkpoint:
+        import dataclasses
+
+        from openpi_patch.policy import Pi05Policy
+        from stmerge_jax import checkpoints
+
+        policy, params = checkpoints.load_policy(args.checkpoint)
+        config = policy.config
+        if args.resolution:
+            config = dataclasses.replace(config, resolution=(args.resolution, args.resolution))
+        config = dataclasses.replace(config, schedule=_schedule(args, config.grid))
+        return Pi05Policy(type(policy)(config), params, seed=args.seed, num_steps=args.num_steps)
+    import openpi_patch
+
+    resolution = (args.resolution or 224,) * 2
+    openpi_patch.enable(_schedule(args, (1, resolution[0] // 14, resolution[1] // 14)), resolution=resolution)
+    from openpi.policies import policy_config
+    from openpi.training import config as train_config
+
+    from openpi_patch.policy import OpenpiPolicy
+
+    config = train_config.get_config(args.openpi_config)
+    return OpenpiPolicy(policy_config.create_trained_policy(config, args.openpi_checkpoint), config.model)
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--checkpoint", help="stmerge_jax policy checkpoint (checkpoints.save_policy)")
+    source.add_argument("--openpi-config", help="openpi training config name (needs openpi installed)")
+    parser.add_argument("--openpi-checkpoint", help="openpi checkpoint directory, with --openpi-config")
+    parser.add_argument("--method", choices=["none", "tome", "st-merge"], default="st-merge")
+    parser.add_argument("--keep", type=float, default=0.5, help="share of each camera's tokens kept")
+    parser.add_argument("--layers", type=int, nargs="+", default=[0, 1, 2], help="SigLIP layers that merge")
+    parser.add_argument("--resolution", type=int, help="image size in px (default: the checkpoint's)")
+    parser.add_argument("--num-steps", type=int, default=10, help="flow-matching steps (stmerge_jax policies)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--host", default="0.0.0.0")
+    parser.add_argument("--port", type=int, default=8000, help="0: any free port")
+    args = parser.parse_args(argv)
+    if args.openpi_config and not args.openpi_checkpoint:
+        parser.error("--openpi-config needs --openpi-checkpoint")
+    if not 0 < args.keep <= 1:
+        parser.error(f"--keep must be in (0, 1], got {args.keep}")
+    return args
+
+
+def main(argv=None) -> None:
+    args = parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    PolicyServer(build_policy(args), args.host, args.port).serve_forever()
+
+
+if __name__ == "__main__":
+    main()
