@@ -116,6 +116,8 @@ def test_dropping_a_masked_camera_is_exact(fixture):
                                   short)
     with pytest.raises(ValueError, match="in masked_cameras but its image_mask is True"):
         dropped.sample_actions(params, jax.random.key(0), obs)  # the fixture's second example shows that camera
+    with pytest.raises(Exception, match="in masked_cameras but its image_mask is True"):  # traced: at run time
+        jax.block_until_ready(jax.jit(lambda o: dropped.sample_actions(params, jax.random.key(0), o))(obs))
 
 
 def test_merging_shrinks_the_prefix_and_runs_for_any_batch(fixture, merging):

@@ -248,6 +248,11 @@ def _linear(p, x):
     return jnp.dot(x, p["kernel"]) + p["bias"]
 
 
+def _check_masked(key, mask):
+    if np.any(np.asarray(mask)):
+        raise ValueError(f"camera {key!r} is in masked_cameras but its image_mask is True for some example")
+
+
 def _is_traced(x) -> bool:
     return isinstance(x, jax.core.Tracer)
 
@@ -325,8 +330,12 @@ class Pi05:
         if unknown:
             raise ValueError(f"image_masks {unknown} name no image; images are {sorted(images)}")
         for key in c.masked_cameras:
-            if key in masks and not _is_traced(masks[key]) and np.any(np.asarray(masks[key])):
-                raise ValueError(f"camera {key!r} is in masked_cameras but its image_mask is True for some example")
+            if key not in masks:
+                continue
+            if _is_traced(masks[key]):  # inside a caller's jit: checked when it runs
+                jax.debug.callback(functools.partial(_check_masked, key), masks[key])
+            else:
+                _check_masked(key, masks[key])
         out_images, out_masks = {}, {}
         for key in c.prefix_cameras:
             out_images[key] = self._check_image(key, images[key], batch)
