@@ -30,8 +30,7 @@ from collections.abc import Iterator, Sequence
 import jax
 import numpy as np
 
-from stmerge_jax.flops import ViTSize, policy_flops
-from stmerge_jax.models import gemma, pi05, siglip
+from stmerge_jax.models import pi05, siglip
 from stmerge_jax.schedule import MergeSchedule
 
 OPENPI_RESOLUTION = (224, 224)
@@ -182,22 +181,14 @@ def report(model_config, schedule: MergeSchedule = MergeSchedule(), *, resolutio
         if not hasattr(model_config, field):
             raise ValueError(f"report needs an openpi Pi0Config (pi0 or pi0.5); {type(model_config).__name__} "
                              f"has no {field!r}")
-    resolution = tuple(OPENPI_RESOLUTION if resolution is None else resolution)
-    width, depth, mlp, heads = siglip.VARIANTS["So400m"]
-    lm = gemma.get_config(model_config.paligemma_variant.removesuffix("_lora"))
-    expert = gemma.get_config(model_config.action_expert_variant.removesuffix("_lora"))
-    vision = ViTSize(width, depth, mlp, heads, (14, 14), lm.width)
-    grid = (1, resolution[0] // 14, resolution[1] // 14)
-    unknown = set(masked_cameras) - set(IMAGE_KEYS)
-    if unknown:
-        raise ValueError(f"masked_cameras {sorted(unknown)} are not openpi image keys {IMAGE_KEYS}")
-    cameras = len(IMAGE_KEYS) - len(set(masked_cameras))
-
-    def count(sched):
-        return policy_flops(vision, lm, expert, grid, cameras, model_config.max_token_len, model_config.action_dim,
-                            model_config.action_horizon, num_steps, sched)
-
-    base, merged = count(MergeSchedule()), count(schedule)
+    config = pi05.Pi05Config(  # openpi's pi0.5 sizes with this config's shapes: the same FLOPs model and checks
+        paligemma_variant=model_config.paligemma_variant.removesuffix("_lora"),
+        action_expert_variant=model_config.action_expert_variant.removesuffix("_lora"),
+        max_token_len=model_config.max_token_len, action_dim=model_config.action_dim,
+        action_horizon=model_config.action_horizon, resolution=tuple(resolution or OPENPI_RESOLUTION),
+        masked_cameras=tuple(masked_cameras), schedule=schedule)
+    base, merged = dataclasses.replace(config, schedule=MergeSchedule()).flops(num_steps), config.flops(num_steps)
+    resolution, cameras = config.resolution, len(config.prefix_cameras)
     return {
         "resolution": resolution, "cameras": cameras, "tokens_per_camera": merged["tokens_per_camera"],
         "tokens_per_camera_unmerged": base["tokens_per_camera"], "prefix_tokens": merged["prefix_tokens"],

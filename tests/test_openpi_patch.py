@@ -145,3 +145,7 @@ def test_report_counts_tokens_and_flops():
     assert dropped["cameras"] == 2 and dropped["tflops"] < out["tflops"]
     with pytest.raises(ValueError, match="needs an openpi Pi0Config"):
         openpi_patch.report(object())
+    with pytest.raises(ValueError, match="not among cameras"):
+        openpi_patch.report(_Pi05Config(), masked_cameras=["top"])
+    with pytest.raises(ValueError, match="smaller than one 14x14 patch"):
+        openpi_patch.report(_Pi05Config(), resolution=(8, 8))

@@ -266,6 +266,11 @@ def test_bad_inputs_raise_before_compute(fixture):
             policy.sample_actions(params, jax.random.key(0), kwargs.pop("obs"), **kwargs)
     with pytest.raises(ValueError, match="actions must be float \\(2, 10, 32\\)"):
         policy.compute_loss(params, jax.random.key(0), obs, data["sample/actions"][:, :5])
+    cache = policy.prefill(params, obs)
+    with pytest.raises(ValueError, match="x_t must be float \\(2, 10, 32\\)"):
+        policy.velocity(params, cache, data["velocity/x_t"][:, :5], data["velocity/t"])
+    with pytest.raises(ValueError, match="time must be \\(2,\\)"):
+        policy.velocity(params, cache, data["velocity/x_t"], data["velocity/t"][:1])
 
 
 def test_bad_configs():
