@@ -40,13 +40,19 @@ def merge_map(image: np.ndarray, groups: np.ndarray, patch: int) -> np.ndarray:
     return out
 
 
-def save_panels(panels: list[tuple[str, np.ndarray]], path, title: str | None = None) -> None:
-    """Images side by side, each with its caption."""
-    fig, axes = plt.subplots(1, len(panels), figsize=(3.2 * len(panels), 3.9), squeeze=False)
-    for ax, (caption, img) in zip(axes[0], panels):
-        ax.imshow(np.clip(img, 0, 1), interpolation="nearest")
-        ax.set_title(caption, fontsize=9)
+def save_panels(panels: list[tuple[str, np.ndarray]], path, title: str | None = None, columns: int | None = None,
+                size: float = 3.2) -> None:
+    """Images in a grid (one row unless `columns` is given), each with its caption; float images
+    in [0, 1] or uint8."""
+    columns = columns or len(panels)
+    rows = -(-len(panels) // columns)
+    aspect = panels[0][1].shape[0] / panels[0][1].shape[1]
+    fig, axes = plt.subplots(rows, columns, figsize=(size * columns, (size * aspect + 0.7) * rows), squeeze=False)
+    for ax in axes.ravel():
         ax.axis("off")
+    for ax, (caption, img) in zip(axes.ravel(), panels):
+        ax.imshow(img if img.dtype == np.uint8 else np.clip(img, 0, 1), interpolation="nearest")
+        ax.set_title(caption, fontsize=9)
     if title:
         fig.suptitle(title, fontsize=10)
     fig.tight_layout(rect=(0, 0, 1, 0.93) if title else None)

@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from eval import bench_merge, bench_pi05, bench_siglip, demo, report
+from eval import bench_env, bench_merge, bench_pi05, bench_siglip, dataset, demo, demos, expert_success, report
 
 
 def test_bench_merge_smoke(tmp_path):
@@ -86,3 +86,37 @@ def test_bench_pi05_rejects_bad_arguments():
         bench_pi05.main(["--layers", "40"])
     with pytest.raises(SystemExit, match="--keeps must be fractions"):
         bench_pi05.main(["--keeps", "0"])
+
+
+def test_demos_smoke_writes_a_loadable_dataset(tmp_path, capsys):
+    out = tmp_path / "demos"
+    demos.main(["--smoke", "--out", str(out)])
+    ds = dataset.Dataset(out)
+    assert len(ds) == 2 and ds.resolution == 64
+    ep = ds.episode(0)
+    n = len(ep["actions"])
+    assert ep["agentview"].shape == (n, 64, 64, 3) and ep["state"].shape == (n, 8) and bool(ep["success"])
+    assert ep["prompt"].startswith("Pick the akita black bowl")
+    assert "2/2 successful" in capsys.readouterr().out
+    demos.main(["--smoke", "--out", str(out)])  # again: nothing missing, nothing added
+    assert len(dataset.Dataset(out)) == 2
+    with pytest.raises(SystemExit):
+        demos.main(["--suite", "libero_goal", "--tasks", "turn_on_the_stove", "--out", str(out)])
+    assert "no covered task 'turn_on_the_stove'" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        demos.main(["--resolution", "4096", "--out", str(out)])
+
+
+def test_expert_success_smoke(tmp_path):
+    result = expert_success.main(["--smoke", "--out", str(tmp_path)])
+    (row,) = result["rows"]
+    assert row["episodes"] == 2 and row["successes"] == 2 and row["ci95"][0] > 0.1
+    assert "| **spatial** | all 1 tasks | **2/2 (100.0%)** |" in (tmp_path / "expert_success_smoke.md").read_text()
+    assert expert_success.wilson(0, 10)[0] == 0.0 and expert_success.wilson(10, 10)[1] == 1.0
+
+
+def test_bench_env_smoke(tmp_path):
+    result = bench_env.main(["--smoke", "--out", str(tmp_path)])
+    (row,) = result["rows"]
+    assert set(row["steps_per_s"]) == {2} and row["steps_per_s"][2] > 0 and row["frames_per_s"][64][2] > 0
+    assert (tmp_path / "bench_env_smoke.md").read_text().count("| libero_spatial | 2 |") == 1

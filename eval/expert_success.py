@@ -1,0 +1,83 @@
+"""How often the scripted experts solve each covered task, from random initial placements.
+
+    python -m eval.expert_success --episodes 50             # every covered task (~15 min)
+    python -m eval.expert_success --readme README.md        # refresh the README table
+    python -m eval.expert_success --smoke                   # one task, two episodes, for CI
+
+Episodes are the ones `eval.demos` would record for the same seeds (same keys, same noise).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import pathlib
+import time
+
+import numpy as np
+from tqdm import tqdm
+
+import eval  # noqa: F401  (XLA flags)
+from eval import experts, scenes
+from eval.env import Env
+from eval.report import write_results
+from eval.timing import machine_info
+
+
+def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95% Wilson score interval of a success rate."""
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--episodes", type=int, default=50, help="episodes per task")
+    p.add_argument("--batch", type=int, default=25)
+    p.add_argument("--suites", nargs="+", default=list(scenes.COVERED_SUITES), choices=scenes.COVERED_SUITES)
+    p.add_argument("--noise", type=float, default=0.1)
+    p.add_argument("--out", default="results")
+    p.add_argument("--readme", default=None, help="README whose expert_success block to refresh")
+    p.add_argument("--smoke", action="store_true", help="one task, two episodes")
+    args = p.parse_args(argv)
+    if args.episodes < 1 or args.batch < 1:
+        p.error(f"--episodes and --batch must be >= 1, got {args.episodes} and {args.batch}")
+    tasks = [t for t in scenes.covered_tasks() if t.suite in args.suites]
+    if args.smoke:
+        tasks, args.episodes, args.batch = tasks[:1], 2, 2
+    rows, start = [], time.perf_counter()
+    for task in tqdm(tasks, desc="expert success", unit="task"):
+        env = Env(task)
+        success, lengths = [], []
+        for _, final, _ in experts.run_episodes(env, list(range(args.episodes)), args.batch, args.noise):
+            success += np.asarray(final.success).tolist()
+            lengths += np.asarray(final.t)[np.asarray(final.success)].tolist()
+        rows.append({"suite": task.suite, "task": task.name, "language": task.language, "episodes": len(success),
+                     "successes": int(sum(success)), "rate": float(np.mean(success)),
+                     "ci95": wilson(int(sum(success)), len(success)),
+                     "mean_steps": float(np.mean(lengths)) if lengths else None, "max_steps": env.max_steps})
+    lines = ["| suite | task | success | 95% CI | mean steps (limit) |", "|---|---|---|---|---|"]
+    for r in rows:
+        steps = f"{r['mean_steps']:.0f}" if r["mean_steps"] is not None else "-"
+        lines.append(f"| {r['suite'].removeprefix('libero_')} | {r['language']} | {r['successes']}/{r['episodes']} | "
+                     f"{r['ci95'][0]:.2f}-{r['ci95'][1]:.2f} | {steps} ({r['max_steps']}) |")
+    summary = {}
+    for suite in dict.fromkeys(r["suite"] for r in rows):
+        got = [r for r in rows if r["suite"] == suite]
+        s, n = sum(r["successes"] for r in got), sum(r["episodes"] for r in got)
+        summary[suite] = {"successes": s, "episodes": n, "rate": s / n, "ci95": wilson(s, n)}
+        lines.append(f"| **{suite.removeprefix('libero_')}** | all {len(got)} tasks | **{s}/{n} ({s / n:.1%})** | "
+                     f"{wilson(s, n)[0]:.2f}-{wilson(s, n)[1]:.2f} | |")
+    table = "\n".join(lines) + f"\n\n{args.episodes} episodes per task, {time.perf_counter() - start:.0f} s on this machine.\n"
+    result = {"rows": rows, "summary": summary, "machine": machine_info(), "args": vars(args)}
+    write_results(pathlib.Path(args.out), "expert_success_smoke" if args.smoke else "expert_success", result, table,
+                  pathlib.Path(args.readme) if args.readme else None, "expert_success")
+    return result
+
+
+if __name__ == "__main__":
+    main()

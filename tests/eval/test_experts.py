@@ -1,0 +1,33 @@
+"""eval.experts: the scripted experts solve a few seeds of one task per suite (the full success
+table over every task comes from `python -m eval.expert_success`, see the README); seeds make
+episodes reproducible, whatever their batch companions."""
+
+import jax
+import numpy as np
+import pytest
+
+from eval import experts, scenes
+from eval.env import Env
+
+CASES = [("libero_spatial", "pick_up_the_black_bowl_on_the_cookie_box_and_place_it_on_the_plate"),
+         ("libero_object", "pick_up_the_bbq_sauce_and_place_it_in_the_basket"),
+         ("libero_goal", "push_the_plate_to_the_front_of_the_stove")]
+
+
+@pytest.mark.parametrize("suite,name", CASES)
+def test_expert_solves_its_task(suite, name):
+    env = Env(scenes.get_task(suite, name))
+    keys = jax.random.split(jax.random.key(7), 3)
+    final, traj = env.rollout(experts.Expert(env), env.reset_seed(5, 3), keys, steps=160)
+    assert np.asarray(final.success).all(), np.asarray(final.t)
+    assert np.isfinite(np.asarray(traj["qpos"])).all() and not np.asarray(final.invalid_actions).any()
+    actions = np.asarray(traj["actions"])
+    assert np.abs(actions).max() <= 1 and actions.shape == (160, 3, 7)
+    # Episodes differ (placement and noise), and an episode does not depend on its batch companions.
+    assert not np.allclose(actions[:, 0], actions[:, 1])
+    if suite == "libero_spatial":
+        order = np.array([2, 0, 1])
+        shuffled, traj2 = env.rollout(experts.Expert(env), jax.tree.map(lambda x: x[order], env.reset_seed(5, 3)),
+                                      keys[order], steps=160)
+        np.testing.assert_allclose(np.asarray(traj2["actions"])[:, 2], actions[:, 1], atol=1e-4)
+        assert int(shuffled.t[2]) == int(final.t[1])

@@ -1,0 +1,156 @@
+"""eval.scenes / eval.env / eval.predicates: every covered task builds and steps; predicates on
+hand-placed states; actions are checked; the openpi observation convention."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from eval import bddl, scenes
+from eval.env import ACTION_DIM, Env, check_actions, openpi_observation
+
+GOAL_COVERED = ["push_the_plate_to_the_front_of_the_stove", "put_the_bowl_on_the_plate", "put_the_bowl_on_the_stove",
+                "put_the_bowl_on_top_of_the_cabinet", "put_the_cream_cheese_in_the_bowl",
+                "put_the_wine_bottle_on_the_rack", "put_the_wine_bottle_on_top_of_the_cabinet"]
+
+
+def test_covered_tasks():
+    tasks = scenes.covered_tasks()
+    by_suite = {s: [t.name for t in tasks if t.suite == s] for s in scenes.COVERED_SUITES}
+    assert len(by_suite["libero_spatial"]) == 10 and len(by_suite["libero_object"]) == 10
+    assert by_suite["libero_goal"] == GOAL_COVERED
+    for task in bddl.load_suite("libero_goal"):
+        if task.name not in GOAL_COVERED:  # drawers to open, a stove knob to turn
+            with pytest.raises(scenes.SceneError, match="articulated"):
+                scenes.build_scene(task)
+    with pytest.raises(scenes.SceneError, match="not covered"):
+        scenes.build_scene(bddl.load_suite("libero_10")[0])
+    with pytest.raises(ValueError, match="unknown or uncovered suite 'libero_100'"):
+        scenes.get_task("libero_100", "0")
+    with pytest.raises(ValueError, match="no covered task 'open_the_middle_drawer_of_the_cabinet'"):
+        scenes.get_task("libero_goal", "open_the_middle_drawer_of_the_cabinet")
+
+
+@pytest.mark.parametrize("task", scenes.covered_tasks(), ids=lambda t: f"{t.suite}-{t.name[:40]}")
+def test_every_scene_builds_places_and_settles(task):
+    """The placement sampled inside the BDDL regions, then 2 s of physics (MuJoCo's C engine on
+    the same model, to keep this fast): nothing NaN, every moved object still resting where it was put."""
+    env = Env(task)
+    assert env.mj_model.npair > 0 and env.mj_model.ngeom > 10
+    qpos, mocap_pos, mocap_quat = (np.asarray(a) for a in env.initial_positions(jax.random.key(3)))
+    for p in env.scene.placements:
+        if p.kind == "region":
+            pos = mocap_pos[env.mocap[p.entity]] if p.entity in env.mocap else qpos[env.qadr[p.entity]:][:3]
+            x0, y0, x1, y1 = p.box
+            assert x0 - 1e-6 <= pos[0] <= x1 + 1e-6 and y0 - 1e-6 <= pos[1] <= y1 + 1e-6, p
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:], d.mocap_pos[:], d.mocap_quat[:] = qpos, mocap_pos, mocap_quat
+    d.ctrl[:] = m.key("home").ctrl
+    mujoco.mj_forward(m, d)
+    start = {n: d.xpos[env.body[n]].copy() for n in env.scene.dynamic}
+    for _ in range(400):
+        mujoco.mj_step(m, d)
+    assert np.isfinite(d.qpos).all()
+    for name, pos in start.items():
+        assert np.linalg.norm(d.xpos[env.body[name]] - pos) < 0.01, name
+
+
+@pytest.fixture(scope="module")
+def bowl_env():
+    return Env(scenes.get_task("libero_spatial", "pick_up_the_black_bowl_from_table_center_and_place_it_on_the_plate"))
+
+
+SINK = 5e-4  # hand-placed objects overlap their support a little, as resting ones do
+
+
+@functools.cache
+def _physics(env, steps):
+    return jax.jit(lambda d: jax.lax.fori_loop(0, steps, lambda _, x: mjx.step(env.model, x), mjx.forward(env.model, d)))
+
+
+def _settled(env, qpos, mocap_pos, mocap_quat, steps=0):
+    """The state after `steps` physics steps from hand-placed positions (0: positions only)."""
+    data = mjx.make_data(env.model).replace(qpos=qpos, mocap_pos=mocap_pos, mocap_quat=mocap_quat,
+                                            ctrl=jnp.asarray(env.mj_model.key("home").ctrl))
+    return _physics(env, steps)(data)
+
+
+def test_on_predicate_on_hand_placed_states(bowl_env):
+    env = bowl_env
+    qpos, mpos, mquat = env.initial_positions(jax.random.key(0))
+    plate = mpos[env.mocap["plate_1"]]
+    a = env.qadr["akita_black_bowl_1"]
+    top = plate + jnp.array([0, 0, env.scene.height("plate_1") - SINK])
+    cases = {"on the plate": (top, True), "2 cm off centre": (top + jnp.array([0.02, 0, 0]), True),
+             "4 cm off centre": (top + jnp.array([0.04, 0, 0]), False),
+             "held 5 cm above": (top + jnp.array([0, 0, 0.05]), False),
+             "on the table beside": (jnp.array([plate[0] + 0.16, plate[1], env.scene.surface_z - SINK]), False)}
+    check = jax.jit(env.goal.values)
+    for name, (pos, expected) in cases.items():
+        data = _settled(env, qpos.at[a:a + 3].set(pos), mpos, mquat)
+        assert bool(check(data)[0]) == expected, name
+    # And after physics has settled the bowl placed on the plate.
+    settled = _settled(env, qpos.at[a:a + 3].set(top + jnp.array([0, 0, 0.003])), mpos, mquat, steps=40)
+    assert bool(check(settled)[0])
+
+
+def test_in_and_region_predicates():
+    env = Env(scenes.get_task("libero_object", "pick_up_the_butter_and_place_it_in_the_basket"))
+    qpos, mpos, mquat = env.initial_positions(jax.random.key(0))
+    basket = mpos[env.mocap["basket_1"]]
+    a = env.qadr["butter_1"]
+    floor = scenes.OBJECTS["basket"].wall
+    inside = _settled(env, qpos.at[a:a + 3].set(basket + jnp.array([0.02, -0.03, floor - SINK])), mpos, mquat)
+    outside = _settled(env, qpos, mpos, mquat)
+    assert bool(env.goal.holds(inside)) and not bool(env.goal.holds(outside))
+
+    env = Env(scenes.get_task("libero_goal", "push_the_plate_to_the_front_of_the_stove"))
+    qpos, mpos, mquat = env.initial_positions(jax.random.key(0))
+    a = env.qadr["plate_1"]
+    x0, y0, x1, y1 = env.task.regions["stove_front_region"].ranges[0]
+    z = env.scene.surface_z - SINK
+    there = _settled(env, qpos.at[a:a + 3].set(jnp.array([(x0 + x1) / 2, (y0 + y1) / 2, z])), mpos, mquat)
+    short = _settled(env, qpos.at[a:a + 3].set(jnp.array([(x0 + x1) / 2, y0 - 0.03, z])), mpos, mquat)
+    assert bool(env.goal.holds(there)) and not bool(env.goal.holds(short))
+
+
+def test_actions_checked_and_invalid_ones_not_applied(bowl_env):
+    env = bowl_env
+    with pytest.raises(ValueError, match=r"actions must have shape \(2, 7\)"):
+        check_actions(np.zeros((2, 6)), 2)
+    with pytest.raises(ValueError, match=r"non-finite in environments \[1\]"):
+        check_actions(np.array([[0.0] * 7, [np.nan] * 7]), 2)
+    with pytest.raises(ValueError, match=r"lie in \[-1, 1\]"):
+        check_actions(np.full((2, 7), 1.5), 2)
+    state = env.reset_seed(0, 2)
+    with pytest.raises(ValueError, match=r"actions must have shape \(2, 7\) for 2 environments, got \(2, 6\)"):
+        env.step(state, jnp.zeros((2, 6)))
+    with pytest.raises(ValueError, match="keys must be"):
+        env.reset(jnp.zeros((2, 3), jnp.uint32))
+    actions = jnp.array([[1.0, 0, 0, 0, 0, 0, 1], [jnp.nan, 0, 0, 0, 0, 0, 1]])
+    after = env.step(state, actions)
+    np.testing.assert_allclose(after.target[0, 0], state.target[0, 0] + 0.05, atol=1e-6)
+    np.testing.assert_array_equal(after.target[1], state.target[1])  # held, not NaN
+    assert np.asarray(after.invalid_actions).tolist() == [0, 1] and np.isfinite(np.asarray(after.data.qpos)).all()
+    assert float(after.grip[1]) == float(state.grip[1]) == -1.0
+    out_of_range = env.step(after, jnp.array([[0.0] * 7, [0, 0, 2.0, 0, 0, 0, 0]]))
+    assert np.asarray(out_of_range.invalid_actions).tolist() == [0, 2]
+    assert ACTION_DIM == 7
+
+
+def test_openpi_observation_convention(bowl_env):
+    state = bowl_env.reset_seed(0, 2)
+    frames = {"agentview": np.zeros((2, 32, 32, 3), np.uint8), "wrist": np.ones((2, 32, 32, 3), np.uint8)}
+    requests = openpi_observation(frames, bowl_env.robot_state(state), bowl_env.task.language)
+    assert len(requests) == 2 and set(requests[0]) == {"observation/image", "observation/wrist_image",
+                                                       "observation/state", "prompt"}
+    assert requests[1]["observation/state"].shape == (8,) and requests[1]["observation/state"].dtype == np.float32
+    np.testing.assert_allclose(requests[0]["observation/state"][:3], [-0.2, 0.0, 1.25], atol=1e-5)  # home pose
+    assert requests[0]["prompt"].startswith("Pick the akita black bowl")
+    with pytest.raises(ValueError, match="expected two uint8"):
+        openpi_observation({"agentview": frames["agentview"], "wrist": frames["wrist"][:1]}, np.zeros((2, 8)), "x")
