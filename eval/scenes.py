@@ -433,3 +433,17 @@ def get_task(suite: str, name: str) -> bddl.Task:
             return task
     raise ValueError(f"{suite} has no covered task {name!r}; covered: {[t.name for t in tasks]}")
 
+
+
+def catalogue_markdown() -> str:
+    """The README's table of how each LIBERO object and fixture of the covered tasks is drawn."""
+    kinds = {"box": "box", "can": "cylinder (box collision)", "disc": "disc (square collision)",
+             "container": "open box (floor + 4 walls)"}
+    lines = ["| LIBERO category | approximation | colour (RGB) | mass |", "|---|---|---|---|"]
+    for name, shape in OBJECTS.items():
+        rgb = ", ".join(f"{c:.2f}" for c in shape.rgba[:3])
+        lines.append(f"| {name} | {kinds[shape.kind]}: {shape.approximates} | {rgb} | {shape.mass:g} kg |")
+    for name, fixture in FIXTURES.items():
+        rgb = ", ".join(f"{c:.2f}" for c in fixture.rgba[:3])
+        lines.append(f"| {name} (fixture) | static: {fixture.approximates} | {rgb} | - |")
+    return "\n".join(lines) + "\n"

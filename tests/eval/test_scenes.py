@@ -154,3 +154,13 @@ def test_openpi_observation_convention(bowl_env):
     assert requests[0]["prompt"].startswith("Pick the akita black bowl")
     with pytest.raises(ValueError, match="expected two uint8"):
         openpi_observation({"agentview": frames["agentview"], "wrist": frames["wrist"][:1]}, np.zeros((2, 8)), "x")
+
+
+def test_readme_lists_the_catalogue():
+    import pathlib
+
+    from eval import report
+
+    start, end = report.markers("scene_catalogue")
+    readme = (pathlib.Path(__file__).parents[2] / "README.md").read_text()
+    assert readme.split(start)[1].split(end)[0].strip() == scenes.catalogue_markdown().strip()
