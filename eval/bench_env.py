@@ -46,7 +46,7 @@ def step_rate(env: Env, batch: int, steps: int) -> float:
 
 def frame_rate(env: Env, resolution: int, batch: int) -> float:
     """Camera images per second for a batch of states (both cameras)."""
-    state = jax.tree.map(lambda x: jax.device_get(x), env.reset_seed(0, batch))
+    state = jax.device_get(env.reset_seed(0, batch))
     with render.Renderer(env.mj_model, resolution) as renderer:
         renderer.render_state(state)
         start = time.perf_counter()

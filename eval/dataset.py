@@ -167,7 +167,7 @@ class Dataset:
         if batch_size < 1 or horizon < 1:
             raise ValueError(f"batch_size and horizon must be >= 1, got {batch_size}, {horizon}")
         if not self.episodes:
-            raise DatasetError(f"{self.root} has no {'successful ' if True else ''}episodes to sample")
+            raise DatasetError(f"{self.root} has no episodes to sample (failed ones are left out unless successful_only=False)")
         lengths = np.array([e["length"] for e in self.episodes])
         starts = np.concatenate([[0], np.cumsum(lengths)])
         rng = np.random.default_rng(seed)

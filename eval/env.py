@@ -210,7 +210,7 @@ class Env:
     def robot_state(self, state: EnvState) -> jax.Array:
         """openpi's LIBERO state [B, 8]: eef position, eef axis-angle, finger positions (+left, -right)."""
         d = state.data
-        quat = jax.vmap(_mat_to_quat)(d.site_xmat[:, self.grip_site].reshape(-1, 3, 3))
+        quat = d.xquat[:, self.body["gripper"]]  # the grip site sits at the gripper body's frame
         fingers = jnp.stack([d.qpos[:, GANTRY], -d.qpos[:, GANTRY + 1]], -1)
         return jnp.concatenate([d.site_xpos[:, self.grip_site], quat_to_axis_angle(quat), fingers], -1)
 
@@ -271,17 +271,3 @@ def _rollout(env: Env, policy: Policy, steps: int, state: EnvState, keys: jax.Ar
     init = policy.init(state, jax.vmap(jax.random.fold_in, (0, None))(keys, steps))
     (state, _), trajectory = jax.lax.scan(body, (state, init), jnp.arange(steps))
     return state, trajectory
-
-
-def _mat_to_quat(m: jax.Array) -> jax.Array:
-    """Rotation matrix [3, 3] -> unit quaternion (w, x, y, z), by the largest-diagonal branch."""
-    t = jnp.trace(m)
-    cands = jnp.stack([
-        jnp.array([1 + t, m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]]),
-        jnp.array([m[2, 1] - m[1, 2], 1 + m[0, 0] - m[1, 1] - m[2, 2], m[0, 1] + m[1, 0], m[0, 2] + m[2, 0]]),
-        jnp.array([m[0, 2] - m[2, 0], m[0, 1] + m[1, 0], 1 - m[0, 0] + m[1, 1] - m[2, 2], m[1, 2] + m[2, 1]]),
-        jnp.array([m[1, 0] - m[0, 1], m[0, 2] + m[2, 0], m[1, 2] + m[2, 1], 1 - m[0, 0] - m[1, 1] + m[2, 2]]),
-    ])
-    q = cands[jnp.argmax(jnp.array([t, m[0, 0], m[1, 1], m[2, 2]]))]
-    return q / jnp.linalg.norm(q)
-

@@ -333,7 +333,8 @@ def _mjcf(scene: Scene) -> str:
             # The bottom of a moved object rests on its support or target; a container's walls hold it.
             targets = geoms_of[b]
             pairs += [(bottoms[a], g) for g in targets]
-            if OBJECTS.get(scene.entity_category(b), Shape("box", (0, 0, 0), (0,) * 4, 0, "")).kind == "container":
+            support = OBJECTS.get(scene.entity_category(b))
+            if support is not None and support.kind == "container":
                 pairs += [(g, t) for g in geoms_of[a][1:] for t in targets]
     pair_xml = "\n".join(f'<pair geom1="{a}" geom2="{b}"/>' for a, b in dict.fromkeys(pairs))
 

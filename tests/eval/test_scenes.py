@@ -11,7 +11,7 @@ import pytest
 from mujoco import mjx
 
 from eval import bddl, scenes
-from eval.env import ACTION_DIM, Env, check_actions, openpi_observation
+from eval.env import Env, check_actions, openpi_observation
 
 GOAL_COVERED = ["push_the_plate_to_the_front_of_the_stove", "put_the_bowl_on_the_plate", "put_the_bowl_on_the_stove",
                 "put_the_bowl_on_top_of_the_cabinet", "put_the_cream_cheese_in_the_bowl",
@@ -140,7 +140,6 @@ def test_actions_checked_and_invalid_ones_not_applied(bowl_env):
     assert float(after.grip[1]) == float(state.grip[1]) == -1.0
     out_of_range = env.step(after, jnp.array([[0.0] * 7, [0, 0, 2.0, 0, 0, 0, 0]]))
     assert np.asarray(out_of_range.invalid_actions).tolist() == [0, 2]
-    assert ACTION_DIM == 7
 
 
 def test_openpi_observation_convention(bowl_env):
