@@ -159,20 +159,22 @@ class Dataset:
         self._cache[entry["file"]] = arrays
         return arrays
 
-    def batches(self, batch_size: int, horizon: int, seed: int = 0) -> Iterator[dict[str, np.ndarray]]:
-        """Endless random batches of training samples, reproducible from `seed`:
+    def batches(self, batch_size: int, horizon: int, seed: int = 0, start: int = 0) -> Iterator[dict[str, np.ndarray]]:
+        """Endless random batches of training samples; batch i depends only on (seed, i), so a resumed
+        run that starts at batch `start` sees what an uninterrupted one would have seen:
         agentview / wrist uint8 [B, R, R, 3], state [B, 8], prompt (list of B str),
         actions [B, horizon, 7] (the chunk starting at the frame; past an episode's end the last
         action repeats) and action_is_pad bool [B, horizon]."""
-        if batch_size < 1 or horizon < 1:
-            raise ValueError(f"batch_size and horizon must be >= 1, got {batch_size}, {horizon}")
+        if batch_size < 1 or horizon < 1 or start < 0:
+            raise ValueError(f"batch_size and horizon must be >= 1 and start >= 0, got {batch_size}, {horizon}, {start}")
         if not self.episodes:
             raise DatasetError(f"{self.root} has no episodes to sample (failed ones are left out unless successful_only=False)")
         lengths = np.array([e["length"] for e in self.episodes])
         starts = np.concatenate([[0], np.cumsum(lengths)])
-        rng = np.random.default_rng(seed)
+        index = start
         while True:
-            flat = rng.integers(0, starts[-1], batch_size)
+            flat = np.random.default_rng([seed, index]).integers(0, starts[-1], batch_size)
+            index += 1
             eps = np.searchsorted(starts, flat, side="right") - 1
             out = {"agentview": [], "wrist": [], "state": [], "prompt": [], "actions": [], "action_is_pad": []}
             for e, t in zip(eps, flat - starts[eps]):
@@ -185,3 +187,8 @@ class Dataset:
                 out["actions"].append(ep["actions"][idx])
                 out["prompt"].append(ep["prompt"])
             yield {k: (v if k == "prompt" else np.stack(v)) for k, v in out.items()}
+
+    def all_states_and_actions(self) -> tuple[np.ndarray, np.ndarray]:
+        """Every frame's state [N, 8] and action [N, 7] (for normalisation statistics)."""
+        eps = [self.episode(i) for i in range(len(self))]
+        return np.concatenate([e["state"] for e in eps]), np.concatenate([e["actions"] for e in eps])

@@ -6,6 +6,10 @@ Episodes run batched and jitted (`--batch` at a time), each from its own seed (t
 and the episode number), and are rendered afterwards from their recorded positions. Running the
 command again on the same folder adds only the episodes that are missing. `--smoke`: one task,
 two episodes at 64 px.
+
+    python -m eval.demos --rerender data/demos32 --resolution 128 --out data/demos128
+
+draws the same episodes again at another resolution from their recorded positions (no simulation).
 """
 
 from __future__ import annotations
@@ -35,6 +39,26 @@ def demonstrations(task, seeds: list[int], batch: int, resolution: int, noise: f
                              "actions": traj["actions"][:n, i], "success": np.asarray(final.success[i])}
 
 
+def rerender(source: dataset.Dataset, writer: dataset.DatasetWriter) -> int:
+    """Add every episode of `source` that `writer` lacks, its frames drawn at the writer's resolution."""
+    tasks = {t["name"]: t for t in source.meta["tasks"]}
+    todo = [i for i, e in enumerate(source.episodes) if not writer.has(e["task"], e["seed"])]
+    renderers: dict[str, render.Renderer] = {}
+    try:
+        for i in tqdm(todo, desc=f"rerender at {writer.meta['resolution']} px", unit="ep"):
+            entry, episode = source.episodes[i], dict(source.episode(i))
+            task = tasks[entry["task"]]
+            if task["name"] not in renderers:
+                scene = scenes.build_scene(scenes.get_task(task["suite"], task["name"]))
+                renderers[task["name"]] = render.Renderer(scene.mj_model, writer.meta["resolution"])
+            episode.update(renderers[task["name"]].render(episode["qpos"], episode["mocap_pos"], episode["mocap_quat"]))
+            writer.add(task["suite"], task["name"], task["language"], entry["seed"], episode)
+    finally:
+        for r in renderers.values():
+            r.close()
+    return len(todo)
+
+
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--suite", choices=scenes.COVERED_SUITES, default="libero_spatial")
@@ -45,6 +69,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--noise", type=float, default=0.1, help="std of the expert's action noise")
     p.add_argument("--out", default="data/demos", help="dataset folder (created, or extended)")
     p.add_argument("--smoke", action="store_true", help="one task, two episodes at 64 px")
+    p.add_argument("--rerender", help="dataset folder whose episodes to draw again at --resolution")
     args = p.parse_args(argv)
     if args.smoke:
         args.tasks, args.episodes, args.resolution, args.batch = ["0"], 2, 64, 2
@@ -63,6 +88,10 @@ def parse_args(argv=None) -> argparse.Namespace:
 def main(argv=None) -> int:
     args = parse_args(argv)
     writer = dataset.DatasetWriter(args.out, args.resolution, render.CAMERAS, CONTROL_HZ)
+    if args.rerender:
+        added = rerender(dataset.Dataset(args.rerender, successful_only=False), writer)
+        print(f"dataset: {args.out} ({added} episodes added, {len(writer.meta['episodes'])} in all)")
+        return 0
     wanted = [(t, [s for s in range(args.episodes) if not writer.has(t.name, s)]) for t in args.task_list]
     total = sum(len(s) for _, s in wanted)
     successes = {}

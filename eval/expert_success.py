@@ -10,7 +10,6 @@ Episodes are the ones `eval.demos` would record for the same seeds (same keys, s
 from __future__ import annotations
 
 import argparse
-import math
 import pathlib
 import time
 
@@ -20,18 +19,8 @@ from tqdm import tqdm
 import eval  # noqa: F401  (XLA flags)
 from eval import experts, scenes
 from eval.env import Env
-from eval.report import write_results
+from eval.report import wilson, write_results
 from eval.timing import machine_info
-
-
-def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """95% Wilson score interval of a success rate."""
-    if n == 0:
-        return 0.0, 1.0
-    p = successes / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return max(0.0, centre - half), min(1.0, centre + half)
 
 
 def main(argv=None) -> dict:

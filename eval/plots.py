@@ -1,4 +1,4 @@
-"""Pictures of merges: which patches ended up in which token."""
+"""Pictures: merge maps (which patches ended up in which token), training curves, success against latency."""
 
 from __future__ import annotations
 
@@ -56,5 +56,55 @@ def save_panels(panels: list[tuple[str, np.ndarray]], path, title: str | None = 
     if title:
         fig.suptitle(title, fontsize=10)
     fig.tight_layout(rect=(0, 0, 1, 0.93) if title else None)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def training_curve(rows: list[dict], path, title: str | None = None) -> None:
+    """Loss (log scale) and learning rate against the step, from training's metrics rows."""
+    steps = [r["step"] for r in rows]
+    fig, ax = plt.subplots(figsize=(6, 3.4))
+    ax.plot(steps, [r["loss"] for r in rows], color="tab:blue", lw=1.2, label="flow-matching loss")
+    ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.set_ylabel("loss")
+    lr = ax.twinx()
+    lr.plot(steps, [r["lr"] for r in rows], color="tab:gray", lw=0.8, ls="--", label="learning rate")
+    lr.set_ylabel("learning rate")
+    fig.legend(loc="upper right", fontsize=8)
+    if title:
+        ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def success_latency(rows: list[dict], path, title: str | None = None) -> None:
+    """Average closed-loop success (with its 95% interval) against batch-1 latency, one point per
+    evaluated policy: colour by resolution, marker by method (evaluation rows of `eval.vla`)."""
+    resolutions = sorted({r["resolution"] for r in rows})
+    colours = dict(zip(resolutions, plt.cm.viridis(np.linspace(0.1, 0.8, len(resolutions)))))
+    markers = {"baseline": "o", "tome": "s", "st-merge": "*", "+queues": "D"}
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    for r in rows:
+        s = r["suites"]["all"]
+        lo, hi = s["ci95"]
+        method = r["name"].split(" ")[0]
+        ax.errorbar(r["latency_ms"], 100 * s["rate"], yerr=[[100 * (s["rate"] - lo)], [100 * (hi - s["rate"])]],
+                    fmt=markers.get(method, "P"), color=colours[r["resolution"]], ms=9 if method == "st-merge" else 6,
+                    capsize=2, mfc="none" if "fine-tuned" in r["name"] else None)
+    for res in resolutions:
+        ax.plot([], [], "o", color=colours[res], label=f"{res} px")
+    for method, marker in markers.items():
+        ax.plot([], [], marker, color="k", label=method)
+    ax.set_xscale("log")
+    ax.set_xlabel("policy call latency, batch 1 (ms, log scale)")
+    ax.set_ylabel("success rate (%)")
+    ax.set_ylim(-2, 102)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2, loc="lower right")
+    if title:
+        ax.set_title(title, fontsize=10)
+    fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -1,8 +1,9 @@
-"""Writing benchmark results: JSON and markdown files, and the generated blocks of the README."""
+"""Writing benchmark results: JSON and markdown files, the generated blocks of the README, confidence intervals."""
 
 from __future__ import annotations
 
 import json
+import math
 import pathlib
 import re
 
@@ -29,3 +30,13 @@ def write_results(out: pathlib.Path, stem: str, result: dict, table: str, readme
     if readme is not None:
         replace_block(readme, name, table)
     print(table)
+
+
+def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95% Wilson score interval of a success rate."""
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)

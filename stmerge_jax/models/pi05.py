@@ -358,8 +358,10 @@ class Pi05:
             if np.shape(prompt_mask) != np.shape(prompt) or np.dtype(prompt_mask.dtype) != np.bool_:
                 raise ValueError(f"tokenized_prompt_mask must be bool {np.shape(prompt)}, got "
                                  f"{np.dtype(prompt_mask.dtype)} {np.shape(prompt_mask)}")
-            if not _is_traced(prompt) and np.size(prompt) and (np.min(prompt) < 0 or np.max(prompt) >= c.vocab_size):
-                raise ValueError(f"token ids must be in [0, {c.vocab_size}), got [{np.min(prompt)}, {np.max(prompt)}]")
+            if not _is_traced(prompt) and np.size(prompt):
+                ids = np.asarray(prompt)  # host-side, also while a caller's jit traces around concrete inputs
+                if ids.min() < 0 or ids.max() >= c.vocab_size:
+                    raise ValueError(f"token ids must be in [0, {c.vocab_size}), got [{ids.min()}, {ids.max()}]")
             prompt, prompt_mask = jnp.asarray(prompt, jnp.int32), jnp.asarray(prompt_mask)
         return Observation(out_images, out_masks, jnp.asarray(state, jnp.float32), prompt, prompt_mask)
 

@@ -2,9 +2,22 @@
 
 import json
 
+import numpy as np
 import pytest
 
-from eval import bench_env, bench_merge, bench_pi05, bench_siglip, dataset, demo, demos, expert_success, report
+from eval import (
+    bench_env,
+    bench_merge,
+    bench_pi05,
+    bench_siglip,
+    dataset,
+    demo,
+    demos,
+    expert_success,
+    render,
+    report,
+    scenes,
+)
 
 
 def test_bench_merge_smoke(tmp_path):
@@ -105,6 +118,16 @@ def test_demos_smoke_writes_a_loadable_dataset(tmp_path, capsys):
     assert "no covered task 'turn_on_the_stove'" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         demos.main(["--resolution", "4096", "--out", str(out)])
+    # the same episodes drawn again at 32 px from their positions: frames as a direct render, the rest kept
+    demos.main(["--rerender", str(out), "--resolution", "32", "--out", str(tmp_path / "demos32")])
+    small = dataset.Dataset(tmp_path / "demos32").episode(0)
+    assert small["agentview"].shape == (n, 32, 32, 3) and small["prompt"] == ep["prompt"]
+    for k in ("state", "actions", "qpos"):
+        np.testing.assert_array_equal(small[k], ep[k])
+    scene = scenes.build_scene(scenes.get_task("libero_spatial", "0"))
+    with render.Renderer(scene.mj_model, 32) as renderer:
+        direct = renderer.render(ep["qpos"][-1:], ep["mocap_pos"][-1:], ep["mocap_quat"][-1:])
+    np.testing.assert_array_equal(small["wrist"][-1:], direct["wrist"])
 
 
 def test_expert_success_smoke(tmp_path):
@@ -112,7 +135,7 @@ def test_expert_success_smoke(tmp_path):
     (row,) = result["rows"]
     assert row["episodes"] == 2 and row["successes"] == 2 and row["ci95"][0] > 0.1
     assert "| **spatial** | all 1 tasks | **2/2 (100.0%)** |" in (tmp_path / "expert_success_smoke.md").read_text()
-    assert expert_success.wilson(0, 10)[0] == 0.0 and expert_success.wilson(10, 10)[1] == 1.0
+    assert report.wilson(0, 10)[0] == 0.0 and report.wilson(10, 10)[1] == 1.0
 
 
 def test_bench_env_smoke(tmp_path):

@@ -1,0 +1,160 @@
+"""Closed-loop evaluation of an agent in the scenes: many episodes at once, replanning as openpi's LIBERO example.
+
+Each call of the policy sees both cameras (rendered at the agent's resolution) and the robot state of
+every live environment, predicts a chunk of `horizon` actions, and the first `replan` of them are
+executed (openpi's `pi05_libero`: 10 predicted, 5 executed). The environments step jitted and
+batched; the frames are drawn on the host between calls (`eval.render`). A batch ends when every
+episode in it has succeeded or reached its suite's step limit.
+
+Episodes are reproducible and independent of their batch companions: episode `seed` of a task is
+placed from the task's name and its seed (`experts.episode_keys`, the demonstrations' scheme; the
+evaluation's seeds start at `EVAL_SEED`, clear of the demonstrations'), and the policy's noise of
+each call comes from the episode's own key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+from eval.agent import Agent
+from eval.bddl import Task
+from eval.env import Env
+from eval.experts import episode_keys
+from eval.render import Renderer
+from eval.report import wilson
+from eval.timing import time_call
+
+EVAL_SEED = 100_000  # first evaluation seed; the demonstrations use 0, 1, 2, ...
+
+
+def policy_noise(agent: Agent, keys: jax.Array, call: int) -> jax.Array:
+    """Flow-matching noise [B, H, action_dim] of one call, each environment's from its own key."""
+    c = agent.policy.config
+    return jax.vmap(lambda k: jax.random.normal(jax.random.fold_in(k, call), (c.action_horizon, c.action_dim)))(keys)
+
+
+def run_episodes(agent: Agent, env: Env, renderer: Renderer, seeds: list[int], replan: int,
+                 max_steps: int | None = None) -> dict:
+    """Episodes of the given seeds, all in one batch, each until success or the suite's step limit (or
+    `max_steps`, if smaller: a shorter budget for quick checks). Returns per-episode success [B], length [B] and the
+    policy calls' count, wall milliseconds each (batched), the executed action entries of live
+    episodes and how many of them were clipped, and the invalid actions (none, as the agent clips)."""
+    if renderer.resolution != agent.resolution:
+        raise ValueError(f"the renderer draws {renderer.resolution} px but the agent sees {agent.resolution} px")
+    if not 1 <= replan <= agent.horizon:
+        raise ValueError(f"replan must be in [1, {agent.horizon}] (the agent's horizon), got {replan}")
+    limit = env.max_steps if max_steps is None else max_steps
+    if not 1 <= limit <= env.max_steps:
+        raise ValueError(f"max_steps must be in [1, {env.max_steps}] (the suite's limit), got {max_steps}")
+    reset_keys, run_keys = episode_keys(env.task.name, seeds)
+    state = env.reset(reset_keys)
+    prompts = [env.task.language] * len(seeds)
+    call_ms, clipped, executed, call = [], 0, 0, 0
+    while not bool(np.all(state.done)) and call * replan < limit:
+        frames = renderer.render_state(jax.device_get(state))
+        obs = agent.observation(frames, np.asarray(env.robot_state(state)), prompts)
+        start = time.perf_counter()
+        chunk = jax.block_until_ready(agent.sample(run_keys[0], obs, noise=policy_noise(agent, run_keys, call)))
+        call_ms.append((time.perf_counter() - start) * 1e3)
+        actions, was_clipped = agent.actions(chunk)
+        live = ~np.asarray(state.done)
+        clipped += int(was_clipped[live, :min(replan, limit - call * replan)].sum())
+        executed += int(live.sum()) * min(replan, limit - call * replan) * was_clipped.shape[-1]
+        for k in range(min(replan, limit - call * replan)):
+            state = env.step(state, jnp.asarray(actions[:, k]))
+        call += 1
+    state = jax.device_get(state)  # success counts only what happened within the limit
+    return {"success": np.asarray(state.success), "length": np.asarray(state.t), "calls": call,
+            "call_ms": call_ms, "clipped": clipped, "action_entries": executed,
+            "invalid_actions": int(np.sum(state.invalid_actions))}
+
+
+@dataclasses.dataclass(frozen=True)
+class Entry:
+    """One evaluated policy: an agent under its merge schedule, and how to name it in the tables."""
+
+    name: str  # e.g. "baseline", "tome 10%", "+queues 10%"
+    agent: Agent
+    trained: str  # how its weights were trained, e.g. "no merging" or "st-merge 10%"
+
+
+def suite_summary(tasks: dict[str, dict]) -> dict:
+    """Per suite and over all: successes, episodes, rate, 95% Wilson interval."""
+    by_suite: dict[str, list[int]] = {}
+    for result in tasks.values():
+        s, n = by_suite.setdefault(result["suite"], [0, 0]), result
+        s[0], s[1] = s[0] + n["successes"], s[1] + n["episodes"]
+    out = {suite: {"successes": s, "episodes": n, "rate": s / n, "ci95": wilson(s, n)}
+           for suite, (s, n) in sorted(by_suite.items())}
+    s, n = sum(v["successes"] for v in out.values()), sum(v["episodes"] for v in out.values())
+    out["all"] = {"successes": s, "episodes": n, "rate": s / n, "ci95": wilson(s, n)}
+    return out
+
+
+def latency_ms(agent: Agent, obs, repeats: int) -> float:
+    """Median milliseconds of one policy call on `obs` (compiled first)."""
+    rng = jax.random.key(0)
+    return time_call(lambda o: agent.sample(rng, o), obs, repeats=repeats)
+
+
+def evaluate(entries: list[Entry], tasks: list[Task], episodes: int, replan: int, repeats: int,
+             batch: int | None = None, max_steps: int | None = None, progress: bool = True) -> list[dict]:
+    """Every entry on `episodes` episodes of every task (seeds EVAL_SEED, EVAL_SEED + 1, ...), `batch` at a
+    time (default: all of a task's episodes at once); then each entry's latency at batch 1, all entries
+    timed in this run. Returns one result dict per entry (see `eval.vla` for the tables)."""
+    if not entries or not tasks or episodes < 1 or repeats < 1:
+        raise ValueError(f"need entries, tasks, episodes >= 1 and repeats >= 1; got {len(entries)}, {len(tasks)}, "
+                         f"{episodes}, {repeats}")
+    names = [e.name for e in entries]
+    if len(set(zip(names, (e.agent.resolution for e in entries)))) != len(entries):
+        raise ValueError(f"entry names must be distinct per resolution, got {names}")
+    batch = batch or episodes
+    seeds = list(range(EVAL_SEED, EVAL_SEED + episodes))
+    results = [{"tasks": {}, "seconds": 0.0, "calls": 0, "call_ms": [], "clipped": 0, "action_entries": 0,
+                "invalid_actions": 0} for _ in entries]
+    samples = {}  # resolution -> one real observation (the first task's first frame), for the latency timing
+    bar = tqdm(total=len(tasks) * len(entries), desc="evaluate", unit="run", disable=not progress)
+    with bar:
+        for task in tasks:
+            env = Env(task)
+            for res in sorted({e.agent.resolution for e in entries}):
+                with Renderer(env.mj_model, res) as renderer:
+                    for entry, result in zip(entries, results):
+                        if entry.agent.resolution != res:
+                            continue
+                        start, success = time.perf_counter(), []
+                        for b in range(0, episodes, batch):
+                            out = run_episodes(entry.agent, env, renderer, seeds[b:b + batch], replan, max_steps)
+                            success += out["success"].tolist()
+                            for k in ("calls", "clipped", "action_entries", "invalid_actions"):
+                                result[k] += out[k]
+                            result["call_ms"] += out["call_ms"]
+                        result["seconds"] += time.perf_counter() - start
+                        result["tasks"][task.name] = {"suite": task.suite, "successes": int(sum(success)),
+                                                      "episodes": len(success)}
+                        bar.set_postfix(entry=f"{entry.name}@{res}", success=f"{np.mean(success):.2f}")
+                        bar.update()
+                    if res not in samples:
+                        state = env.reset(episode_keys(task.name, seeds[:1])[0])
+                        frames = renderer.render_state(jax.device_get(state))
+                        samples[res] = (frames, np.asarray(env.robot_state(state)), [task.language])
+    rows = []
+    for entry, result in zip(entries, results):
+        agent, c = entry.agent, entry.agent.policy.config
+        obs = agent.observation(*samples[agent.resolution])
+        rows.append({
+            "name": entry.name, "trained": entry.trained, "resolution": agent.resolution,
+            "tokens_per_camera": c.tokens_per_camera, "schedule": c.schedule.to_dict(),
+            "gflops": c.flops(agent.num_steps)["total"] / 1e9, "latency_ms": latency_ms(agent, obs, repeats),
+            "loop_ms_per_call": float(np.median(result["call_ms"])), "calls": result["calls"],
+            "seconds": result["seconds"], "clipped_share": result["clipped"] / max(result["action_entries"], 1),
+            "invalid_actions": result["invalid_actions"], "tasks": result["tasks"],
+            "suites": suite_summary(result["tasks"]),
+        })
+    return rows

@@ -1,0 +1,229 @@
+"""Training a pi0.5-style agent on demonstrations: openpi's flow-matching loss, AdamW, resumable checkpoints.
+
+As openpi's `pi05_libero` fine-tuning, scaled to this CPU: AdamW (b2 0.95) with linear warm-up and
+cosine decay, gradient clipping by global norm, an exponential moving average of the weights (the
+agent keeps the average), action chunks of the model's horizon. Two things differ on purpose:
+action steps past an episode's end are left out of the loss (openpi repeats the last action and
+learns it), and images get a random shift of a few pixels (openpi crops and rotates).
+
+A run lives in one directory:
+  run.json            what the run is (configs, data, initial agent); a rerun must match it
+  checkpoints/<step>  orbax checkpoints of params, optimiser state and average (the last few)
+  metrics.jsonl       step, loss, learning rate, gradient norm, samples/s, every `log_every` steps
+  loss.png            the training curve
+  agent/              the finished agent (`eval.agent`)
+A run that is killed continues from its last checkpoint when started again and ends with the same
+parameters as one that was never interrupted: batch i, its augmentation and its noise depend only
+on (seed, i).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+import time
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import orbax.checkpoint as ocp
+from tqdm import tqdm
+
+from eval import plots
+from eval.agent import Agent, Quantiles, load_agent, model_config
+from eval.dataset import Dataset, atomic_write
+from eval.tokenizer import Tokenizer
+from stmerge_jax.models import pi05
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation settings (openpi's names where it has them)."""
+
+    steps: int = 6000
+    batch_size: int = 32
+    peak_lr: float = 3e-4
+    warmup_steps: int = 300
+    decay_lr: float = 1.5e-5
+    weight_decay: float = 1e-4
+    clip_gradient_norm: float = 1.0
+    ema_decay: float = 0.999
+    shift: float = 0.0625  # largest random image shift, as a share of the resolution
+    seed: int = 0
+    checkpoint_every: int = 500
+    keep_checkpoints: int = 2
+    log_every: int = 20
+
+    def __post_init__(self):
+        for name in ("steps", "batch_size", "checkpoint_every", "keep_checkpoints", "log_every"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be an int >= 1, got {value!r}")
+        if isinstance(self.warmup_steps, bool) or not isinstance(self.warmup_steps, int) or \
+                not 0 <= self.warmup_steps < self.steps:
+            raise ValueError(f"warmup_steps must be an int in [0, steps={self.steps}), got {self.warmup_steps!r}")
+        for name in ("peak_lr", "decay_lr", "weight_decay", "clip_gradient_norm", "ema_decay", "shift"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0:
+                raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+        if self.peak_lr <= 0 or self.decay_lr > self.peak_lr or self.ema_decay >= 1 or self.shift >= 0.5:
+            raise ValueError(f"need peak_lr > 0, decay_lr <= peak_lr, ema_decay < 1, shift < 0.5; got {self.peak_lr}, "
+                             f"{self.decay_lr}, {self.ema_decay}, {self.shift}")
+
+    def schedule(self) -> optax.Schedule:
+        return optax.warmup_cosine_decay_schedule(0.0, self.peak_lr, self.warmup_steps, self.steps, self.decay_lr)
+
+    def optimizer(self) -> optax.GradientTransformation:
+        return optax.chain(optax.clip_by_global_norm(self.clip_gradient_norm),
+                           optax.adamw(self.schedule(), b1=0.9, b2=0.95, weight_decay=self.weight_decay))
+
+
+def new_agent(base: pi05.Pi05Config, data: Dataset, max_len: int, seed: int = 0) -> Agent:
+    """A freshly initialised agent for `data`: its task words, its state and action quantiles, its resolution."""
+    tokenizer = Tokenizer.from_texts(data.language.values(), max_len)
+    states, actions = data.all_states_and_actions()
+    policy = pi05.Pi05(model_config(base, data.resolution, tokenizer.vocab_size, max_len))
+    return Agent(policy, policy.init(jax.random.key(seed)), tokenizer, Quantiles.of(states), Quantiles.of(actions))
+
+
+def shift_images(rng: jax.Array, images: jax.Array, max_shift: int) -> jax.Array:
+    """Each image [B, H, W, C] moved by its own random (dy, dx) in [-max_shift, max_shift], edges repeated."""
+    if max_shift == 0:
+        return images
+    b, h, w, _ = images.shape
+    padded = jnp.pad(images, ((0, 0), (max_shift, max_shift), (max_shift, max_shift), (0, 0)), mode="edge")
+    offsets = jax.random.randint(rng, (b, 2), 0, 2 * max_shift + 1)
+    return jax.vmap(lambda im, o: jax.lax.dynamic_slice(im, (o[0], o[1], 0), (h, w, im.shape[-1])))(padded, offsets)
+
+
+class Trainer:
+    """The jitted training step of one agent configuration."""
+
+    def __init__(self, agent: Agent, config: TrainConfig):
+        self.agent, self.config = agent, config
+        self.tx = config.optimizer()
+        self.max_shift = round(config.shift * agent.resolution)
+        self.step = jax.jit(self._step, donate_argnums=0)
+
+    def init_state(self) -> dict:
+        # copies: the step donates its state, and the agent's own arrays must outlive it
+        params = jax.tree.map(jnp.array, self.agent.params)
+        return {"params": params, "opt_state": self.tx.init(params), "ema": jax.tree.map(jnp.array, params)}
+
+    def _step(self, state, obs, actions, weight, rng):
+        policy = self.agent.policy
+        shift_rng, loss_rng = jax.random.split(rng)
+        keys = jax.random.split(shift_rng, len(obs.images))
+        obs = obs.replace(images={k: shift_images(r, v, self.max_shift)
+                                  for r, (k, v) in zip(keys, sorted(obs.images.items()))})
+
+        def loss_fn(params):
+            per_step = policy.compute_loss(params, loss_rng, obs, actions, train=True)  # [B, H]
+            return jnp.sum(per_step * weight) / jnp.maximum(jnp.sum(weight), 1.0)
+
+        loss, grads = jax.value_and_grad(loss_fn)(state["params"])
+        updates, opt_state = self.tx.update(grads, state["opt_state"], state["params"])
+        params = optax.apply_updates(state["params"], updates)
+        d = self.config.ema_decay
+        ema = jax.tree.map(lambda e, p: d * e + (1 - d) * p, state["ema"], params)
+        return {"params": params, "opt_state": opt_state, "ema": ema}, {"loss": loss,
+                                                                        "grad_norm": optax.tree_utils.tree_norm(grads)}
+
+    def inputs(self, batch: dict) -> tuple[pi05.Observation, jax.Array, jax.Array]:
+        """A dataset batch as the model's observation, normalised action targets and loss weights [B, H]."""
+        agent = self.agent
+        obs = agent.observation({"agentview": batch["agentview"], "wrist": batch["wrist"]}, batch["state"],
+                                batch["prompt"])
+        weight = jnp.asarray(~batch["action_is_pad"], jnp.float32)
+        return obs, jnp.asarray(agent.model_actions(batch["actions"])), weight
+
+
+def describe(agent: Agent, config: TrainConfig, data: Dataset, init: str | None) -> dict:
+    """What identifies a run: a rerun in the same directory must describe itself the same way."""
+    return {"train": dataclasses.asdict(config), "model": agent.policy.config.to_dict(), "agent": agent.meta(),
+            "data": {"root": str(pathlib.Path(data.root).resolve()), "episodes": len(data),
+                     "resolution": data.resolution}, "init": init}
+
+
+def _check_run(workdir: pathlib.Path, description: dict) -> None:
+    path = workdir / "run.json"
+    description = json.loads(json.dumps(description))  # compared as JSON reads it back (tuples are lists)
+    if path.exists():
+        before = json.loads(path.read_text())
+        if before != description:
+            diff = sorted(k for k in set(before) | set(description) if before.get(k) != description.get(k))
+            raise ValueError(f"{workdir} holds a run with other settings ({', '.join(diff)} differ); "
+                             "use a new directory or the same settings")
+    else:
+        atomic_write(path, json.dumps(description, indent=1).encode())
+
+
+def _metrics(path: pathlib.Path, upto: int) -> list[dict]:
+    """The logged metrics up to step `upto` (a resumed run drops what its lost steps logged)."""
+    if not path.exists():
+        return []
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return [r for r in rows if r["step"] <= upto]
+
+
+def train(agent: Agent, data: Dataset, config: TrainConfig, workdir: str | pathlib.Path, *, init: str | None = None,
+          on_step: Callable[[int], None] | None = None, progress: bool = True) -> Agent:
+    """Train `agent` on `data` in `workdir` (resuming what is there) and return the finished agent.
+
+    init: where the initial agent came from (recorded in run.json). on_step(step) is called after
+    each step (tests use it to interrupt a run).
+    """
+    workdir = pathlib.Path(workdir)
+    if not isinstance(data, Dataset) or len(data) == 0:
+        raise ValueError("data must be a non-empty Dataset")
+    if data.resolution != agent.resolution:
+        raise ValueError(f"the data's frames are {data.resolution} px but the agent sees {agent.resolution} px")
+    workdir.mkdir(parents=True, exist_ok=True)
+    _check_run(workdir, describe(agent, config, data, init))
+    final = workdir / "agent"
+    if (final / "agent.json").exists():
+        return load_agent(final)
+
+    trainer = Trainer(agent, config)
+    state = trainer.init_state()
+    options = ocp.CheckpointManagerOptions(max_to_keep=config.keep_checkpoints, create=True,
+                                           enable_async_checkpointing=False)
+    with ocp.CheckpointManager((workdir / "checkpoints").resolve(), options=options) as manager:
+        start = manager.latest_step() or 0
+        if start:
+            state = manager.restore(start, args=ocp.args.StandardRestore(state))
+        metrics_path = workdir / "metrics.jsonl"
+        rows = _metrics(metrics_path, start)
+        atomic_write(metrics_path, "".join(json.dumps(r) + "\n" for r in rows).encode())
+        batches = data.batches(config.batch_size, agent.horizon, seed=config.seed, start=start)
+        base_rng, schedule = jax.random.key(config.seed), config.schedule()
+        bar = tqdm(total=config.steps, initial=start, desc="train", unit="step", disable=not progress)
+        tick, done_since = time.perf_counter(), 0
+        with bar, metrics_path.open("a") as log:
+            for step in range(start + 1, config.steps + 1):
+                obs, actions, weight = trainer.inputs(next(batches))
+                state, out = trainer.step(state, obs, actions, weight, jax.random.fold_in(base_rng, step))
+                done_since += 1
+                if step % config.log_every == 0 or step == config.steps:
+                    out = jax.device_get(out)
+                    rate = done_since * config.batch_size / (time.perf_counter() - tick)
+                    row = {"step": step, "loss": float(out["loss"]), "grad_norm": float(out["grad_norm"]),
+                           "lr": float(schedule(step - 1)), "samples_per_s": rate}
+                    log.write(json.dumps(row) + "\n")
+                    log.flush()
+                    rows.append(row)
+                    bar.set_postfix(loss=f"{row['loss']:.4f}", samples_s=f"{rate:.0f}")
+                    tick, done_since = time.perf_counter(), 0
+                bar.update()
+                if step % config.checkpoint_every == 0 or step == config.steps:
+                    manager.save(step, args=ocp.args.StandardSave(state))
+                if on_step is not None:
+                    on_step(step)
+    if rows:
+        plots.training_curve(rows, workdir / "loss.png", title=f"training {workdir.name}")
+    finished = dataclasses.replace(agent, params=jax.device_get(state["ema"]))
+    finished.save(final)
+    return finished

@@ -1,0 +1,325 @@
+"""Train pi0.5-style agents on the scenes' demonstrations and evaluate them closed-loop, with and without merging.
+
+    python -m eval.vla train --data data/demos32 --out runs/base32                      # from scratch
+    python -m eval.vla train --data data/demos128 --init runs/base32/agent --out runs/ft128 --steps 600
+    python -m eval.vla train ... --method st-merge --keep 0.1                            # fine-tune with merging on
+    python -m eval.vla evaluate --agents runs/base32/agent runs/ft64/agent runs/ft128/agent --readme README.md
+    python -m eval.vla tables --results results/vla.json --readme README.md             # tables from a results file
+    python -m eval.vla train --smoke ... ; python -m eval.vla evaluate --smoke ...     # tiny, for CI
+
+Model sizes (`MODELS`): "cpu" is the size trained here; "paper" is openpi's pi0.5 (So400m/14, gemma_2b,
+gemma_300m), whose resolution ladder `LADDERS["paper"]` (224 / 512 / 1024 px: 256 / 1296 / 5329
+tokens per camera) is the paper's, for a GPU. The CPU ladder keeps the token counts' ratios
+(32 / 64 / 128 px with 8-px patches: 16 / 64 / 256 tokens per camera, 1x / 4x / 16x).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+import time
+
+import eval  # noqa: F401  (XLA flags, headless GL)
+from eval import agent as agent_lib
+from eval import closed_loop, plots, scenes
+from eval import train as train_lib
+from eval.dataset import Dataset, DatasetError
+from eval.report import replace_block
+from eval.timing import machine_info
+from stmerge_jax.flops import ViTSize
+from stmerge_jax.models import gemma, pi05
+from stmerge_jax.schedule import METHODS, MergeSchedule, ablation_configs, keep_ratio_schedule, method_schedule
+
+MERGE_LAYERS = (0, 1)  # SigLIP layers that merge (the shallow ones, as the paper)
+
+MODELS = {
+    # SigLIP 128 x 4 layers (8-px patches), LM 128 x 4, action expert 64 x 4: about 2.2M parameters
+    "cpu": pi05.Pi05Config(
+        vision=ViTSize(128, 4, 512, 4, (8, 8)), paligemma_variant=gemma.GemmaConfig(128, 4, 384, 2, 1, 64),
+        action_expert_variant=gemma.GemmaConfig(64, 4, 192, 2, 1, 64), action_dim=8, action_horizon=10,
+        dtype="float32", query_chunk=None),
+    "smoke": pi05.Pi05Config(
+        vision=ViTSize(32, 2, 64, 2, (8, 8)), paligemma_variant=gemma.GemmaConfig(32, 2, 64, 2, 1, 16),
+        action_expert_variant=gemma.GemmaConfig(16, 2, 32, 2, 1, 16), action_dim=8, action_horizon=10,
+        dtype="float32", query_chunk=None),
+    "paper": pi05.Pi05Config(action_dim=32, action_horizon=10),  # openpi's pi05_libero
+}
+PROMPT_TOKENS = {"cpu": 32, "smoke": 32, "paper": 200}
+LADDERS = {"cpu": (32, 64, 128), "smoke": (32,), "paper": (224, 512, 1024)}
+REPLAN_STEPS = 5  # openpi's LIBERO example executes 5 of the 10 predicted actions, then asks again
+
+
+def merge_schedule(method: str | None, keep: float | None, grid, layers=MERGE_LAYERS) -> MergeSchedule:
+    """No merging (method None), or a method's reference schedule keeping `keep` of each camera's tokens."""
+    if method is None:
+        return MergeSchedule()
+    if keep is None:
+        raise ValueError(f"method {method!r} needs a keep ratio")
+    return method_schedule(method, grid, keep, layers)
+
+
+# -- train -------------------------------------------------------------------------------------------------------
+def train_command(args: argparse.Namespace) -> int:
+    try:
+        data = Dataset(args.data)
+    except DatasetError as e:
+        raise SystemExit(f"--data: {e}")
+    config = train_lib.TrainConfig(steps=args.steps, batch_size=args.batch_size, peak_lr=args.lr,
+                                   warmup_steps=args.warmup, decay_lr=args.lr * 0.05, seed=args.seed,
+                                   checkpoint_every=args.checkpoint_every, log_every=args.log_every)
+    res = data.resolution
+    if args.init:
+        agent = agent_lib.load_agent(args.init, resolution=(res, res))
+    else:
+        agent = train_lib.new_agent(MODELS[args.model], data, PROMPT_TOKENS[args.model], seed=args.seed)
+    if args.method:
+        agent = agent.with_config(schedule=merge_schedule(args.method, args.keep, agent.policy.config.grid))
+    config_line = agent.policy.config
+    print(f"training {args.out}: {len(data)} episodes at {res} px, {config_line.tokens_per_camera} tokens per camera, "
+          f"{config.steps} steps of {config.batch_size}")
+    train_lib.train(agent, data, config, args.out, init=str(pathlib.Path(args.init).resolve()) if args.init else None)
+    print(f"agent: {pathlib.Path(args.out) / 'agent'}; curve: {pathlib.Path(args.out) / 'loss.png'}")
+    return 0
+
+
+# -- evaluate ----------------------------------------------------------------------------------------------------
+def entries(agents: list[agent_lib.Agent], keeps: list[float], methods: list[str], ablation: bool,
+            merge_trained: list[agent_lib.Agent]) -> list[closed_loop.Entry]:
+    """What to evaluate: per agent (one per resolution) the baseline and each method keeping its `keep`;
+    the ablation's "+queues" stage at the highest resolution; agents fine-tuned with merging under
+    their own schedule."""
+    out = []
+    top = max(a.resolution for a in agents)
+    for agent, keep in zip(agents, keeps):
+        base = agent.with_config(schedule=MergeSchedule())
+        out.append(closed_loop.Entry("baseline", base, "no merging"))
+        for method in methods:
+            schedule = merge_schedule(method, keep, base.policy.config.grid)
+            out.append(closed_loop.Entry(f"{method} {keep:.0%}", base.with_config(schedule=schedule), "no merging"))
+        if ablation and agent.resolution == top:
+            queues = ablation_configs()["+queues"]
+            schedule = keep_ratio_schedule(base.policy.config.grid, keep, queues, MERGE_LAYERS)
+            out.append(closed_loop.Entry(f"+queues {keep:.0%}", base.with_config(schedule=schedule), "no merging"))
+    for agent in merge_trained:
+        label = describe_schedule(agent.policy.config)
+        out.append(closed_loop.Entry(f"{label} (fine-tuned with it)", agent, label))
+    return out
+
+
+def describe_schedule(config: pi05.Pi05Config) -> str:
+    """"st-merge 10%"-style name of a config's schedule, from its first step's config."""
+    steps = config.schedule.steps
+    if not steps:
+        return "no merging"
+    grid_tokens = config.grid[1] * config.grid[2]
+    method = "tome" if steps[0].config.stride == (1, 1, 2) else "st-merge"
+    return f"{method} {config.tokens_per_camera / grid_tokens:.0%}"
+
+
+STAGES = (("baseline", "baseline"), ("tome", "ToMe only"), ("+queues", "+ queue partitioning"),
+          ("st-merge", "+ spatio-temporal prior"))
+
+
+def _pct(summary: dict) -> str:
+    lo, hi = summary["ci95"]
+    return f"{summary['rate']:.1%} ({lo:.0%}-{hi:.0%})"
+
+
+def tables(result: dict) -> str:
+    """The markdown tables of a results dict: LIBERO-style success and latency, the ablation, per task."""
+    rows, suites = result["rows"], result["suites"]
+    base = {r["resolution"]: r for r in rows if r["name"] == "baseline"}
+    lines = ["| px | tokens/camera | method | weights | " + " | ".join(suites) + " | average (95% CI) | ms/call "
+             "| speed-up | FLOPs |", "|---|---|---|---|" + "---|" * len(suites) + "---|---|---|---|"]
+    for r in rows:
+        b = base.get(r["resolution"], r)
+        cells = [f"{r['suites'][s]['rate']:.1%}" if s in r["suites"] else "-" for s in suites]
+        lines.append(f"| {r['resolution']} | {r['tokens_per_camera']} | {r['name']} | {r['trained']} | "
+                     + " | ".join(cells) + f" | {_pct(r['suites']['all'])} | {r['latency_ms']:.1f} | "
+                     f"{b['latency_ms'] / r['latency_ms']:.2f}x | {r['gflops'] / b['gflops']:.2f} |")
+    top = max(base) if base else None
+    ablation = {r["name"].split(" ")[0]: r for r in rows if r["resolution"] == top and "fine-tuned" not in r["name"]}
+    if top is not None and "+queues" in ablation:
+        b = base[top]
+        lines += ["", f"Ablation at {top} px (weights trained without merging):", "",
+                  "| stage | tokens/camera | average success (95% CI) | ms/call | speed-up |", "|---|---|---|---|---|"]
+        for key, label in STAGES:
+            if key in ablation:
+                r = ablation[key]
+                lines.append(f"| {label} | {r['tokens_per_camera']} | {_pct(r['suites']['all'])} | "
+                             f"{r['latency_ms']:.1f} | {b['latency_ms'] / r['latency_ms']:.2f}x |")
+        lines.append("| + positional correction | - | same as above: SigLIP has learned absolute position embeddings, "
+                     "no RoPE to correct | | |")
+    m = result["machine"]
+    limit = f"at most {result['max_steps']} steps each" if result.get("max_steps") else "LIBERO's step limits"
+    lines += ["", f"{result['episodes']} episodes per task ({limit}; {len(result['tasks'])} tasks: "
+              f"{', '.join(f'{n} {s}' for s, n in result['task_counts'].items())}), seeds from "
+              f"{closed_loop.EVAL_SEED} (the demonstrations use 0-{result['demo_seeds'] - 1}); {result['replan']} of "
+              f"{result['horizon']} predicted actions executed per call; ms/call: median of {result['repeats']} "
+              f"batch-1 calls ({result['num_steps']} flow steps) after compiling; FLOPs: the analytic model, relative "
+              f"to the baseline at the same resolution; merges in SigLIP layers {list(MERGE_LAYERS)}. "
+              f"Evaluation took {result['seconds'] / 60:.0f} min; jax {m['jax']} on {m['backend']} ({m['cpu']}), "
+              f"{m['date']}."]
+    return "\n".join(lines) + "\n"
+
+
+def task_table(result: dict) -> str:
+    """Success per task and evaluated policy."""
+    rows = result["rows"]
+    lines = ["| task | " + " | ".join(f"{r['name']} @{r['resolution']}" for r in rows) + " |",
+             "|---|" + "---|" * len(rows)]
+    for name in result["tasks"]:
+        cells = [f"{r['tasks'][name]['successes']}/{r['tasks'][name]['episodes']}" for r in rows]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def write_outputs(result: dict, out: pathlib.Path, stem: str, readme: pathlib.Path | None, plot: pathlib.Path | None):
+    """results JSON, markdown (tables and per-task success), the success-vs-latency plot, README blocks."""
+    out.mkdir(parents=True, exist_ok=True)
+    table = tables(result)
+    (out / f"{stem}.json").write_text(json.dumps(result, indent=1))
+    (out / f"{stem}.md").write_text(table + "\n" + task_table(result))
+    plot = plot or out / f"{stem}.png"
+    plots.success_latency(result["rows"], plot, title="closed-loop success against policy latency")
+    if readme is not None:
+        replace_block(readme, "vla_libero", table)
+    print(table)
+
+
+def evaluate_command(args: argparse.Namespace) -> int:
+    agents = [agent_lib.load_agent(a) for a in args.agents]
+    merge_trained = [agent_lib.load_agent(a) for a in args.merge_trained]
+    keeps = args.keeps if len(args.keeps) == len(agents) else args.keeps * len(agents)
+    if len(keeps) != len(agents):
+        raise SystemExit(f"--keeps needs one value, or one per agent ({len(agents)}), got {args.keeps}")
+    resolutions = [a.resolution for a in agents]
+    if len(set(resolutions)) != len(resolutions):
+        raise SystemExit(f"--agents must have distinct resolutions, got {resolutions}")
+    tasks = [t for t in scenes.covered_tasks() if t.suite in args.suites]
+    if args.tasks:
+        tasks = tasks[:args.tasks]
+    todo = entries(agents, keeps, args.methods, args.ablation, merge_trained)
+    start = time.perf_counter()
+    rows = closed_loop.evaluate(todo, tasks, args.episodes, args.replan, args.repeats, batch=args.batch,
+                                max_steps=args.max_steps)
+    first = agents[0]
+    suites = list(dict.fromkeys(t.suite for t in tasks))
+    result = {"rows": rows, "suites": suites, "tasks": [t.name for t in tasks],
+              "task_counts": {s: sum(t.suite == s for t in tasks) for s in suites},
+              "episodes": args.episodes, "max_steps": args.max_steps, "replan": args.replan, "horizon": first.horizon,
+              "repeats": args.repeats, "num_steps": first.num_steps, "demo_seeds": args.demo_seeds,
+              "agents": [str(a) for a in args.agents],
+              "merge_trained": [str(a) for a in args.merge_trained], "seconds": time.perf_counter() - start,
+              "machine": machine_info()}
+    write_outputs(result, pathlib.Path(args.out), args.stem, args.readme, args.plot)
+    return 0
+
+
+def tables_command(args: argparse.Namespace) -> int:
+    result = json.loads(pathlib.Path(args.results).read_text())
+    write_outputs(result, pathlib.Path(args.out), args.stem, args.readme, args.plot)
+    return 0
+
+
+def _positive(name):
+    def parse(text):
+        value = int(text)
+        if value < 1:
+            raise argparse.ArgumentTypeError(f"{name} must be >= 1, got {value}")
+        return value
+    return parse
+
+
+def _fraction(text):
+    value = float(text)
+    if not 0 < value <= 1:
+        raise argparse.ArgumentTypeError(f"a keep ratio must be in (0, 1], got {value}")
+    return value
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m eval.vla", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="command", required=True)
+    t = sub.add_parser("train", help="train an agent on a demonstration dataset (resumes a killed run)")
+    t.add_argument("--data", required=True, help="dataset folder (eval.demos)")
+    t.add_argument("--out", required=True, help="run directory (created, or resumed)")
+    t.add_argument("--model", choices=sorted(MODELS), default="cpu", help="model size for a new agent")
+    t.add_argument("--init", help="agent directory to start from (fine-tuning; its resolution is resampled)")
+    t.add_argument("--method", choices=METHODS, help="train with this merge method on (needs --keep)")
+    t.add_argument("--keep", type=_fraction, help="share of each camera's tokens kept by --method")
+    t.add_argument("--steps", type=_positive("--steps"), default=5000)
+    t.add_argument("--batch-size", type=_positive("--batch-size"), default=32)
+    t.add_argument("--lr", type=float, default=3e-4, help="peak learning rate")
+    t.add_argument("--warmup", type=int, default=300, help="warm-up steps")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--checkpoint-every", type=_positive("--checkpoint-every"), default=500)
+    t.add_argument("--log-every", type=_positive("--log-every"), default=20)
+    t.add_argument("--smoke", action="store_true", help="the smoke model for 12 steps (CI)")
+    t.set_defaults(run=train_command)
+
+    e = sub.add_parser("evaluate", help="closed-loop success and latency: baseline, ToMe, ST-Merge per resolution")
+    e.add_argument("--agents", nargs="+", default=[], help="agent directories, one per resolution")
+    e.add_argument("--keeps", type=_fraction, nargs="+", default=[0.5, 0.25, 0.1],
+                   help="share of each camera's tokens the merge methods keep: one, or one per agent")
+    e.add_argument("--methods", nargs="*", choices=METHODS, default=list(METHODS))
+    e.add_argument("--ablation", action="store_true", help="add the ablation's +queues stage at the top resolution")
+    e.add_argument("--merge-trained", nargs="*", default=[], help="agents fine-tuned with merging (own schedule)")
+    e.add_argument("--suites", nargs="+", choices=scenes.COVERED_SUITES, default=["libero_spatial", "libero_object"])
+    e.add_argument("--tasks", type=_positive("--tasks"), help="only the first N covered tasks of the suites")
+    e.add_argument("--episodes", type=_positive("--episodes"), default=20, help="episodes per task")
+    e.add_argument("--batch", type=_positive("--batch"), help="episodes simulated at once (default: all of a task's)")
+    e.add_argument("--max-steps", type=_positive("--max-steps"),
+                   help="end episodes after this many steps (default: the suite's limit, 220 / 280 / 300)")
+    e.add_argument("--replan", type=_positive("--replan"), default=REPLAN_STEPS, help="actions executed per call")
+    e.add_argument("--repeats", type=_positive("--repeats"), default=20, help="timed batch-1 calls per policy")
+    e.add_argument("--demo-seeds", type=_positive("--demo-seeds"), default=40,
+                   help="episodes per task in the training data (for the table's note)")
+    e.add_argument("--out", default="results", help="folder for the results JSON, markdown and plot")
+    e.add_argument("--stem", default="vla", help="results file names")
+    e.add_argument("--plot", type=pathlib.Path, help="where to save the success-vs-latency plot")
+    e.add_argument("--readme", type=pathlib.Path, help="README whose vla_libero block to refresh")
+    e.add_argument("--smoke", action="store_true", help="one task, two episodes, three timed calls (CI)")
+    e.set_defaults(run=evaluate_command)
+
+    r = sub.add_parser("tables", help="the tables and the plot again, from a results file")
+    r.add_argument("--results", required=True, help="results JSON written by evaluate")
+    r.add_argument("--out", default="results")
+    r.add_argument("--stem", default="vla")
+    r.add_argument("--plot", type=pathlib.Path)
+    r.add_argument("--readme", type=pathlib.Path)
+    r.set_defaults(run=tables_command)
+    return p
+
+
+def main(argv=None) -> int:
+    p = parser()
+    args = p.parse_args(argv)
+    if args.command == "train":
+        if args.smoke:
+            args.model, args.steps, args.batch_size, args.warmup, args.checkpoint_every, args.log_every = \
+                "smoke", 12, 8, 2, 6, 3
+        if (args.method is None) != (args.keep is None):
+            p.error("--method and --keep go together")
+        if args.init and not (pathlib.Path(args.init) / "agent.json").is_file():
+            p.error(f"--init {args.init} is not an agent directory (no agent.json)")
+        if not 0 <= args.warmup < args.steps or not args.lr > 0:
+            p.error(f"need 0 <= --warmup < --steps and --lr > 0, got {args.warmup}, {args.steps}, {args.lr}")
+    if args.command == "evaluate":
+        if args.smoke:
+            args.tasks, args.episodes, args.repeats, args.max_steps, args.stem = 1, 2, 3, 20, "vla_smoke"
+        if not args.agents:
+            p.error("evaluate needs --agents")
+        for path in [*args.agents, *args.merge_trained]:
+            if not (pathlib.Path(path) / "agent.json").is_file():
+                p.error(f"{path} is not an agent directory (no agent.json)")
+    if args.command == "tables" and not pathlib.Path(args.results).is_file():
+        p.error(f"--results {args.results} does not exist")
+    return args.run(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,160 @@
+"""eval.agent, eval.train, eval.closed_loop and the eval.vla commands, on the smoke model and tiny data."""
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from eval import agent as agent_lib
+from eval import closed_loop, dataset, scenes, train, vla
+from eval.report import markers
+
+TASK = scenes.covered_tasks()[0]
+RES = 32
+
+
+def _write_dataset(root, episodes=4, length=12):
+    """Random frames; actions a fixed function of the state, so there is something to learn."""
+    w = dataset.DatasetWriter(root, RES, ("agentview", "wrist"), 20)
+    for seed in range(episodes):
+        rng = np.random.default_rng(seed)
+        state = rng.uniform(-0.5, 0.5, (length, 8)).astype(np.float32)
+        actions = np.tanh(state[:, :7] * 2).astype(np.float32)
+        w.add(TASK.suite, TASK.name, TASK.language, seed, {
+            "agentview": rng.integers(0, 255, (length, RES, RES, 3), np.uint8),
+            "wrist": rng.integers(0, 255, (length, RES, RES, 3), np.uint8), "state": state, "actions": actions,
+            "qpos": np.zeros((length, 3)), "mocap_pos": np.zeros((length, 1, 3)),
+            "mocap_quat": np.zeros((length, 1, 4)), "success": np.asarray(True)})
+    return dataset.Dataset(root)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    return _write_dataset(tmp_path_factory.mktemp("data"))
+
+
+def _fresh(data):
+    return train.new_agent(vla.MODELS["smoke"], data, vla.PROMPT_TOKENS["smoke"], seed=0)
+
+
+CONFIG = train.TrainConfig(steps=6, batch_size=4, peak_lr=1e-3, warmup_steps=1, checkpoint_every=2, log_every=1)
+
+
+def _fixed_loss(agent, data):
+    trainer = train.Trainer(agent, CONFIG)
+    obs, actions, weight = trainer.inputs(next(data.batches(16, agent.horizon, seed=123)))
+    per_step = agent.policy.compute_loss(agent.params, jax.random.key(7), obs, actions)
+    return float(np.sum(per_step * weight) / np.sum(weight))
+
+
+def test_training_lowers_the_loss_and_writes_its_run(data, tmp_path):
+    agent = _fresh(data)
+    config = train.TrainConfig(steps=40, batch_size=8, peak_lr=2e-3, warmup_steps=2, ema_decay=0.0,
+                               checkpoint_every=20, log_every=5)
+    trained = train.train(agent, data, config, tmp_path / "run", progress=False)
+    assert _fixed_loss(trained, data) < 0.7 * _fixed_loss(agent, data)
+    rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == list(range(5, 41, 5)) and all(r["samples_per_s"] > 0 for r in rows)
+    assert (tmp_path / "run" / "loss.png").stat().st_size > 5000
+    loaded = agent_lib.load_agent(tmp_path / "run" / "agent")
+    assert loaded.tokenizer == agent.tokenizer and loaded.policy == agent.policy
+    jax.tree.map(np.testing.assert_array_equal, loaded.params, jax.device_get(trained.params))
+
+
+def test_a_killed_run_resumes_to_identical_parameters(data, tmp_path):
+    straight = train.train(_fresh(data), data, CONFIG, tmp_path / "straight", progress=False)
+
+    def crash(step):
+        if step == 5:  # the last checkpoint is step 4; step 5 is lost
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        train.train(_fresh(data), data, CONFIG, tmp_path / "resumed", on_step=crash, progress=False)
+    assert not (tmp_path / "resumed" / "agent").exists()
+    resumed = train.train(_fresh(data), data, CONFIG, tmp_path / "resumed", progress=False)
+    jax.tree.map(np.testing.assert_array_equal, resumed.params, straight.params)
+    rows = [json.loads(line)["step"] for line in (tmp_path / "resumed" / "metrics.jsonl").read_text().splitlines()]
+    assert rows == [1, 2, 3, 4, 5, 6]  # the lost step's log line was dropped and written again
+    with pytest.raises(ValueError, match="holds a run with other settings \\(train differ"):
+        train.train(_fresh(data), data, train.TrainConfig(steps=7, warmup_steps=1), tmp_path / "resumed")
+
+
+def test_agent_transforms_and_errors(data):
+    agent = _fresh(data)
+    frames = {"agentview": np.zeros((2, RES, RES, 3), np.uint8), "wrist": np.zeros((2, RES, RES, 3), np.uint8)}
+    obs = agent.observation(frames, np.zeros((2, 8)), [TASK.language] * 2)
+    assert set(obs.images) == {"base_0_rgb", "left_wrist_0_rgb"} and obs.tokenized_prompt.shape == (2, 32)
+    actions, clipped = agent.actions(np.full((2, 10, 8), 5.0))
+    assert actions.shape == (2, 10, 7) and actions.max() <= 1 and clipped.all()
+    norm = agent.model_actions(np.zeros((3, 7)))
+    assert norm.shape == (3, 8) and (norm[:, 7] == 0).all()
+    np.testing.assert_allclose(agent.actions(norm[None])[0][0], 0.0, atol=1e-5)  # normalise, then back
+    with pytest.raises(ValueError, match=r"frames\['wrist'\] must be uint8 \[2, 32, 32, 3\]"):
+        agent.observation({**frames, "wrist": np.zeros((2, 64, 64, 3), np.uint8)}, np.zeros((2, 8)), ["x"] * 2)
+    with pytest.raises(ValueError, match="robot_state must be finite"):
+        agent.observation(frames, np.zeros((2, 7)), ["x"] * 2)
+    with pytest.raises(ValueError, match="not in the vocabulary"):
+        agent.observation(frames, np.zeros((2, 8)), ["open the microwave"] * 2)
+    with pytest.raises(ValueError, match="do not match the tokenizer"):
+        agent.with_config(max_token_len=40)
+    with pytest.raises(ValueError, match="not an agent directory"):
+        agent_lib.load_agent(data.root)
+
+
+def test_commands_train_evaluate_and_tables(data, tmp_path, capsys):
+    """The whole path: train, fine-tune with merging, evaluate closed-loop, tables from the results file."""
+    run = tmp_path / "base"
+    assert vla.main(["train", "--smoke", "--data", str(data.root), "--out", str(run)]) == 0
+    merged = tmp_path / "merged"
+    assert vla.main(["train", "--smoke", "--data", str(data.root), "--out", str(merged), "--init", str(run / "agent"),
+                     "--method", "st-merge", "--keep", "0.25"]) == 0
+    readme = tmp_path / "README.md"
+    start, end = markers("vla_libero")
+    readme.write_text(f"intro\n{start}\nold\n{end}\n")
+    assert vla.main(["evaluate", "--smoke", "--agents", str(run / "agent"), "--keeps", "0.25", "--ablation",
+                     "--merge-trained", str(merged / "agent"), "--out", str(tmp_path / "res"),
+                     "--readme", str(readme)]) == 0
+    result = json.loads((tmp_path / "res" / "vla_smoke.json").read_text())
+    names = [r["name"] for r in result["rows"]]
+    assert names == ["baseline", "tome 25%", "st-merge 25%", "+queues 25%", "st-merge 25% (fine-tuned with it)"]
+    for r in result["rows"]:
+        s = r["suites"]["all"]
+        assert s["episodes"] == 2 and 0 <= s["ci95"][0] <= s["rate"] <= s["ci95"][1] <= 1
+        assert r["latency_ms"] > 0 and r["calls"] > 0 and r["invalid_actions"] == 0
+        assert r["tasks"][TASK.name]["episodes"] == 2 and 0 <= r["clipped_share"] <= 1
+    assert [r["tokens_per_camera"] for r in result["rows"]] == [16, 4, 4, 4, 4]
+    assert result["rows"][-1]["trained"] == "st-merge 25%"
+    md = (tmp_path / "res" / "vla_smoke.md").read_text()
+    assert vla.tables(result) in md and vla.tables(result) in readme.read_text()
+    assert "| 32 | 4 | st-merge 25% | no merging |" in md and "+ queue partitioning" in md
+    # the tables come from the results file: regenerated from it alone, they are the same
+    assert vla.main(["tables", "--results", str(tmp_path / "res" / "vla_smoke.json"), "--stem", "again",
+                     "--out", str(tmp_path / "res")]) == 0
+    assert (tmp_path / "res" / "again.md").read_text() == md
+    assert (tmp_path / "res" / "again.png").stat().st_size > 5000
+
+
+def test_evaluation_is_independent_of_batch_companions(data, tmp_path):
+    agent = _fresh(data)
+    env = closed_loop.Env(TASK)
+    with closed_loop.Renderer(env.mj_model, RES) as renderer:
+        seeds = [closed_loop.EVAL_SEED, closed_loop.EVAL_SEED + 1]
+        both = closed_loop.run_episodes(agent, env, renderer, seeds, replan=5)
+        alone = closed_loop.run_episodes(agent, env, renderer, seeds[1:], replan=5)
+        with pytest.raises(ValueError, match="replan must be in \\[1, 10\\]"):
+            closed_loop.run_episodes(agent, env, renderer, seeds, replan=11)
+    assert both["length"][1] == alone["length"][0] and both["success"][1] == alone["success"][0]
+
+
+def test_bad_command_lines_exit_with_a_message(data, tmp_path):
+    for argv, message in [
+        (["train", "--data", str(tmp_path), "--out", str(tmp_path / "r")], "--data: "),
+        (["train", "--data", str(data.root), "--out", str(tmp_path / "r"), "--method", "tome"], "go together"),
+        (["train", "--data", str(data.root), "--out", str(tmp_path / "r"), "--init", str(tmp_path)], "not an agent"),
+        (["evaluate", "--agents", str(tmp_path)], "not an agent directory"),
+        (["tables", "--results", str(tmp_path / "none.json")], "does not exist"),
+    ]:
+        with pytest.raises(SystemExit) as e:
+            vla.main(argv)
+        assert e.value.code != 0
