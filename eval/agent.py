@@ -168,3 +168,42 @@ def load_agent(path: str | pathlib.Path, **overrides) -> Agent:
     return Agent(policy, params, Tokenizer.from_dict(meta["tokenizer"]),
                  Quantiles.from_dict(meta["state_stats"], STATE_DIM),
                  Quantiles.from_dict(meta["action_stats"], ACTION_DIM), meta["num_steps"])
+
+
+class AgentPolicy:
+    """An agent served to openpi's LIBERO client (`openpi_patch.serve.PolicyServer`): one request is what
+    openpi's `examples/libero/main.py` sends, {"observation/image", "observation/wrist_image": uint8
+    [R, R, 3] at the agent's resolution, "observation/state": [8], "prompt": str}; the answer is
+    {"actions": [horizon, 7]} in the environment's action space. Each call draws fresh noise."""
+
+    KEYS = ("observation/image", "observation/wrist_image", "observation/state", "prompt")
+
+    def __init__(self, agent: Agent, seed: int = 0):
+        self.agent, self._rng, self._calls = agent, jax.random.key(seed), 0
+
+    @property
+    def metadata(self) -> dict:
+        c = self.agent.policy.config
+        return {"policy": "eval.agent", "resolution": self.agent.resolution, "action_horizon": c.action_horizon,
+                "tokens_per_camera": c.tokens_per_camera, "schedule": c.schedule.to_dict()}
+
+    def example(self) -> dict:
+        r = self.agent.resolution
+        return {"observation/image": np.zeros((r, r, 3), np.uint8), "observation/wrist_image":
+                np.zeros((r, r, 3), np.uint8), "observation/state": np.zeros(STATE_DIM, np.float32),
+                "prompt": self.agent.tokenizer.task_words[0]}
+
+    def infer(self, request: Mapping) -> dict:
+        if not isinstance(request, Mapping) or set(request) != set(self.KEYS):
+            got = sorted(request) if isinstance(request, Mapping) else type(request).__name__
+            raise ValueError(f"a request must have exactly the keys {list(self.KEYS)}, got {got}")
+        prompt = request["prompt"]
+        if not isinstance(prompt, str):
+            raise ValueError(f"'prompt' must be a str, got {type(prompt).__name__}")
+        frames = {"agentview": np.asarray(request["observation/image"])[None],
+                  "wrist": np.asarray(request["observation/wrist_image"])[None]}
+        obs = self.agent.observation(frames, np.asarray(request["observation/state"])[None], [prompt])
+        rng = jax.random.fold_in(self._rng, self._calls)
+        self._calls += 1
+        actions, _ = self.agent.actions(self.agent.sample(rng, obs))
+        return {"actions": actions[0]}

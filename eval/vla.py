@@ -224,6 +224,94 @@ def tables_command(args: argparse.Namespace) -> int:
     return 0
 
 
+# -- through openpi's client ----------------------------------------------------------------------------------
+def client_episode(client, env, renderer, seed: int, replan: int) -> dict:
+    """One episode driven through openpi's `WebsocketClientPolicy`, as openpi's LIBERO example: ask for a chunk
+    when the plan is empty, execute its first `replan` actions. Returns success, length, round-trip ms."""
+    import collections
+
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from eval.env import openpi_observation
+    from eval.experts import episode_keys
+
+    state = env.reset(episode_keys(env.task.name, [seed])[0])
+    plan, round_trip, server_ms = collections.deque(), [], []
+    while not bool(state.done[0]):
+        if not plan:
+            frames = renderer.render_state(jax.device_get(state))
+            (request,) = openpi_observation(frames, np.asarray(env.robot_state(state)), env.task.language)
+            start = time.perf_counter()
+            answer = client.infer(request)
+            round_trip.append((time.perf_counter() - start) * 1e3)
+            server_ms.append(answer["server_timing"]["infer_ms"])
+            plan.extend(answer["actions"][:replan])
+        state = env.step(state, jnp.asarray(plan.popleft())[None])
+    return {"success": bool(state.success[0]), "length": int(state.t[0]), "round_trip_ms": round_trip,
+            "server_infer_ms": server_ms}
+
+
+def client_command(args: argparse.Namespace) -> int:
+    import statistics
+    import threading
+
+    import numpy as np
+
+    from eval.render import Renderer
+    from openpi_patch.serve import PolicyServer
+
+    try:
+        from openpi_client import websocket_client_policy
+    except ImportError:
+        raise SystemExit("the client run needs openpi's client: pip install --no-deps openpi-client") from None
+    agent = agent_lib.load_agent(args.agent)
+    if args.method:
+        agent = agent.with_config(schedule=merge_schedule(args.method, args.keep, agent.policy.config.grid))
+    server = PolicyServer(agent_lib.AgentPolicy(agent), host="127.0.0.1", port=0)
+    started = threading.Event()
+    threading.Thread(target=server.serve_forever_started, args=(started,), daemon=True).start()
+    if not started.wait(timeout=600):
+        raise SystemExit("the policy server did not start within 10 min")
+    client = websocket_client_policy.WebsocketClientPolicy(host="127.0.0.1", port=server.port)
+    tasks = [t for t in scenes.covered_tasks() if t.suite in args.suites][:args.tasks]
+    episodes, start = [], time.perf_counter()
+    for task in tasks:
+        env = closed_loop.Env(task)
+        with Renderer(env.mj_model, agent.resolution) as renderer:
+            for i in range(args.episodes):
+                out = client_episode(client, env, renderer, closed_loop.EVAL_SEED + i, args.replan)
+                episodes.append({"task": task.name, **out})
+                print(f"{task.name} seed {closed_loop.EVAL_SEED + i}: success {out['success']}, {out['length']} steps")
+    state = env.reset(closed_loop.episode_keys(env.task.name, [closed_loop.EVAL_SEED])[0])
+    with Renderer(env.mj_model, agent.resolution) as renderer:
+        obs = agent.observation(renderer.render_state(state), np.asarray(env.robot_state(state)), [env.task.language])
+    in_process = closed_loop.latency_ms(agent, obs, args.repeats)
+    trips = [ms for e in episodes for ms in e["round_trip_ms"][1:]]  # the first call of a connection warms up
+    served = [ms for e in episodes for ms in e["server_infer_ms"][1:]]
+    result = {"agent": str(args.agent), "schedule": describe_schedule(agent.policy.config),
+              "resolution": agent.resolution, "episodes": episodes, "replan": args.replan,
+              "successes": sum(e["success"] for e in episodes), "count": len(episodes),
+              "round_trip_ms": statistics.median(trips), "server_infer_ms": statistics.median(served),
+              "in_process_ms": in_process, "seconds": time.perf_counter() - start, "machine": machine_info()}
+    table = ("| policy | px | episodes | success | in-process ms/call | server infer ms | client round trip ms |\n"
+             "|---|---|---|---|---|---|---|\n"
+             f"| {result['schedule']} | {agent.resolution} | {result['count']} | {result['successes']}/{result['count']} | "
+             f"{in_process:.1f} | {result['server_infer_ms']:.1f} | {result['round_trip_ms']:.1f} |\n\n"
+             f"openpi-client's `WebsocketClientPolicy` against `openpi_patch.serve` on localhost, batch 1, "
+             f"{args.replan} actions executed per call; medians over {len(trips)} calls (each connection's first left "
+             f"out); in-process: median of {args.repeats} calls of the same agent. Took {result['seconds']:.0f} s.\n")
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"{args.stem}.json").write_text(json.dumps(result, indent=1))
+    (out / f"{args.stem}.md").write_text(table)
+    if args.readme:
+        replace_block(args.readme, "vla_client", table)
+    print(table)
+    return 0
+
+
 def _positive(name):
     def parse(text):
         value = int(text)
@@ -285,6 +373,20 @@ def parser() -> argparse.ArgumentParser:
     e.add_argument("--smoke", action="store_true", help="one task, two episodes, three timed calls (CI)")
     e.set_defaults(run=evaluate_command)
 
+    c = sub.add_parser("client", help="episodes through the websocket server with openpi's real client")
+    c.add_argument("--agent", required=True, help="agent directory")
+    c.add_argument("--method", choices=METHODS, help="serve it with this merge method (needs --keep)")
+    c.add_argument("--keep", type=_fraction)
+    c.add_argument("--suites", nargs="+", choices=scenes.COVERED_SUITES, default=["libero_spatial"])
+    c.add_argument("--tasks", type=_positive("--tasks"), default=1, help="the first N covered tasks")
+    c.add_argument("--episodes", type=_positive("--episodes"), default=5, help="episodes per task")
+    c.add_argument("--replan", type=_positive("--replan"), default=REPLAN_STEPS)
+    c.add_argument("--repeats", type=_positive("--repeats"), default=20, help="timed in-process calls")
+    c.add_argument("--out", default="results")
+    c.add_argument("--stem", default="vla_client")
+    c.add_argument("--readme", type=pathlib.Path, help="README whose vla_client block to refresh")
+    c.set_defaults(run=client_command)
+
     r = sub.add_parser("tables", help="the tables and the plot again, from a results file")
     r.add_argument("--results", required=True, help="results JSON written by evaluate")
     r.add_argument("--out", default="results")
@@ -316,6 +418,11 @@ def main(argv=None) -> int:
         for path in [*args.agents, *args.merge_trained]:
             if not (pathlib.Path(path) / "agent.json").is_file():
                 p.error(f"{path} is not an agent directory (no agent.json)")
+    if args.command == "client":
+        if (args.method is None) != (args.keep is None):
+            p.error("--method and --keep go together")
+        if not (pathlib.Path(args.agent) / "agent.json").is_file():
+            p.error(f"{args.agent} is not an agent directory (no agent.json)")
     if args.command == "tables" and not pathlib.Path(args.results).is_file():
         p.error(f"--results {args.results} does not exist")
     return args.run(args)

@@ -85,6 +85,10 @@ class PolicyServer:
     def serve_forever(self) -> None:
         asyncio.run(self.run())
 
+    def serve_forever_started(self, started) -> None:
+        """`serve_forever` that sets the threading Event `started` once listening (for a server thread)."""
+        asyncio.run(self.run(started))
+
     async def run(self, started=None) -> None:
         """Warm up, then serve until cancelled; `started.set()` (an asyncio or threading Event) once listening."""
         ms = self.warm_up()

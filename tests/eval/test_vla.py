@@ -158,3 +158,27 @@ def test_bad_command_lines_exit_with_a_message(data, tmp_path):
         with pytest.raises(SystemExit) as e:
             vla.main(argv)
         assert e.value.code != 0
+
+
+def test_served_agent_through_openpi_client(data, tmp_path):
+    pytest.importorskip("openpi_client")
+    run = tmp_path / "base"
+    train.train(_fresh(data), data, train.TrainConfig(steps=2, batch_size=2, warmup_steps=1), run, progress=False)
+    assert vla.main(["client", "--agent", str(run / "agent"), "--episodes", "1", "--repeats", "2",
+                     "--out", str(tmp_path / "res")]) == 0
+    result = json.loads((tmp_path / "res" / "vla_client.json").read_text())
+    (episode,) = result["episodes"]
+    assert episode["length"] == 220 and len(episode["round_trip_ms"]) == 44  # a 220-step episode, 5 steps per call
+    assert result["round_trip_ms"] >= result["server_infer_ms"] > 0 and result["in_process_ms"] > 0
+
+
+def test_agent_policy_answers_openpi_requests_and_rejects_bad_ones(data):
+    policy = agent_lib.AgentPolicy(_fresh(data))
+    answer = policy.infer({**policy.example(), "prompt": TASK.language})
+    assert answer["actions"].shape == (10, 7) and np.abs(answer["actions"]).max() <= 1
+    with pytest.raises(ValueError, match="exactly the keys"):
+        policy.infer({"observation/image": np.zeros((32, 32, 3), np.uint8)})
+    with pytest.raises(ValueError, match="must be uint8 \\[1, 32, 32, 3\\]"):
+        policy.infer({**policy.example(), "observation/image": np.zeros((224, 224, 3), np.uint8)})
+    with pytest.raises(ValueError, match="'prompt' must be a str"):
+        policy.infer({**policy.example(), "prompt": 3})
