@@ -47,7 +47,10 @@ MODELS = {
     "paper": pi05.Pi05Config(action_dim=32, action_horizon=10),  # openpi's pi05_libero
 }
 PROMPT_TOKENS = {"cpu": 32, "smoke": 32, "paper": 200}
-LADDERS = {"cpu": (32, 64, 128), "smoke": (32,), "paper": (224, 512, 1024)}
+# Resolution ladders (px -> the share of each camera's tokens the merge methods keep there by default): the
+# merge ratio grows with the resolution, as in the paper (speed-ups 1.7x / 3.1x / 8.3x at 224 / 512 / 1024).
+LADDERS = {"cpu": {32: 0.5, 64: 0.25, 128: 0.1}, "paper": {224: 0.5, 512: 0.25, 1024: 0.1}}
+DEFAULT_KEEP = {res: keep for ladder in LADDERS.values() for res, keep in ladder.items()}
 REPLAN_STEPS = 5  # openpi's LIBERO example executes 5 of the 10 predicted actions, then asks again
 
 
@@ -76,8 +79,8 @@ def train_command(args: argparse.Namespace) -> int:
         agent = train_lib.new_agent(MODELS[args.model], data, PROMPT_TOKENS[args.model], seed=args.seed)
     if args.method:
         agent = agent.with_config(schedule=merge_schedule(args.method, args.keep, agent.policy.config.grid))
-    config_line = agent.policy.config
-    print(f"training {args.out}: {len(data)} episodes at {res} px, {config_line.tokens_per_camera} tokens per camera, "
+    print(f"training {args.out}: {len(data)} episodes at {res} px, {agent.policy.config.tokens_per_camera} tokens "
+          "per camera, "
           f"{config.steps} steps of {config.batch_size}")
     train_lib.train(agent, data, config, args.out, init=str(pathlib.Path(args.init).resolve()) if args.init else None)
     print(f"agent: {pathlib.Path(args.out) / 'agent'}; curve: {pathlib.Path(args.out) / 'loss.png'}")
@@ -109,13 +112,14 @@ def entries(agents: list[agent_lib.Agent], keeps: list[float], methods: list[str
 
 
 def describe_schedule(config: pi05.Pi05Config) -> str:
-    """"st-merge 10%"-style name of a config's schedule, from its first step's config."""
+    """"st-merge 10%"-style name of a config's schedule: ST-Merge has a prior, ToMe alternates along rows
+    only, the ablation's "+queues" partitions without a prior; the share is of each camera's tokens."""
     steps = config.schedule.steps
     if not steps:
         return "no merging"
-    grid_tokens = config.grid[1] * config.grid[2]
-    method = "tome" if steps[0].config.stride == (1, 1, 2) else "st-merge"
-    return f"{method} {config.tokens_per_camera / grid_tokens:.0%}"
+    first = steps[0].config
+    method = "st-merge" if first.sigma is not None else "tome" if first.stride[1] == 1 else "+queues"
+    return f"{method} {config.tokens_per_camera / (config.grid[1] * config.grid[2]):.0%}"
 
 
 STAGES = (("baseline", "baseline"), ("tome", "ToMe only"), ("+queues", "+ queue partitioning"),
@@ -192,7 +196,13 @@ def write_outputs(result: dict, out: pathlib.Path, stem: str, readme: pathlib.Pa
 def evaluate_command(args: argparse.Namespace) -> int:
     agents = [agent_lib.load_agent(a) for a in args.agents]
     merge_trained = [agent_lib.load_agent(a) for a in args.merge_trained]
-    keeps = args.keeps if len(args.keeps) == len(agents) else args.keeps * len(agents)
+    if args.keeps is None:
+        off = [a.resolution for a in agents if a.resolution not in DEFAULT_KEEP]
+        if off:
+            raise SystemExit(f"agents at {off} px are on no ladder ({sorted(DEFAULT_KEEP)} px): give --keeps")
+        keeps = [DEFAULT_KEEP[a.resolution] for a in agents]
+    else:
+        keeps = args.keeps if len(args.keeps) == len(agents) else args.keeps * len(agents)
     if len(keeps) != len(agents):
         raise SystemExit(f"--keeps needs one value, or one per agent ({len(agents)}), got {args.keeps}")
     resolutions = [a.resolution for a in agents]
@@ -225,9 +235,10 @@ def tables_command(args: argparse.Namespace) -> int:
 
 
 # -- through openpi's client ----------------------------------------------------------------------------------
-def client_episode(client, env, renderer, seed: int, replan: int) -> dict:
+def client_episode(client, env, renderer, seed: int, replan: int, max_steps: int | None = None) -> dict:
     """One episode driven through openpi's `WebsocketClientPolicy`, as openpi's LIBERO example: ask for a chunk
-    when the plan is empty, execute its first `replan` actions. Returns success, length, round-trip ms."""
+    when the plan is empty, execute its first `replan` actions; until success or the step limit (the
+    suite's, or `max_steps`). Returns success, length, round-trip ms."""
     import collections
 
     import jax
@@ -239,7 +250,8 @@ def client_episode(client, env, renderer, seed: int, replan: int) -> dict:
 
     state = env.reset(episode_keys(env.task.name, [seed])[0])
     plan, round_trip, server_ms = collections.deque(), [], []
-    while not bool(state.done[0]):
+    limit = env.max_steps if max_steps is None else min(max_steps, env.max_steps)
+    while not bool(state.done[0]) and int(state.t[0]) < limit:
         if not plan:
             frames = renderer.render_state(jax.device_get(state))
             (request,) = openpi_observation(frames, np.asarray(env.robot_state(state)), env.task.language)
@@ -281,7 +293,7 @@ def client_command(args: argparse.Namespace) -> int:
         env = closed_loop.Env(task)
         with Renderer(env.mj_model, agent.resolution) as renderer:
             for i in range(args.episodes):
-                out = client_episode(client, env, renderer, closed_loop.EVAL_SEED + i, args.replan)
+                out = client_episode(client, env, renderer, closed_loop.EVAL_SEED + i, args.replan, args.max_steps)
                 episodes.append({"task": task.name, **out})
                 print(f"{task.name} seed {closed_loop.EVAL_SEED + i}: success {out['success']}, {out['length']} steps")
     state = env.reset(closed_loop.episode_keys(env.task.name, [closed_loop.EVAL_SEED])[0])
@@ -292,14 +304,17 @@ def client_command(args: argparse.Namespace) -> int:
     served = [ms for e in episodes for ms in e["server_infer_ms"][1:]]
     result = {"agent": str(args.agent), "schedule": describe_schedule(agent.policy.config),
               "resolution": agent.resolution, "episodes": episodes, "replan": args.replan,
+              "max_steps": args.max_steps,
               "successes": sum(e["success"] for e in episodes), "count": len(episodes),
               "round_trip_ms": statistics.median(trips), "server_infer_ms": statistics.median(served),
               "in_process_ms": in_process, "seconds": time.perf_counter() - start, "machine": machine_info()}
+    cut = f"episodes cut at {args.max_steps} steps, " if args.max_steps else ""
     table = ("| policy | px | episodes | success | in-process ms/call | server infer ms | client round trip ms |\n"
              "|---|---|---|---|---|---|---|\n"
-             f"| {result['schedule']} | {agent.resolution} | {result['count']} | {result['successes']}/{result['count']} | "
-             f"{in_process:.1f} | {result['server_infer_ms']:.1f} | {result['round_trip_ms']:.1f} |\n\n"
-             f"openpi-client's `WebsocketClientPolicy` against `openpi_patch.serve` on localhost, batch 1, "
+             f"| {result['schedule']} | {agent.resolution} | {result['count']} | "
+             f"{result['successes']}/{result['count']} | {in_process:.1f} | {result['server_infer_ms']:.1f} | "
+             f"{result['round_trip_ms']:.1f} |\n\n"
+             f"openpi-client's `WebsocketClientPolicy` against `openpi_patch.serve` on localhost, batch 1, {cut}"
              f"{args.replan} actions executed per call; medians over {len(trips)} calls (each connection's first left "
              f"out); in-process: median of {args.repeats} calls of the same agent. Took {result['seconds']:.0f} s.\n")
     out = pathlib.Path(args.out)
@@ -351,8 +366,9 @@ def parser() -> argparse.ArgumentParser:
 
     e = sub.add_parser("evaluate", help="closed-loop success and latency: baseline, ToMe, ST-Merge per resolution")
     e.add_argument("--agents", nargs="+", default=[], help="agent directories, one per resolution")
-    e.add_argument("--keeps", type=_fraction, nargs="+", default=[0.5, 0.25, 0.1],
-                   help="share of each camera's tokens the merge methods keep: one, or one per agent")
+    e.add_argument("--keeps", type=_fraction, nargs="+",
+                   help="share of each camera's tokens the merge methods keep: one, or one per agent "
+                        "(default: the ladder's, LADDERS)")
     e.add_argument("--methods", nargs="*", choices=METHODS, default=list(METHODS))
     e.add_argument("--ablation", action="store_true", help="add the ablation's +queues stage at the top resolution")
     e.add_argument("--merge-trained", nargs="*", default=[], help="agents fine-tuned with merging (own schedule)")
@@ -381,6 +397,7 @@ def parser() -> argparse.ArgumentParser:
     c.add_argument("--tasks", type=_positive("--tasks"), default=1, help="the first N covered tasks")
     c.add_argument("--episodes", type=_positive("--episodes"), default=5, help="episodes per task")
     c.add_argument("--replan", type=_positive("--replan"), default=REPLAN_STEPS)
+    c.add_argument("--max-steps", type=_positive("--max-steps"), help="end episodes after this many steps")
     c.add_argument("--repeats", type=_positive("--repeats"), default=20, help="timed in-process calls")
     c.add_argument("--out", default="results")
     c.add_argument("--stem", default="vla_client")

@@ -164,11 +164,11 @@ def test_served_agent_through_openpi_client(data, tmp_path):
     pytest.importorskip("openpi_client")
     run = tmp_path / "base"
     train.train(_fresh(data), data, train.TrainConfig(steps=2, batch_size=2, warmup_steps=1), run, progress=False)
-    assert vla.main(["client", "--agent", str(run / "agent"), "--episodes", "1", "--repeats", "2",
-                     "--out", str(tmp_path / "res")]) == 0
+    assert vla.main(["client", "--agent", str(run / "agent"), "--episodes", "1", "--repeats", "2", "--max-steps",
+                     "23", "--out", str(tmp_path / "res")]) == 0
     result = json.loads((tmp_path / "res" / "vla_client.json").read_text())
     (episode,) = result["episodes"]
-    assert episode["length"] == 220 and len(episode["round_trip_ms"]) == 44  # a 220-step episode, 5 steps per call
+    assert episode["length"] == 23 and len(episode["round_trip_ms"]) == 5  # 5 actions per call
     assert result["round_trip_ms"] >= result["server_infer_ms"] > 0 and result["in_process_ms"] > 0
 
 
