@@ -9,7 +9,8 @@ learns it), and images get a random shift of a few pixels (openpi crops and rota
 A run lives in one directory:
   run.json            what the run is (configs, data, initial agent); a rerun must match it
   checkpoints/<step>  orbax checkpoints of params, optimiser state and average (the last few)
-  metrics.jsonl       step, loss, learning rate, gradient norm, samples/s, every `log_every` steps
+  metrics.jsonl       step, loss, learning rate, gradient norm, samples/s, training time so far (s), every
+                      `log_every` steps
   loss.png            the training curve
   agent/              the finished agent (`eval.agent`)
 A run that is killed continues from its last checkpoint when started again and ends with the same
@@ -22,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import pathlib
+import shutil
 import time
 from collections.abc import Callable
 
@@ -202,6 +204,7 @@ def train(agent: Agent, data: Dataset, config: TrainConfig, workdir: str | pathl
         base_rng, schedule = jax.random.key(config.seed), config.schedule()
         bar = tqdm(total=config.steps, initial=start, desc="train", unit="step", disable=not progress)
         tick, done_since = time.perf_counter(), 0
+        elapsed = rows[-1]["elapsed_s"] if rows else 0.0  # wall time of the steps kept, across restarts
         with bar, metrics_path.open("a") as log:
             for step in range(start + 1, config.steps + 1):
                 obs, actions, weight = trainer.inputs(next(batches))
@@ -209,14 +212,17 @@ def train(agent: Agent, data: Dataset, config: TrainConfig, workdir: str | pathl
                 done_since += 1
                 if step % config.log_every == 0 or step == config.steps:
                     out = jax.device_get(out)
-                    rate = done_since * config.batch_size / (time.perf_counter() - tick)
+                    seconds = time.perf_counter() - tick
+                    elapsed += seconds
                     row = {"step": step, "loss": float(out["loss"]), "grad_norm": float(out["grad_norm"]),
-                           "lr": float(schedule(step - 1)), "samples_per_s": rate}
+                           "lr": float(schedule(step - 1)), "samples_per_s": done_since * config.batch_size / seconds,
+                           "elapsed_s": elapsed}
                     log.write(json.dumps(row) + "\n")
                     log.flush()
                     rows.append(row)
-                    bar.set_postfix(loss=f"{row['loss']:.4f}", samples_s=f"{rate:.0f}")
+                    bar.set_postfix(loss=f"{row['loss']:.4f}", samples_s=f"{row['samples_per_s']:.0f}")
                     tick, done_since = time.perf_counter(), 0
+        elapsed = rows[-1]["elapsed_s"] if rows else 0.0  # wall time of the steps kept, across restarts
                 bar.update()
                 if step % config.checkpoint_every == 0 or step == config.steps:
                     manager.save(step, args=ocp.args.StandardSave(state))
@@ -225,5 +231,8 @@ def train(agent: Agent, data: Dataset, config: TrainConfig, workdir: str | pathl
     if rows:
         plots.training_curve(rows, workdir / "loss.png", title=f"training {workdir.name}")
     finished = dataclasses.replace(agent, params=jax.device_get(state["ema"]))
-    finished.save(final)
+    staging = workdir / ".agent.tmp"  # written whole, then renamed: a run killed while saving saves again
+    shutil.rmtree(staging, ignore_errors=True)
+    finished.save(staging)
+    staging.rename(final)
     return finished
