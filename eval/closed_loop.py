@@ -42,7 +42,8 @@ def policy_noise(agent: Agent, keys: jax.Array, call: int) -> jax.Array:
 def run_episodes(agent: Agent, env: Env, renderer: Renderer, seeds: list[int], replan: int,
                  max_steps: int | None = None) -> dict:
     """Episodes of the given seeds, all in one batch, each until success or the suite's step limit (or
-    `max_steps`, if smaller: a shorter budget for quick checks). Returns per-episode success [B], length [B] and the
+    `max_steps`, if smaller: a shorter budget for quick checks). Returns per-episode success [B], length [B], final
+    robot state [B, 8] and the
     policy calls' count, wall milliseconds each (batched), the executed action entries of live
     episodes and how many of them were clipped, and the invalid actions (none, as the agent clips)."""
     if renderer.resolution != agent.resolution:
@@ -69,8 +70,10 @@ def run_episodes(agent: Agent, env: Env, renderer: Renderer, seeds: list[int], r
         for k in range(min(replan, limit - call * replan)):
             state = env.step(state, jnp.asarray(actions[:, k]))
         call += 1
+    robot_state = np.asarray(env.robot_state(state))
     state = jax.device_get(state)  # success counts only what happened within the limit
-    return {"success": np.asarray(state.success), "length": np.asarray(state.t), "calls": call,
+    return {"success": np.asarray(state.success), "length": np.asarray(state.t), "robot_state": robot_state,
+            "calls": call,
             "call_ms": call_ms, "clipped": clipped, "action_entries": executed,
             "invalid_actions": int(np.sum(state.invalid_actions))}
 

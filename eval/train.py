@@ -222,7 +222,6 @@ def train(agent: Agent, data: Dataset, config: TrainConfig, workdir: str | pathl
                     rows.append(row)
                     bar.set_postfix(loss=f"{row['loss']:.4f}", samples_s=f"{row['samples_per_s']:.0f}")
                     tick, done_since = time.perf_counter(), 0
-        elapsed = rows[-1]["elapsed_s"] if rows else 0.0  # wall time of the steps kept, across restarts
                 bar.update()
                 if step % config.checkpoint_every == 0 or step == config.steps:
                     manager.save(step, args=ocp.args.StandardSave(state))

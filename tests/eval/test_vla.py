@@ -140,11 +140,16 @@ def test_evaluation_is_independent_of_batch_companions(data, tmp_path):
     env = closed_loop.Env(TASK)
     with closed_loop.Renderer(env.mj_model, RES) as renderer:
         seeds = [closed_loop.EVAL_SEED, closed_loop.EVAL_SEED + 1]
-        both = closed_loop.run_episodes(agent, env, renderer, seeds, replan=5)
-        alone = closed_loop.run_episodes(agent, env, renderer, seeds[1:], replan=5)
+        both = closed_loop.run_episodes(agent, env, renderer, seeds, replan=5, max_steps=23)
+        alone = closed_loop.run_episodes(agent, env, renderer, seeds[1:], replan=5, max_steps=23)
         with pytest.raises(ValueError, match="replan must be in \\[1, 10\\]"):
             closed_loop.run_episodes(agent, env, renderer, seeds, replan=11)
+        with pytest.raises(ValueError, match="max_steps must be in \\[1, 220\\]"):
+            closed_loop.run_episodes(agent, env, renderer, seeds, replan=5, max_steps=221)
+    assert both["calls"] == 5 and (both["length"] == 23).all()  # cut at 23 steps: the last call executes 3
     assert both["length"][1] == alone["length"][0] and both["success"][1] == alone["success"][0]
+    # the same episode sees the same frames and noise whatever its companions: it ends in the same state
+    np.testing.assert_allclose(both["robot_state"][1], alone["robot_state"][0], atol=1e-5)
 
 
 def test_bad_command_lines_exit_with_a_message(data, tmp_path):
