@@ -28,7 +28,7 @@ from eval.env import Env
 from eval.experts import episode_keys
 from eval.render import Renderer
 from eval.report import wilson
-from eval.timing import time_call
+from eval.timing import time_interleaved
 
 EVAL_SEED = 100_000  # first evaluation seed; the demonstrations use 0, 1, 2, ...
 
@@ -42,10 +42,11 @@ def policy_noise(agent: Agent, keys: jax.Array, call: int) -> jax.Array:
 def run_episodes(agent: Agent, env: Env, renderer: Renderer, seeds: list[int], replan: int,
                  max_steps: int | None = None) -> dict:
     """Episodes of the given seeds, all in one batch, each until success or the suite's step limit (or
-    `max_steps`, if smaller: a shorter budget for quick checks). Returns per-episode success [B], length [B], final
-    robot state [B, 8] and the
-    policy calls' count, wall milliseconds each (batched), the executed action entries of live
-    episodes and how many of them were clipped, and the invalid actions (none, as the agent clips)."""
+    `max_steps`, if smaller: a shorter budget for quick checks).
+
+    Returns per-episode success [B], length [B] and final robot state [B, 8]; the policy calls' count
+    and wall milliseconds each (batched); the executed action entries of live episodes and how many
+    of them were clipped; the invalid actions (none, as the agent clips)."""
     if renderer.resolution != agent.resolution:
         raise ValueError(f"the renderer draws {renderer.resolution} px but the agent sees {agent.resolution} px")
     if not 1 <= replan <= agent.horizon:
@@ -60,21 +61,21 @@ def run_episodes(agent: Agent, env: Env, renderer: Renderer, seeds: list[int], r
     while not bool(np.all(state.done)) and call * replan < limit:
         frames = renderer.render_state(jax.device_get(state))
         obs = agent.observation(frames, np.asarray(env.robot_state(state)), prompts)
+        noise = policy_noise(agent, run_keys, call)
         start = time.perf_counter()
-        chunk = jax.block_until_ready(agent.sample(run_keys[0], obs, noise=policy_noise(agent, run_keys, call)))
+        chunk = jax.block_until_ready(agent.sample(run_keys[0], obs, noise=noise))
         call_ms.append((time.perf_counter() - start) * 1e3)
         actions, was_clipped = agent.actions(chunk)
-        live = ~np.asarray(state.done)
-        clipped += int(was_clipped[live, :min(replan, limit - call * replan)].sum())
-        executed += int(live.sum()) * min(replan, limit - call * replan) * was_clipped.shape[-1]
-        for k in range(min(replan, limit - call * replan)):
+        live, n = ~np.asarray(state.done), min(replan, limit - call * replan)
+        clipped += int(was_clipped[live, :n].sum())
+        executed += int(live.sum()) * n * was_clipped.shape[-1]
+        for k in range(n):
             state = env.step(state, jnp.asarray(actions[:, k]))
         call += 1
     robot_state = np.asarray(env.robot_state(state))
     state = jax.device_get(state)  # success counts only what happened within the limit
     return {"success": np.asarray(state.success), "length": np.asarray(state.t), "robot_state": robot_state,
-            "calls": call,
-            "call_ms": call_ms, "clipped": clipped, "action_entries": executed,
+            "calls": call, "call_ms": call_ms, "clipped": clipped, "action_entries": executed,
             "invalid_actions": int(np.sum(state.invalid_actions))}
 
 
@@ -89,28 +90,27 @@ class Entry:
 
 def suite_summary(tasks: dict[str, dict]) -> dict:
     """Per suite and over all: successes, episodes, rate, 95% Wilson interval."""
-    by_suite: dict[str, list[int]] = {}
-    for result in tasks.values():
-        s, n = by_suite.setdefault(result["suite"], [0, 0]), result
-        s[0], s[1] = s[0] + n["successes"], s[1] + n["episodes"]
-    out = {suite: {"successes": s, "episodes": n, "rate": s / n, "ci95": wilson(s, n)}
-           for suite, (s, n) in sorted(by_suite.items())}
-    s, n = sum(v["successes"] for v in out.values()), sum(v["episodes"] for v in out.values())
-    out["all"] = {"successes": s, "episodes": n, "rate": s / n, "ci95": wilson(s, n)}
+    def summary(results):
+        s, n = sum(r["successes"] for r in results), sum(r["episodes"] for r in results)
+        return {"successes": s, "episodes": n, "rate": s / n, "ci95": wilson(s, n)}
+
+    suites = sorted({r["suite"] for r in tasks.values()})
+    out = {suite: summary([r for r in tasks.values() if r["suite"] == suite]) for suite in suites}
+    out["all"] = summary(list(tasks.values()))
     return out
 
 
-def latency_ms(agent: Agent, obs, repeats: int) -> float:
-    """Median milliseconds of one policy call on `obs` (compiled first)."""
+def latencies_ms(calls: list[tuple[Agent, object]], repeats: int) -> list[float]:
+    """Batch-1 milliseconds per policy call of each (agent, observation), timed interleaved."""
     rng = jax.random.key(0)
-    return time_call(lambda o: agent.sample(rng, o), obs, repeats=repeats)
+    return time_interleaved([lambda a=a, o=o: a.sample(rng, o) for a, o in calls], repeats)
 
 
 def evaluate(entries: list[Entry], tasks: list[Task], episodes: int, replan: int, repeats: int,
              batch: int | None = None, max_steps: int | None = None, progress: bool = True) -> list[dict]:
     """Every entry on `episodes` episodes of every task (seeds EVAL_SEED, EVAL_SEED + 1, ...), `batch` at a
     time (default: all of a task's episodes at once); then each entry's latency at batch 1, all entries
-    timed in this run. Returns one result dict per entry (see `eval.vla` for the tables)."""
+    timed in this run, interleaved. Returns one result dict per entry (see `eval.vla` for the tables)."""
     if not entries or not tasks or episodes < 1 or repeats < 1:
         raise ValueError(f"need entries, tasks, episodes >= 1 and repeats >= 1; got {len(entries)}, {len(tasks)}, "
                          f"{episodes}, {repeats}")
@@ -147,14 +147,14 @@ def evaluate(entries: list[Entry], tasks: list[Task], episodes: int, replan: int
                         state = env.reset(episode_keys(task.name, seeds[:1])[0])
                         frames = renderer.render_state(jax.device_get(state))
                         samples[res] = (frames, np.asarray(env.robot_state(state)), [task.language])
+    calls = [(e.agent, e.agent.observation(*samples[e.agent.resolution])) for e in entries]
     rows = []
-    for entry, result in zip(entries, results):
+    for entry, result, ms in zip(entries, results, latencies_ms(calls, repeats)):
         agent, c = entry.agent, entry.agent.policy.config
-        obs = agent.observation(*samples[agent.resolution])
         rows.append({
             "name": entry.name, "trained": entry.trained, "resolution": agent.resolution,
             "tokens_per_camera": c.tokens_per_camera, "schedule": c.schedule.to_dict(),
-            "gflops": c.flops(agent.num_steps)["total"] / 1e9, "latency_ms": latency_ms(agent, obs, repeats),
+            "gflops": c.flops(agent.num_steps)["total"] / 1e9, "latency_ms": ms,
             "loop_ms_per_call": float(np.median(result["call_ms"])), "calls": result["calls"],
             "seconds": result["seconds"], "clipped_share": result["clipped"] / max(result["action_entries"], 1),
             "invalid_actions": result["invalid_actions"], "tasks": result["tasks"],

@@ -15,17 +15,30 @@ tokens per camera) is the paper's, for a GPU. The CPU ladder keeps the token cou
 
 from __future__ import annotations
 
+# isort: off
+import eval  # noqa: F401  (XLA flags and headless GL, before jax is imported)
+# isort: on
+
 import argparse
+import collections
 import json
 import pathlib
+import statistics
 import sys
+import threading
 import time
 
-import eval  # noqa: F401  (XLA flags, headless GL)
+import jax
+import jax.numpy as jnp
+import numpy as np
+
 from eval import agent as agent_lib
 from eval import closed_loop, plots, scenes
 from eval import train as train_lib
 from eval.dataset import Dataset, DatasetError
+from eval.env import openpi_observation
+from eval.experts import episode_keys
+from eval.render import Renderer
 from eval.report import replace_block
 from eval.timing import machine_info
 from stmerge_jax.flops import ViTSize
@@ -162,8 +175,9 @@ def tables(result: dict) -> str:
               f"{', '.join(f'{n} {s}' for s, n in result['task_counts'].items())}), seeds from "
               f"{closed_loop.EVAL_SEED} (the demonstrations use 0-{result['demo_seeds'] - 1}); {result['replan']} of "
               f"{result['horizon']} predicted actions executed per call; ms/call: median of {result['repeats']} "
-              f"batch-1 calls ({result['num_steps']} flow steps) after compiling; FLOPs: the analytic model, relative "
-              f"to the baseline at the same resolution; merges in SigLIP layers {list(MERGE_LAYERS)}. "
+              f"batch-1 calls ({result['num_steps']} flow steps) after compiling, the policies called in turn; "
+              "FLOPs: the analytic model, relative to the baseline at the same resolution; merges in SigLIP layers "
+              f"{list(MERGE_LAYERS)}. "
               f"Evaluation took {result['seconds'] / 60:.0f} min; jax {m['jax']} on {m['backend']} ({m['cpu']}), "
               f"{m['date']}."]
     return "\n".join(lines) + "\n"
@@ -239,15 +253,6 @@ def client_episode(client, env, renderer, seed: int, replan: int, max_steps: int
     """One episode driven through openpi's `WebsocketClientPolicy`, as openpi's LIBERO example: ask for a chunk
     when the plan is empty, execute its first `replan` actions; until success or the step limit (the
     suite's, or `max_steps`). Returns success, length, round-trip ms."""
-    import collections
-
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
-
-    from eval.env import openpi_observation
-    from eval.experts import episode_keys
-
     state = env.reset(episode_keys(env.task.name, [seed])[0])
     plan, round_trip, server_ms = collections.deque(), [], []
     limit = env.max_steps if max_steps is None else min(max_steps, env.max_steps)
@@ -266,13 +271,7 @@ def client_episode(client, env, renderer, seed: int, replan: int, max_steps: int
 
 
 def client_command(args: argparse.Namespace) -> int:
-    import statistics
-    import threading
-
-    import numpy as np
-
-    from eval.render import Renderer
-    from openpi_patch.serve import PolicyServer
+    from openpi_patch.serve import PolicyServer  # the serve extra, needed only here
 
     try:
         from openpi_client import websocket_client_policy
@@ -296,10 +295,10 @@ def client_command(args: argparse.Namespace) -> int:
                 out = client_episode(client, env, renderer, closed_loop.EVAL_SEED + i, args.replan, args.max_steps)
                 episodes.append({"task": task.name, **out})
                 print(f"{task.name} seed {closed_loop.EVAL_SEED + i}: success {out['success']}, {out['length']} steps")
-    state = env.reset(closed_loop.episode_keys(env.task.name, [closed_loop.EVAL_SEED])[0])
+    state = env.reset(episode_keys(env.task.name, [closed_loop.EVAL_SEED])[0])
     with Renderer(env.mj_model, agent.resolution) as renderer:
         obs = agent.observation(renderer.render_state(state), np.asarray(env.robot_state(state)), [env.task.language])
-    in_process = closed_loop.latency_ms(agent, obs, args.repeats)
+    (in_process,) = closed_loop.latencies_ms([(agent, obs)], args.repeats)
     trips = [ms for e in episodes for ms in e["round_trip_ms"][1:]]  # the first call of a connection warms up
     served = [ms for e in episodes for ms in e["server_infer_ms"][1:]]
     result = {"agent": str(args.agent), "schedule": describe_schedule(agent.policy.config),
