@@ -121,11 +121,11 @@ class Agent:
             if f is None or f.shape != (batch, r, r, 3) or f.dtype != np.uint8:
                 raise ValueError(f"frames[{name!r}] must be uint8 [{batch}, {r}, {r}, 3] (the model's resolution), "
                                  f"got {None if f is None else (f.dtype, f.shape)}")
-        norm = self._pad(self.state_stats.normalize(state))
-        ids, mask = self.tokenizer.encode(list(prompts), norm[:, :STATE_DIM])
+        norm = self.state_stats.normalize(state)
+        ids, mask = self.tokenizer.encode(list(prompts), norm)
         images = {key: jnp.asarray(frames[name]) for name, key in CAMERAS.items()}  # uint8: the model scales it
         return pi05.Observation(images=images, image_masks={k: jnp.ones((batch,), bool) for k in images},
-                                state=jnp.asarray(norm, jnp.float32), tokenized_prompt=jnp.asarray(ids),
+                                state=jnp.asarray(self._pad(norm), jnp.float32), tokenized_prompt=jnp.asarray(ids),
                                 tokenized_prompt_mask=jnp.asarray(mask))
 
     def _pad(self, x: np.ndarray) -> np.ndarray:

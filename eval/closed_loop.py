@@ -59,7 +59,7 @@ def run_episodes(agent: Agent, env: Env, renderer: Renderer, seeds: list[int], r
     prompts = [env.task.language] * len(seeds)
     call_ms, clipped, executed, call = [], 0, 0, 0
     while not bool(np.all(state.done)) and call * replan < limit:
-        frames = renderer.render_state(jax.device_get(state))
+        frames = renderer.render_state(state)
         obs = agent.observation(frames, np.asarray(env.robot_state(state)), prompts)
         noise = policy_noise(agent, run_keys, call)
         start = time.perf_counter()
@@ -98,6 +98,12 @@ def suite_summary(tasks: dict[str, dict]) -> dict:
     out = {suite: summary([r for r in tasks.values() if r["suite"] == suite]) for suite in suites}
     out["all"] = summary(list(tasks.values()))
     return out
+
+
+def first_inputs(env: Env, renderer: Renderer, seed: int) -> tuple[dict, np.ndarray, list[str]]:
+    """(frames, robot state [1, 8], [prompt]) of an episode's first step: a real observation to time a policy on."""
+    state = env.reset(episode_keys(env.task.name, [seed])[0])
+    return renderer.render_state(state), np.asarray(env.robot_state(state)), [env.task.language]
 
 
 def latencies_ms(calls: list[tuple[Agent, object]], repeats: int) -> list[float]:
@@ -144,9 +150,7 @@ def evaluate(entries: list[Entry], tasks: list[Task], episodes: int, replan: int
                         bar.set_postfix(entry=f"{entry.name}@{res}", success=f"{np.mean(success):.2f}")
                         bar.update()
                     if res not in samples:
-                        state = env.reset(episode_keys(task.name, seeds[:1])[0])
-                        frames = renderer.render_state(jax.device_get(state))
-                        samples[res] = (frames, np.asarray(env.robot_state(state)), [task.language])
+                        samples[res] = first_inputs(env, renderer, seeds[0])
     calls = [(e.agent, e.agent.observation(*samples[e.agent.resolution])) for e in entries]
     rows = []
     for entry, result, ms in zip(entries, results, latencies_ms(calls, repeats)):

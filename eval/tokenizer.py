@@ -16,6 +16,7 @@ prompt longer than `max_len` raises ValueError naming it; nothing is dropped.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import re
 from collections.abc import Iterable, Sequence
 
@@ -67,7 +68,7 @@ class Tokenizer:
     def vocab_size(self) -> int:
         return len(self.vocab)
 
-    @property
+    @functools.cached_property
     def _ids(self) -> dict[str, int]:
         return {w: i for i, w in enumerate(self.vocab)}
 

@@ -21,6 +21,7 @@ import eval  # noqa: F401  (XLA flags and headless GL, before jax is imported)
 
 import argparse
 import collections
+import dataclasses
 import json
 import pathlib
 import statistics
@@ -28,7 +29,6 @@ import sys
 import threading
 import time
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -36,19 +36,19 @@ from eval import agent as agent_lib
 from eval import closed_loop, plots, scenes
 from eval import train as train_lib
 from eval.dataset import Dataset, DatasetError
-from eval.env import openpi_observation
+from eval.env import Env, openpi_observation
 from eval.experts import episode_keys
 from eval.render import Renderer
 from eval.report import replace_block
 from eval.timing import machine_info
 from stmerge_jax.flops import ViTSize
 from stmerge_jax.models import gemma, pi05
-from stmerge_jax.schedule import METHODS, MergeSchedule, ablation_configs, keep_ratio_schedule, method_schedule
+from stmerge_jax.schedule import METHODS, MergeSchedule, keep_ratio_schedule, method_config, method_schedule
 
 MERGE_LAYERS = (0, 1)  # SigLIP layers that merge (the shallow ones, as the paper)
 
 MODELS = {
-    # SigLIP 128 x 4 layers (8-px patches), LM 128 x 4, action expert 64 x 4: about 2.2M parameters
+    # SigLIP 128 x 4 layers (8-px patches), LM 128 x 4, action expert 64 x 4: about 2.1M parameters
     "cpu": pi05.Pi05Config(
         vision=ViTSize(128, 4, 512, 4, (8, 8)), paligemma_variant=gemma.GemmaConfig(128, 4, 384, 2, 1, 64),
         action_expert_variant=gemma.GemmaConfig(64, 4, 192, 2, 1, 64), action_dim=8, action_horizon=10,
@@ -89,7 +89,8 @@ def train_command(args: argparse.Namespace) -> int:
     if args.init:
         agent = agent_lib.load_agent(args.init, resolution=(res, res))
     else:
-        agent = train_lib.new_agent(MODELS[args.model], data, PROMPT_TOKENS[args.model], seed=args.seed)
+        model = args.model or "cpu"
+        agent = train_lib.new_agent(MODELS[model], data, PROMPT_TOKENS[model], seed=args.seed)
     if args.method:
         agent = agent.with_config(schedule=merge_schedule(args.method, args.keep, agent.policy.config.grid))
     print(f"training {args.out}: {len(data)} episodes at {res} px, {agent.policy.config.tokens_per_camera} tokens "
@@ -104,8 +105,8 @@ def train_command(args: argparse.Namespace) -> int:
 def entries(agents: list[agent_lib.Agent], keeps: list[float], methods: list[str], ablation: bool,
             merge_trained: list[agent_lib.Agent]) -> list[closed_loop.Entry]:
     """What to evaluate: per agent (one per resolution) the baseline and each method keeping its `keep`;
-    the ablation's "+queues" stage at the highest resolution; agents fine-tuned with merging under
-    their own schedule."""
+    the ablation's "+queues" stage (ST-Merge's config without its prior) at the highest resolution;
+    agents fine-tuned with merging under their own schedule."""
     out = []
     top = max(a.resolution for a in agents)
     for agent, keep in zip(agents, keeps):
@@ -115,8 +116,9 @@ def entries(agents: list[agent_lib.Agent], keeps: list[float], methods: list[str
             schedule = merge_schedule(method, keep, base.policy.config.grid)
             out.append(closed_loop.Entry(f"{method} {keep:.0%}", base.with_config(schedule=schedule), "no merging"))
         if ablation and agent.resolution == top:
-            queues = ablation_configs()["+queues"]
-            schedule = keep_ratio_schedule(base.policy.config.grid, keep, queues, MERGE_LAYERS)
+            grid = base.policy.config.grid
+            queues = dataclasses.replace(method_config("st-merge", grid), sigma=None, window=None)
+            schedule = keep_ratio_schedule(grid, keep, queues, MERGE_LAYERS)
             out.append(closed_loop.Entry(f"+queues {keep:.0%}", base.with_config(schedule=schedule), "no merging"))
     for agent in merge_trained:
         label = describe_schedule(agent.policy.config)
@@ -258,7 +260,7 @@ def client_episode(client, env, renderer, seed: int, replan: int, max_steps: int
     limit = env.max_steps if max_steps is None else min(max_steps, env.max_steps)
     while not bool(state.done[0]) and int(state.t[0]) < limit:
         if not plan:
-            frames = renderer.render_state(jax.device_get(state))
+            frames = renderer.render_state(state)
             (request,) = openpi_observation(frames, np.asarray(env.robot_state(state)), env.task.language)
             start = time.perf_counter()
             answer = client.infer(request)
@@ -282,23 +284,22 @@ def client_command(args: argparse.Namespace) -> int:
         agent = agent.with_config(schedule=merge_schedule(args.method, args.keep, agent.policy.config.grid))
     server = PolicyServer(agent_lib.AgentPolicy(agent), host="127.0.0.1", port=0)
     started = threading.Event()
-    threading.Thread(target=server.serve_forever_started, args=(started,), daemon=True).start()
+    threading.Thread(target=server.serve_forever, args=(started,), daemon=True).start()
     if not started.wait(timeout=600):
         raise SystemExit("the policy server did not start within 10 min")
     client = websocket_client_policy.WebsocketClientPolicy(host="127.0.0.1", port=server.port)
     tasks = [t for t in scenes.covered_tasks() if t.suite in args.suites][:args.tasks]
     episodes, start = [], time.perf_counter()
     for task in tasks:
-        env = closed_loop.Env(task)
+        env = Env(task)
         with Renderer(env.mj_model, agent.resolution) as renderer:
+            if not episodes:
+                inputs = closed_loop.first_inputs(env, renderer, closed_loop.EVAL_SEED)
             for i in range(args.episodes):
                 out = client_episode(client, env, renderer, closed_loop.EVAL_SEED + i, args.replan, args.max_steps)
                 episodes.append({"task": task.name, **out})
                 print(f"{task.name} seed {closed_loop.EVAL_SEED + i}: success {out['success']}, {out['length']} steps")
-    state = env.reset(episode_keys(env.task.name, [closed_loop.EVAL_SEED])[0])
-    with Renderer(env.mj_model, agent.resolution) as renderer:
-        obs = agent.observation(renderer.render_state(state), np.asarray(env.robot_state(state)), [env.task.language])
-    (in_process,) = closed_loop.latencies_ms([(agent, obs)], args.repeats)
+    (in_process,) = closed_loop.latencies_ms([(agent, agent.observation(*inputs))], args.repeats)
     trips = [ms for e in episodes for ms in e["round_trip_ms"][1:]]  # the first call of a connection warms up
     served = [ms for e in episodes for ms in e["server_infer_ms"][1:]]
     result = {"agent": str(args.agent), "schedule": describe_schedule(agent.policy.config),
@@ -349,7 +350,7 @@ def parser() -> argparse.ArgumentParser:
     t = sub.add_parser("train", help="train an agent on a demonstration dataset (resumes a killed run)")
     t.add_argument("--data", required=True, help="dataset folder (eval.demos)")
     t.add_argument("--out", required=True, help="run directory (created, or resumed)")
-    t.add_argument("--model", choices=sorted(MODELS), default="cpu", help="model size for a new agent")
+    t.add_argument("--model", choices=sorted(MODELS), help="model size for a new agent (default cpu; not with --init)")
     t.add_argument("--init", help="agent directory to start from (fine-tuning; its resolution is resampled)")
     t.add_argument("--method", choices=METHODS, help="train with this merge method on (needs --keep)")
     t.add_argument("--keep", type=_fraction, help="share of each camera's tokens kept by --method")
@@ -416,14 +417,21 @@ def parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     p = parser()
     args = p.parse_args(argv)
+
+    def agent_dirs(flag, paths):
+        for path in paths:
+            if not (pathlib.Path(path) / "agent.json").is_file():
+                p.error(f"{flag} {path} is not an agent directory (no agent.json)")
+
+    if args.command in ("train", "client") and (args.method is None) != (args.keep is None):
+        p.error("--method and --keep go together")
     if args.command == "train":
         if args.smoke:
-            args.model, args.steps, args.batch_size, args.warmup, args.checkpoint_every, args.log_every = \
-                "smoke", 12, 8, 2, 6, 3
-        if (args.method is None) != (args.keep is None):
-            p.error("--method and --keep go together")
-        if args.init and not (pathlib.Path(args.init) / "agent.json").is_file():
-            p.error(f"--init {args.init} is not an agent directory (no agent.json)")
+            args.model = args.model or (None if args.init else "smoke")
+            args.steps, args.batch_size, args.warmup, args.checkpoint_every, args.log_every = 12, 8, 2, 6, 3
+        if args.init and args.model:
+            p.error("--model sets the size of a new agent; with --init the size is the initial agent's")
+        agent_dirs("--init", [args.init] if args.init else [])
         if not 0 <= args.warmup < args.steps or not args.lr > 0:
             p.error(f"need 0 <= --warmup < --steps and --lr > 0, got {args.warmup}, {args.steps}, {args.lr}")
     if args.command == "evaluate":
@@ -431,14 +439,10 @@ def main(argv=None) -> int:
             args.tasks, args.episodes, args.repeats, args.max_steps, args.stem = 1, 2, 3, 20, "vla_smoke"
         if not args.agents:
             p.error("evaluate needs --agents")
-        for path in [*args.agents, *args.merge_trained]:
-            if not (pathlib.Path(path) / "agent.json").is_file():
-                p.error(f"{path} is not an agent directory (no agent.json)")
+        agent_dirs("--agents", args.agents)
+        agent_dirs("--merge-trained", args.merge_trained)
     if args.command == "client":
-        if (args.method is None) != (args.keep is None):
-            p.error("--method and --keep go together")
-        if not (pathlib.Path(args.agent) / "agent.json").is_file():
-            p.error(f"{args.agent} is not an agent directory (no agent.json)")
+        agent_dirs("--agent", [args.agent])
     if args.command == "tables" and not pathlib.Path(args.results).is_file():
         p.error(f"--results {args.results} does not exist")
     return args.run(args)

@@ -82,11 +82,8 @@ class PolicyServer:
             logger.warning("the policy has neither warm_up() nor example(): the first request will compile it")
         return (time.monotonic() - start) * 1e3
 
-    def serve_forever(self) -> None:
-        asyncio.run(self.run())
-
-    def serve_forever_started(self, started) -> None:
-        """`serve_forever` that sets the threading Event `started` once listening (for a server thread)."""
+    def serve_forever(self, started=None) -> None:
+        """Serve until interrupted; `started` (a threading Event) is set once listening (for a server thread)."""
         asyncio.run(self.run(started))
 
     async def run(self, started=None) -> None:

@@ -1,6 +1,7 @@
 """eval.agent, eval.train, eval.closed_loop and the eval.vla commands, on the smoke model and tiny data."""
 
 import json
+import re
 
 import jax
 import numpy as np
@@ -8,6 +9,8 @@ import pytest
 
 from eval import agent as agent_lib
 from eval import closed_loop, dataset, scenes, train, vla
+from eval.env import Env
+from eval.render import Renderer
 from eval.report import markers
 
 TASK = scenes.covered_tasks()[0]
@@ -137,8 +140,8 @@ def test_commands_train_evaluate_and_tables(data, tmp_path, capsys):
 
 def test_evaluation_is_independent_of_batch_companions(data, tmp_path):
     agent = _fresh(data)
-    env = closed_loop.Env(TASK)
-    with closed_loop.Renderer(env.mj_model, RES) as renderer:
+    env = Env(TASK)
+    with Renderer(env.mj_model, RES) as renderer:
         seeds = [closed_loop.EVAL_SEED, closed_loop.EVAL_SEED + 1]
         both = closed_loop.run_episodes(agent, env, renderer, seeds, replan=5, max_steps=23)
         alone = closed_loop.run_episodes(agent, env, renderer, seeds[1:], replan=5, max_steps=23)
@@ -152,17 +155,22 @@ def test_evaluation_is_independent_of_batch_companions(data, tmp_path):
     np.testing.assert_allclose(both["robot_state"][1], alone["robot_state"][0], atol=1e-5)
 
 
-def test_bad_command_lines_exit_with_a_message(data, tmp_path):
+def test_bad_command_lines_exit_with_a_message(data, tmp_path, capsys):
     for argv, message in [
         (["train", "--data", str(tmp_path), "--out", str(tmp_path / "r")], "--data: "),
         (["train", "--data", str(data.root), "--out", str(tmp_path / "r"), "--method", "tome"], "go together"),
         (["train", "--data", str(data.root), "--out", str(tmp_path / "r"), "--init", str(tmp_path)], "not an agent"),
-        (["evaluate", "--agents", str(tmp_path)], "not an agent directory"),
+        (["train", "--data", str(data.root), "--out", str(tmp_path / "r"), "--init", str(tmp_path), "--model", "cpu"],
+         "with --init the size is the initial agent's"),
+        (["evaluate", "--agents", str(tmp_path)], "--agents .* is not an agent directory"),
+        (["client", "--agent", str(tmp_path)], "--agent .* is not an agent directory"),
+        (["client", "--agent", str(tmp_path), "--keep", "0.5"], "go together"),
         (["tables", "--results", str(tmp_path / "none.json")], "does not exist"),
     ]:
         with pytest.raises(SystemExit) as e:
             vla.main(argv)
-        assert e.value.code != 0
+        said = capsys.readouterr().err + (e.value.code if isinstance(e.value.code, str) else "")
+        assert e.value.code != 0 and re.search(message, said), (argv, said)
 
 
 def test_served_agent_through_openpi_client(data, tmp_path):
