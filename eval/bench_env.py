@@ -34,11 +34,11 @@ def step_rate(env: Env, batch: int, steps: int) -> float:
     keys = jax.random.split(jax.random.key(0), batch)
     carry = expert.init(state, keys)
     act = jax.jit(expert.__call__)
-    carry, actions = act(carry, state, keys)
+    carry, actions, _ = act(carry, state, keys)
     jax.block_until_ready(env.step(state, actions))
     start = time.perf_counter()
     for i in range(steps):
-        carry, actions = act(carry, state, jax.vmap(jax.random.fold_in, (0, None))(keys, i))
+        carry, actions, _ = act(carry, state, jax.vmap(jax.random.fold_in, (0, None))(keys, i))
         state = env.step(state, actions)
     jax.block_until_ready(state)
     return batch * steps / (time.perf_counter() - start)

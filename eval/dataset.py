@@ -1,13 +1,15 @@
 """Demonstration datasets on disk: one folder, one compressed .npz per episode, a JSON manifest.
 
-Layout (format 1):
-  <root>/dataset.json        {"format": 1, "resolution", "cameras", "control_hz", "tasks": [{suite, name,
+Layout (format 2):
+  <root>/dataset.json        {"format": 2, "resolution", "cameras", "control_hz", "tasks": [{suite, name,
                              language}], "episodes": [{file, task, seed, length, success, sha256}]}
   <root>/episodes/<task>_<seed>.npz
       agentview, wrist   uint8 [T, R, R, 3]   the cameras before each step (upright, as openpi's
                                               LIBERO client sends them after its 180-degree turn)
       state              float32 [T, 8]       openpi's LIBERO state (eef pos, eef axis-angle, fingers)
-      actions            float32 [T, 7]       the action taken at each step
+      actions            float32 [T, 7]       the action executed at each step (the expert's, with noise)
+      labels             float32 [T, 7]       the expert's action at each step before its noise: what
+                                              a policy learns (format 1 had no labels)
       qpos, mocap_pos, mocap_quat             the simulated positions, to re-render at another size
       success            bool []              whether the episode reached its goal (at its last step)
 
@@ -30,8 +32,8 @@ from collections.abc import Iterator
 
 import numpy as np
 
-FORMAT = 1
-ARRAYS = ("agentview", "wrist", "state", "actions", "qpos", "mocap_pos", "mocap_quat", "success")
+FORMAT = 2
+ARRAYS = ("agentview", "wrist", "state", "actions", "labels", "qpos", "mocap_pos", "mocap_quat", "success")
 
 
 class DatasetError(ValueError):
@@ -150,7 +152,8 @@ class Dataset:
         except (zipfile.BadZipFile, ValueError, OSError, EOFError) as e:
             raise DatasetError(f"{path} cannot be read: {e}") from None
         r, n = self.resolution, entry["length"]
-        expected = {"agentview": (n, r, r, 3), "wrist": (n, r, r, 3), "state": (n, 8), "actions": (n, 7)}
+        expected = {"agentview": (n, r, r, 3), "wrist": (n, r, r, 3), "state": (n, 8), "actions": (n, 7),
+                    "labels": (n, 7)}
         for k, shape in expected.items():
             if k not in arrays or arrays[k].shape != shape:
                 raise DatasetError(f"{path}: {k} should have shape {shape}, got "
@@ -163,8 +166,8 @@ class Dataset:
         """Endless random batches of training samples; batch i depends only on (seed, i), so a resumed
         run that starts at batch `start` sees what an uninterrupted one would have seen:
         agentview / wrist uint8 [B, R, R, 3], state [B, 8], prompt (list of B str),
-        actions [B, horizon, 7] (the chunk starting at the frame; past an episode's end the last
-        action repeats) and action_is_pad bool [B, horizon]."""
+        actions [B, horizon, 7] (the chunk of labels starting at the frame; past an episode's end the
+        last one repeats) and action_is_pad bool [B, horizon]."""
         if batch_size < 1 or horizon < 1 or start < 0:
             raise ValueError(f"batch_size and horizon must be >= 1 and start >= 0, got {batch_size}, {horizon}, {start}")
         if not self.episodes:
@@ -184,11 +187,11 @@ class Dataset:
                 idx = np.minimum(idx, lengths[e] - 1)
                 for k in ("agentview", "wrist", "state"):
                     out[k].append(ep[k][t])
-                out["actions"].append(ep["actions"][idx])
+                out["actions"].append(ep["labels"][idx])
                 out["prompt"].append(ep["prompt"])
             yield {k: (v if k == "prompt" else np.stack(v)) for k, v in out.items()}
 
-    def all_states_and_actions(self) -> tuple[np.ndarray, np.ndarray]:
-        """Every frame's state [N, 8] and action [N, 7] (for normalisation statistics)."""
+    def all_states_and_labels(self) -> tuple[np.ndarray, np.ndarray]:
+        """Every frame's state [N, 8] and label [N, 7] (for normalisation statistics)."""
         eps = [self.episode(i) for i in range(len(self))]
-        return np.concatenate([e["state"] for e in eps]), np.concatenate([e["actions"] for e in eps])
+        return np.concatenate([e["state"] for e in eps]), np.concatenate([e["labels"] for e in eps])

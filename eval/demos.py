@@ -36,7 +36,8 @@ def demonstrations(task, seeds: list[int], batch: int, resolution: int, noise: f
                 positions = {k: traj[k][:n, i] for k in ("qpos", "mocap_pos", "mocap_quat")}
                 frames = renderer.render(positions["qpos"], positions["mocap_pos"], positions["mocap_quat"])
                 yield seed, {**frames, **positions, "state": traj["robot_state"][:n, i],
-                             "actions": traj["actions"][:n, i], "success": np.asarray(final.success[i])}
+                             "actions": traj["actions"][:n, i], "labels": traj["labels"][:n, i],
+                             "success": np.asarray(final.success[i])}
 
 
 def rerender(source: dataset.Dataset, writer: dataset.DatasetWriter) -> int:

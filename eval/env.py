@@ -219,8 +219,8 @@ class Env:
 
         keys: one typed PRNG key per environment [B], so an episode's randomness does not depend
         on which batch it runs in. Returns (final EnvState, trajectory): a dict of [steps, B, ...]
-        arrays recorded before each step: robot_state, actions, qpos, mocap_pos, mocap_quat (enough
-        to re-render every frame), success and done. An episode's length is its final `t`.
+        arrays recorded before each step: robot_state, actions (executed), labels (the policy's
+        noiseless intent), qpos, mocap_pos, mocap_quat (enough to re-render every frame), success and done. An episode's length is its final `t`.
         """
         steps = self.max_steps if steps is None else steps
         if steps < 1:
@@ -248,13 +248,15 @@ def openpi_observation(frames: dict[str, np.ndarray], robot_state, prompt: str) 
 
 class Policy:
     """What `Env.rollout` scans: a carry (e.g. an expert's phase, a policy's action queue) and a
-    function of the carry, the batched EnvState and one key per environment [B] to actions [B, 7]."""
+    function of the carry, the batched EnvState and one key per environment [B] to the actions it
+    executes [B, 7] and the labels a learner should imitate [B, 7] (an expert's action before its
+    exploration noise)."""
 
     def init(self, state: EnvState, keys: jax.Array):
         raise NotImplementedError
 
     def __call__(self, carry, state: EnvState, keys: jax.Array):
-        """-> (carry, actions [B, 7])."""
+        """-> (carry, actions [B, 7], labels [B, 7])."""
         raise NotImplementedError
 
 
@@ -262,8 +264,8 @@ class Policy:
 def _rollout(env: Env, policy: Policy, steps: int, state: EnvState, keys: jax.Array):
     def body(carry, t):
         state, policy_carry = carry
-        policy_carry, actions = policy(policy_carry, state, jax.vmap(jax.random.fold_in, (0, None))(keys, t))
-        record = {"robot_state": env.robot_state(state), "actions": actions, "qpos": state.data.qpos,
+        policy_carry, actions, labels = policy(policy_carry, state, jax.vmap(jax.random.fold_in, (0, None))(keys, t))
+        record = {"robot_state": env.robot_state(state), "actions": actions, "labels": labels, "qpos": state.data.qpos,
                   "mocap_pos": state.data.mocap_pos, "mocap_quat": state.data.mocap_quat,
                   "success": state.success, "done": state.done}
         return (env.step(state, actions), policy_carry), record

@@ -6,8 +6,11 @@ lower it onto the target, release, retreat. If the object slips out on the way, 
 Pushing (an object too wide to grasp, the plate): go behind it on the line to the goal, lower the
 closed fingers, push while re-aiming at the goal every step, retreat.
 
-Diversity: each episode draws its own speed, carry height and grasp offset, and every action gets
-Gaussian noise (the expert's feedback corrects it). The expert's actions stay inside [-1, 1].
+Diversity: each episode draws its own speed, carry height and grasp offset, and every executed
+action gets Gaussian noise (the expert's feedback corrects it). Besides the executed action the
+expert returns its intent, the same action before the noise: the label a learner imitates (DART,
+Laskey et al. 2017: states from the noisy execution, targets without the noise that a learner
+could not predict anyway). Both stay inside [-1, 1].
 """
 
 from __future__ import annotations
@@ -96,20 +99,20 @@ class Expert(Policy):
 
     def __call__(self, carry: ExpertCarry, state: EnvState, keys: jax.Array):
         one = self._push_one if self.push else self._pick_one
-        carry, actions = jax.vmap(one)(carry, state, keys)
-        return carry, actions
+        carry, (actions, labels) = jax.vmap(one)(carry, state, keys)
+        return carry, actions, labels
 
     # -- helpers -------------------------------------------------------------------------------
     def _act(self, state, goal_pos, goal_yaw, grip, speed, key, fine):
-        """Action that moves the servo targets toward a goal, with noise (a third of it when `fine`:
-        near contact), inside [-1, 1]."""
+        """(executed, intended) actions that move the servo targets toward a goal: the intended one
+        plus noise (a third of it when `fine`: near contact), both inside [-1, 1]."""
         target = state.target
         move = jnp.clip((goal_pos - target[:3]) / POS_SCALE, -1, 1) * speed
         turn = jnp.clip(_wrap(goal_yaw - target[3]) / ROT_SCALE, -1, 1)
         level = jnp.clip(-target[5:3:-1] / ROT_SCALE, -1, 1)  # roll, pitch back to level
-        action = jnp.concatenate([move, level, turn[None], jnp.array([grip])])
+        action = jnp.clip(jnp.concatenate([move, level, turn[None], jnp.array([grip])]), -1, 1)
         noise = self.noise * jnp.where(fine, 0.3, 1.0) * jax.random.normal(key, (7,)) * jnp.array([1, 1, 1, .3, .3, .3, 0])
-        return jnp.clip(action + noise, -1, 1)
+        return jnp.clip(action + noise, -1, 1), action
 
     def _next(self, carry, advance, to=None):
         phase = jnp.where(advance, carry.phase + 1 if to is None else to, carry.phase)
@@ -148,7 +151,7 @@ class Expert(Policy):
              grip_pos],
             jnp.array([grip_pos[0], grip_pos[1], top + 0.05]))
         close = (p >= CLOSE) & (p <= LOWER)
-        action = self._act(state, goal, grasp_yaw, jnp.where(close, 1.0, -1.0),
+        executed_and_intended = self._act(state, goal, grasp_yaw, jnp.where(close, 1.0, -1.0),
                            jnp.where(p == LOWER, 0.35, carry.speed), key,
                            fine=(p == DESCEND) | (p == CLOSE) | (p == LOWER) | (p == RELEASE))
         dropped = (p >= LIFT) & (p <= LOWER) & ~holding & (carry.timer > 2)
@@ -161,7 +164,7 @@ class Expert(Policy):
              (obj[2] - place_floor < 0.012) | (carry.timer > 40), carry.timer >= WAIT], False)
         carry = self._next(carry, advance)
         carry = self._next(carry, dropped, to=APPROACH)
-        return carry, action
+        return carry, executed_and_intended
 
     # -- push ----------------------------------------------------------------------------------
     def _push_one(self, carry: ExpertCarry, state: EnvState, key: jax.Array):
@@ -182,7 +185,7 @@ class Expert(Policy):
             [jnp.concatenate([behind, (push_z + carry.lift)[None]]), jnp.concatenate([behind, push_z[None]]),
              jnp.concatenate([obj[:2] - direction * reach + direction * 0.03, push_z[None]])],
             jnp.concatenate([grip_pos[:2], (push_z + 0.15)[None]]))
-        action = self._act(state, goal, pusher_yaw, 1.0, jnp.where(p == PUSH, 0.3, carry.speed), key,
+        executed_and_intended = self._act(state, goal, pusher_yaw, 1.0, jnp.where(p == PUSH, 0.3, carry.speed), key,
                            fine=p != PUSH_ABOVE)
         xy_err = jnp.linalg.norm(grip_pos[:2] - behind)
         advance = jnp.select(
@@ -193,7 +196,7 @@ class Expert(Policy):
         # Lost contact (the object turned away from the pads): go behind it again.
         astray = (p == PUSH) & (jnp.linalg.norm(grip_pos[:2] - (obj[:2] - direction * reach)) > 0.04)
         carry = self._next(carry, astray, to=PUSH_ABOVE)
-        return carry, action
+        return carry, executed_and_intended
 
 
 def episode_keys(task_name: str, seeds) -> tuple[jax.Array, jax.Array]:

@@ -380,7 +380,7 @@ def parser() -> argparse.ArgumentParser:
                    help="end episodes after this many steps (default: the suite's limit, 220 / 280 / 300)")
     e.add_argument("--replan", type=_positive("--replan"), default=REPLAN_STEPS, help="actions executed per call")
     e.add_argument("--repeats", type=_positive("--repeats"), default=20, help="timed batch-1 calls per policy")
-    e.add_argument("--demo-seeds", type=_positive("--demo-seeds"), default=40,
+    e.add_argument("--demo-seeds", type=_positive("--demo-seeds"), default=50,
                    help="episodes per task in the training data (for the table's note)")
     e.add_argument("--out", default="results", help="folder for the results JSON, markdown and plot")
     e.add_argument("--stem", default="vla", help="results file names")

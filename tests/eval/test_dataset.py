@@ -13,6 +13,7 @@ def _episode(n, seed, res=8):
     return {"agentview": rng.integers(0, 255, (n, res, res, 3), np.uint8),
             "wrist": rng.integers(0, 255, (n, res, res, 3), np.uint8),
             "state": rng.normal(size=(n, 8)).astype(np.float32), "actions": rng.uniform(-1, 1, (n, 7)).astype(np.float32),
+            "labels": rng.uniform(-1, 1, (n, 7)).astype(np.float32),
             "qpos": rng.normal(size=(n, 15)), "mocap_pos": rng.normal(size=(n, 6, 3)),
             "mocap_quat": rng.normal(size=(n, 6, 4)), "success": np.asarray(seed != 2)}
 
@@ -37,6 +38,10 @@ def test_round_trip_and_batches(tmp_path):
     batch = next(ds.batches(16, horizon=4, seed=0))
     assert batch["agentview"].shape == (16, 8, 8, 3) and batch["agentview"].dtype == np.uint8
     assert batch["actions"].shape == (16, 4, 7) and batch["state"].shape == (16, 8) and len(batch["prompt"]) == 16
+    # The targets are the labels (the expert's noiseless intent), not the executed actions.
+    labels = np.concatenate([ds.episode(i)["labels"] for i in range(len(ds))])
+    executed = np.concatenate([ds.episode(i)["actions"] for i in range(len(ds))])
+    assert all((labels == row).all(-1).any() and not (executed == row).all(-1).any() for row in batch["actions"][:, 0])
     # A chunk that runs past an episode's end repeats its last action, marked as padding.
     padded = batch["action_is_pad"]
     assert padded.any() and not padded[:, 0].any()
@@ -77,7 +82,7 @@ def test_corrupt_and_truncated_files(tmp_path):
     with pytest.raises(dataset.DatasetError, match="dataset.json is corrupt"):
         dataset.Dataset(tmp_path)
     (tmp_path / "dataset.json").write_text('{"format": 7}')
-    with pytest.raises(dataset.DatasetError, match="expected format 1, got 7"):
+    with pytest.raises(dataset.DatasetError, match="expected format 2, got 7"):
         dataset.Dataset(tmp_path)
     with pytest.raises(dataset.DatasetError, match="no dataset.json"):
         dataset.Dataset(tmp_path / "nowhere")

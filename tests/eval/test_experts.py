@@ -23,6 +23,11 @@ def test_expert_solves_its_task(suite, name):
     assert np.isfinite(np.asarray(traj["qpos"])).all() and not np.asarray(final.invalid_actions).any()
     actions = np.asarray(traj["actions"])
     assert np.abs(actions).max() <= 1 and actions.shape == (160, 3, 7)
+    # The labels are the same actions before the noise: equal gripper, position off by about the noise's std.
+    labels = np.asarray(traj["labels"])
+    assert np.abs(labels).max() <= 1 and labels.shape == actions.shape
+    np.testing.assert_array_equal(labels[..., 6], actions[..., 6])
+    assert 0.02 < np.std(actions[..., :3] - labels[..., :3]) < 0.1
     # Episodes differ (placement and noise), and an episode does not depend on its batch companions.
     assert not np.allclose(actions[:, 0], actions[:, 1])
     if suite == "libero_spatial":

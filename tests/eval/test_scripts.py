@@ -122,7 +122,7 @@ def test_demos_smoke_writes_a_loadable_dataset(tmp_path, capsys):
     demos.main(["--rerender", str(out), "--resolution", "32", "--out", str(tmp_path / "demos32")])
     small = dataset.Dataset(tmp_path / "demos32").episode(0)
     assert small["agentview"].shape == (n, 32, 32, 3) and small["prompt"] == ep["prompt"]
-    for k in ("state", "actions", "qpos"):
+    for k in ("state", "actions", "labels", "qpos"):
         np.testing.assert_array_equal(small[k], ep[k])
     scene = scenes.build_scene(scenes.get_task("libero_spatial", "0"))
     with render.Renderer(scene.mj_model, 32) as renderer:

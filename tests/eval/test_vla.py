@@ -18,15 +18,17 @@ RES = 32
 
 
 def _write_dataset(root, episodes=4, length=12):
-    """Random frames; actions a fixed function of the state, so there is something to learn."""
+    """Random frames; labels a fixed function of the state, so there is something to learn (the executed
+    actions are noise: training must not read them)."""
     w = dataset.DatasetWriter(root, RES, ("agentview", "wrist"), 20)
     for seed in range(episodes):
         rng = np.random.default_rng(seed)
         state = rng.uniform(-0.5, 0.5, (length, 8)).astype(np.float32)
-        actions = np.tanh(state[:, :7] * 2).astype(np.float32)
+        labels = np.tanh(state[:, :7] * 2).astype(np.float32)
         w.add(TASK.suite, TASK.name, TASK.language, seed, {
             "agentview": rng.integers(0, 255, (length, RES, RES, 3), np.uint8),
-            "wrist": rng.integers(0, 255, (length, RES, RES, 3), np.uint8), "state": state, "actions": actions,
+            "wrist": rng.integers(0, 255, (length, RES, RES, 3), np.uint8), "state": state, "labels": labels,
+            "actions": rng.uniform(-1, 1, (length, 7)).astype(np.float32),
             "qpos": np.zeros((length, 3)), "mocap_pos": np.zeros((length, 1, 3)),
             "mocap_quat": np.zeros((length, 1, 4)), "success": np.asarray(True)})
     return dataset.Dataset(root)
