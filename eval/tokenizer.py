@@ -68,11 +68,6 @@ class Tokenizer:
     def vocab_size(self) -> int:
         return len(self.vocab)
 
-    @property
-    def state_ids(self) -> range:
-        """The token ids of the state bins s0..s255, in bin order."""
-        return range(len(SPECIAL), len(SPECIAL) + STATE_BINS)
-
     @functools.cached_property
     def _ids(self) -> dict[str, int]:
         return {w: i for i, w in enumerate(self.vocab)}

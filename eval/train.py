@@ -4,8 +4,7 @@ As openpi's `pi05_libero` fine-tuning, scaled to this CPU: AdamW (b2 0.95) with 
 cosine decay, gradient clipping by global norm, an exponential moving average of the weights (the
 agent keeps the average), action chunks of the model's horizon. Two things differ on purpose:
 action steps past an episode's end are left out of the loss (openpi repeats the last action and
-learns it), and images get a random shift of a few pixels (openpi crops and rotates). A new agent's
-state-bin tokens start from an ordinal embedding (`ordinal_state_bins`).
+learns it), and images get a random shift of a few pixels (openpi crops and rotates).
 
 A run lives in one directory:
   run.json            what the run is (configs, data, initial agent); a rerun must match it
@@ -89,27 +88,7 @@ def new_agent(base: pi05.Pi05Config, data: Dataset, max_len: int, seed: int = 0)
     tokenizer = Tokenizer.from_texts(data.language.values(), max_len)
     states, actions = data.all_states_and_labels()
     policy = pi05.Pi05(model_config(base, data.resolution, tokenizer.vocab_size, max_len))
-    params = ordinal_state_bins(policy.init(jax.random.key(seed)), tokenizer)
-    return Agent(policy, params, tokenizer, Quantiles.of(states), Quantiles.of(actions))
-
-
-def ordinal_state_bins(params: dict, tokenizer: Tokenizer) -> dict:
-    """`params` with the LM's embedding rows of the state bins set to sinusoids of the bin index (scaled to
-    the table's spread), so that neighbouring bins start close and far ones apart.
-
-    pi0.5 reads its state only from these tokens. Its PaliGemma embeddings of numbers come pretrained; a
-    fresh random table gives each of the 256 bins an unrelated vector that the few samples of each bin must
-    teach, and an agent trained so barely reacted to its own state (5 cm of end-effector offset moved its
-    predicted action by 0.01 where the expert's moves by about 0.6)."""
-    table = np.asarray(params["PaliGemma"]["llm"]["embedder"]["input_embedding"])
-    ids, half = np.asarray(tokenizer.state_ids), table.shape[1] // 2
-    position = np.arange(len(ids))[:, None] / (len(ids) - 1)  # [bins, 1] in [0, 1]
-    frequencies = np.pi * np.geomspace(0.5, 32, half)[None]  # a quarter wave over all bins ... a wave per 16 bins
-    ordinal = np.concatenate([np.sin(position * frequencies), np.cos(position * frequencies)], axis=1)
-    table = table.copy()
-    table[ids, :2 * half] = ordinal * table.std() * np.sqrt(2)  # each sinusoid's RMS is 1/sqrt(2)
-    llm = {**params["PaliGemma"]["llm"], "embedder": {"input_embedding": jnp.asarray(table, table.dtype)}}
-    return {**params, "PaliGemma": {**params["PaliGemma"], "llm": llm}}
+    return Agent(policy, policy.init(jax.random.key(seed)), tokenizer, Quantiles.of(states), Quantiles.of(actions))
 
 
 def shift_images(rng: jax.Array, images: jax.Array, max_shift: int) -> jax.Array:

@@ -67,21 +67,6 @@ def test_training_lowers_the_loss_and_writes_its_run(data, tmp_path):
     jax.tree.map(np.testing.assert_array_equal, loaded.params, jax.device_get(trained.params))
 
 
-def test_new_agent_state_bins_start_ordinal(data):
-    agent = _fresh(data)
-    table = np.asarray(agent.params["PaliGemma"]["llm"]["embedder"]["input_embedding"])
-    fresh = np.asarray(agent.policy.init(jax.random.key(0))["PaliGemma"]["llm"]["embedder"]["input_embedding"])
-    ids = np.asarray(agent.tokenizer.state_ids)
-    assert [agent.tokenizer.vocab[i] for i in ids[[0, -1]]] == ["s0", "s255"]
-    others = np.setdiff1d(np.arange(len(table)), ids)
-    np.testing.assert_array_equal(table[others], fresh[others])  # only the state bins change
-    bins = table[ids]
-    distance = np.linalg.norm(bins[:, None] - bins[None], axis=-1)
-    gap = np.abs(np.arange(len(ids))[:, None] - np.arange(len(ids))[None])
-    assert distance[gap == 1].max() < 0.2 * distance[gap >= 64].min()  # near bins close, far ones apart
-    assert np.isclose(bins.std(), fresh.std(), rtol=0.1)  # the table's scale kept
-
-
 def test_a_killed_run_resumes_to_identical_parameters(data, tmp_path):
     straight = train.train(_fresh(data), data, CONFIG, tmp_path / "straight", progress=False)
 
