@@ -107,7 +107,9 @@ def _read_manifest(root: pathlib.Path) -> dict:
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise DatasetError(f"{path} is corrupt: {e}") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise DatasetError(f"{path}: expected format {FORMAT}, got {meta.get('format') if isinstance(meta, dict) else meta!r}")
+        got = meta.get("format") if isinstance(meta, dict) else meta
+        hint = " (no labels: make it again with python -m eval.demos)" if got == 1 else ""
+        raise DatasetError(f"{path}: expected format {FORMAT}, got {got!r}{hint}")
     for key in ("resolution", "cameras", "control_hz", "tasks", "episodes"):
         if key not in meta:
             raise DatasetError(f"{path} lacks {key!r}")

@@ -220,7 +220,8 @@ class Env:
         keys: one typed PRNG key per environment [B], so an episode's randomness does not depend
         on which batch it runs in. Returns (final EnvState, trajectory): a dict of [steps, B, ...]
         arrays recorded before each step: robot_state, actions (executed), labels (the policy's
-        noiseless intent), qpos, mocap_pos, mocap_quat (enough to re-render every frame), success and done. An episode's length is its final `t`.
+        noiseless intent), qpos, mocap_pos, mocap_quat (enough to re-render every frame), success
+        and done. An episode's length is its final `t`.
         """
         steps = self.max_steps if steps is None else steps
         if steps < 1:
@@ -265,8 +266,8 @@ def _rollout(env: Env, policy: Policy, steps: int, state: EnvState, keys: jax.Ar
     def body(carry, t):
         state, policy_carry = carry
         policy_carry, actions, labels = policy(policy_carry, state, jax.vmap(jax.random.fold_in, (0, None))(keys, t))
-        record = {"robot_state": env.robot_state(state), "actions": actions, "labels": labels, "qpos": state.data.qpos,
-                  "mocap_pos": state.data.mocap_pos, "mocap_quat": state.data.mocap_quat,
+        record = {"robot_state": env.robot_state(state), "actions": actions, "labels": labels,
+                  "qpos": state.data.qpos, "mocap_pos": state.data.mocap_pos, "mocap_quat": state.data.mocap_quat,
                   "success": state.success, "done": state.done}
         return (env.step(state, actions), policy_carry), record
 

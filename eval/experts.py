@@ -152,8 +152,8 @@ class Expert(Policy):
             jnp.array([grip_pos[0], grip_pos[1], top + 0.05]))
         close = (p >= CLOSE) & (p <= LOWER)
         executed_and_intended = self._act(state, goal, grasp_yaw, jnp.where(close, 1.0, -1.0),
-                           jnp.where(p == LOWER, 0.35, carry.speed), key,
-                           fine=(p == DESCEND) | (p == CLOSE) | (p == LOWER) | (p == RELEASE))
+                                          jnp.where(p == LOWER, 0.35, carry.speed), key,
+                                          fine=(p == DESCEND) | (p == CLOSE) | (p == LOWER) | (p == RELEASE))
         dropped = (p >= LIFT) & (p <= LOWER) & ~holding & (carry.timer > 2)
         advance = jnp.select(
             [p == APPROACH, p == DESCEND, p == CLOSE, p == LIFT, p == CARRY, p == LOWER, p == RELEASE],
@@ -185,8 +185,8 @@ class Expert(Policy):
             [jnp.concatenate([behind, (push_z + carry.lift)[None]]), jnp.concatenate([behind, push_z[None]]),
              jnp.concatenate([obj[:2] - direction * reach + direction * 0.03, push_z[None]])],
             jnp.concatenate([grip_pos[:2], (push_z + 0.15)[None]]))
-        executed_and_intended = self._act(state, goal, pusher_yaw, 1.0, jnp.where(p == PUSH, 0.3, carry.speed), key,
-                           fine=p != PUSH_ABOVE)
+        executed_and_intended = self._act(state, goal, pusher_yaw, 1.0, jnp.where(p == PUSH, 0.3, carry.speed),
+                                          key, fine=p != PUSH_ABOVE)
         xy_err = jnp.linalg.norm(grip_pos[:2] - behind)
         advance = jnp.select(
             [p == PUSH_ABOVE, p == PUSH_DOWN, p == PUSH],

@@ -86,9 +86,9 @@ class TrainConfig:
 def new_agent(base: pi05.Pi05Config, data: Dataset, max_len: int, seed: int = 0) -> Agent:
     """A freshly initialised agent for `data`: its task words, its state and action quantiles, its resolution."""
     tokenizer = Tokenizer.from_texts(data.language.values(), max_len)
-    states, actions = data.all_states_and_labels()
+    states, labels = data.all_states_and_labels()
     policy = pi05.Pi05(model_config(base, data.resolution, tokenizer.vocab_size, max_len))
-    return Agent(policy, policy.init(jax.random.key(seed)), tokenizer, Quantiles.of(states), Quantiles.of(actions))
+    return Agent(policy, policy.init(jax.random.key(seed)), tokenizer, Quantiles.of(states), Quantiles.of(labels))
 
 
 def shift_images(rng: jax.Array, images: jax.Array, max_shift: int) -> jax.Array:

@@ -84,6 +84,9 @@ def test_corrupt_and_truncated_files(tmp_path):
     (tmp_path / "dataset.json").write_text('{"format": 7}')
     with pytest.raises(dataset.DatasetError, match="expected format 2, got 7"):
         dataset.Dataset(tmp_path)
+    (tmp_path / "dataset.json").write_text('{"format": 1}')
+    with pytest.raises(dataset.DatasetError, match=r"expected format 2, got 1 \(no labels: make it again"):
+        dataset.Dataset(tmp_path)
     with pytest.raises(dataset.DatasetError, match="no dataset.json"):
         dataset.Dataset(tmp_path / "nowhere")
 
