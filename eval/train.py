@@ -53,6 +53,7 @@ class TrainConfig:
     weight_decay: float = 1e-4
     clip_gradient_norm: float = 1.0
     ema_decay: float = 0.999
+    noise_samples: int = 1  # (noise, time) pairs per example (`Pi05.compute_loss`); 1 is openpi's
     shift: float = 0.0625  # largest random image shift, as a share of the resolution
     seed: int = 0
     checkpoint_every: int = 500
@@ -60,7 +61,7 @@ class TrainConfig:
     log_every: int = 20
 
     def __post_init__(self):
-        for name in ("steps", "batch_size", "checkpoint_every", "keep_checkpoints", "log_every"):
+        for name in ("steps", "batch_size", "noise_samples", "checkpoint_every", "keep_checkpoints", "log_every"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be an int >= 1, got {value!r}")
@@ -123,7 +124,8 @@ class Trainer:
                                   for r, (k, v) in zip(keys, sorted(obs.images.items()))})
 
         def loss_fn(params):
-            per_step = policy.compute_loss(params, loss_rng, obs, actions, train=True)  # [B, H]
+            per_step = policy.compute_loss(params, loss_rng, obs, actions, train=True,
+                                           noise_samples=self.config.noise_samples)  # [B, H]
             return jnp.sum(per_step * weight) / jnp.maximum(jnp.sum(weight), 1.0)
 
         loss, grads = jax.value_and_grad(loss_fn)(state["params"])

@@ -83,7 +83,8 @@ def train_command(args: argparse.Namespace) -> int:
     except DatasetError as e:
         raise SystemExit(f"--data: {e}")
     config = train_lib.TrainConfig(steps=args.steps, batch_size=args.batch_size, peak_lr=args.lr,
-                                   warmup_steps=args.warmup, decay_lr=args.lr * 0.05, seed=args.seed,
+                                   warmup_steps=args.warmup, decay_lr=args.lr * 0.05,
+                                   noise_samples=args.noise_samples, seed=args.seed,
                                    checkpoint_every=args.checkpoint_every, log_every=args.log_every)
     res = data.resolution
     if args.init:
@@ -358,6 +359,8 @@ def parser() -> argparse.ArgumentParser:
     t.add_argument("--batch-size", type=_positive("--batch-size"), default=32)
     t.add_argument("--lr", type=float, default=3e-4, help="peak learning rate")
     t.add_argument("--warmup", type=int, default=300, help="warm-up steps")
+    t.add_argument("--noise-samples", type=_positive("--noise-samples"), default=1,
+                   help="flow-matching (noise, time) pairs per example, sharing one prefix pass (1: openpi's)")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--checkpoint-every", type=_positive("--checkpoint-every"), default=500)
     t.add_argument("--log-every", type=_positive("--log-every"), default=20)

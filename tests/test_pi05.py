@@ -68,20 +68,33 @@ def test_reproduces_openpi_without_merging(fixture):
     np.testing.assert_allclose(actions, data["sample/actions"], atol=1e-4, rtol=0)
 
 
+def _flow_loss(policy, params, obs, actions, rng, samples):
+    """The flow-matching loss written out: `samples` (noise, time) pairs per example from openpi's draws, each
+    |v(x_t, t) - (noise - actions)|^2 with the velocity on the prefix's KV cache, averaged over the pairs."""
+    _, noise_rng, time_rng = jax.random.split(rng, 3)
+    b = actions.shape[0]
+    noise = jax.random.normal(noise_rng, (samples * b, *actions.shape[1:])).reshape(samples, b, *actions.shape[1:])
+    t = (jax.random.beta(time_rng, 1.5, 1, (samples * b,)) * 0.999 + 0.001).reshape(samples, b)
+    assert 0.001 <= t.min() and t.max() <= 1.0
+    cache = policy.prefill(params, obs)
+    losses = []
+    for k in range(samples):
+        x_t = t[k][:, None, None] * noise[k] + (1 - t[k][:, None, None]) * actions
+        v_t = policy.velocity(params, cache, x_t, t[k])
+        losses.append(jnp.mean(jnp.square(v_t - (noise[k] - actions)), axis=-1))
+    return jnp.mean(jnp.stack(losses), axis=0)
+
+
 def test_loss_is_flow_matching_on_the_cached_velocity(fixture):
-    """compute_loss (one pass over prefix + suffix) == |v(x_t, t) - (noise - actions)|^2 via the KV cache."""
     data, config, params, obs = fixture
     policy = pi05.Pi05(config)
-    actions = data["sample/actions"]
-    rng = jax.random.key(3)
-    loss = policy.compute_loss(params, rng, obs, actions)
-    _, noise_rng, time_rng = jax.random.split(rng, 3)
-    noise = jax.random.normal(noise_rng, actions.shape)
-    t = jax.random.beta(time_rng, 1.5, 1, (2,)) * 0.999 + 0.001
-    assert 0.001 <= t.min() and t.max() <= 1.0
-    x_t = t[:, None, None] * noise + (1 - t[:, None, None]) * actions
-    v_t = policy.velocity(params, policy.prefill(params, obs), x_t, t)
-    np.testing.assert_allclose(loss, jnp.mean(jnp.square(v_t - (noise - actions)), axis=-1), rtol=1e-4, atol=1e-5)
+    actions, rng = data["sample/actions"], jax.random.key(3)
+    for samples in (1, 3):  # 1: openpi's loss; 3: pairs k * B + b of the same draws, averaged
+        loss = policy.compute_loss(params, rng, obs, actions, noise_samples=samples)
+        assert loss.shape == actions.shape[:2]
+        np.testing.assert_allclose(loss, _flow_loss(policy, params, obs, actions, rng, samples), rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="noise_samples must be an int >= 1, got 0"):
+        policy.compute_loss(params, rng, obs, actions, noise_samples=0)
 
 
 def test_bfloat16_as_openpi_runs_it(fixture):

@@ -433,31 +433,36 @@ class Pi05:
 
     # -- training ------------------------------------------------------------------------------------------------
 
-    def compute_loss(self, params, rng, obs, actions, *, train: bool = False):
+    def compute_loss(self, params, rng, obs, actions, *, train: bool = False, noise_samples: int = 1):
         """Flow-matching loss per example and action step, (B, action_horizon), as openpi's.
 
-        time ~ Beta(1.5, 1) * 0.999 + 0.001, x_t = time * noise + (1 - time) * actions,
-        target noise - actions; one pass over prefix and suffix. `train` turns on SigLIP's
-        activation checkpointing (image augmentation belongs to the data pipeline).
+        time ~ Beta(1.5, 1) * 0.999 + 0.001, x_t = time * noise + (1 - time) * actions, target
+        noise - actions. noise_samples > 1 draws that many (noise, time) pairs per example and averages
+        their losses: the prefix (most of the compute) runs once and the action expert once per pair on
+        its KV cache, so a batch teaches the expert more for little extra cost; 1 is openpi's loss.
+        `train` turns on SigLIP's activation checkpointing (image augmentation belongs to the data pipeline).
         """
+        if isinstance(noise_samples, bool) or not isinstance(noise_samples, int) or noise_samples < 1:
+            raise ValueError(f"noise_samples must be an int >= 1, got {noise_samples!r}")
         obs = self.check_observation(obs)
         actions = self._check_actions("actions", actions, obs.state.shape[0])
-        return self._compute_loss(params, rng, obs, actions, train)
+        return self._compute_loss(params, rng, obs, actions, train, noise_samples)
 
-    @functools.partial(jax.jit, static_argnums=(0, 5))
-    def _compute_loss(self, params, rng, obs, actions, train):
+    @functools.partial(jax.jit, static_argnums=(0, 5, 6))
+    def _compute_loss(self, params, rng, obs, actions, train, samples):
         merge_rng, noise_rng, time_rng = jax.random.split(rng, 3)  # openpi's split (its first key augments)
-        noise = jax.random.normal(noise_rng, actions.shape)
-        time = jax.random.beta(time_rng, 1.5, 1, actions.shape[:1]) * 0.999 + 0.001
+        batch = actions.shape[0]
+        # pair k of example b sits at row k * batch + b; with one pair these are openpi's draws
+        noise = jax.random.normal(noise_rng, (samples * batch, *actions.shape[1:]))
+        time = jax.random.beta(time_rng, 1.5, 1, (samples * batch,)) * 0.999 + 0.001
+        actions = jnp.tile(actions, (samples, 1, 1))
         x_t = time[:, None, None] * noise + (1 - time[:, None, None]) * actions
-        prefix, prefix_mask, prefix_ar = self._embed_prefix(params, obs, merge_rng, train)
-        suffix, cond = self._embed_suffix(params, x_t, time)
-        mask = jnp.concatenate([prefix_mask, jnp.ones(suffix.shape[:2], bool)], axis=1)
-        ar = jnp.concatenate([prefix_ar, self._suffix_ar()])
-        (_, out), _ = self.llm.apply({"params": params["PaliGemma"]["llm"]}, [prefix, suffix],
-                                     jnp.cumsum(mask, axis=1) - 1, make_attn_mask(mask, ar), [None, cond])
-        v_t = _linear(params["action_out_proj"], out)
-        return jnp.mean(jnp.square(v_t - (noise - actions)), axis=-1)
+        kv, mask = self._prefill(params, obs, merge_rng, train)
+        # the prefix cannot see the suffix, so its cache serves every pair as the joint pass would
+        cache = jax.tree.map(lambda a: jnp.concatenate([a] * samples, axis=1), kv), jnp.tile(mask, (samples, 1))
+        v_t = self._velocity(params, cache, x_t, time)
+        loss = jnp.mean(jnp.square(v_t - (noise - actions)), axis=-1)
+        return jnp.mean(loss.reshape(samples, batch, -1), axis=0)
 
     def _suffix_ar(self):
         # the action tokens form one new block: the prefix cannot see them, they see each other
@@ -482,7 +487,7 @@ class Pi05:
 
     @functools.partial(jax.jit, static_argnums=(0, 5))
     def _sample_actions(self, params, rng, obs, noise, num_steps):
-        cache = self._prefill(params, obs, jax.random.fold_in(rng, 1))  # rng itself draws openpi's noise
+        cache = self._prefill(params, obs, jax.random.fold_in(rng, 1), False)  # rng itself draws openpi's noise
         dt = -1.0 / num_steps
 
         def step(_, carry):
@@ -493,11 +498,11 @@ class Pi05:
 
     def prefill(self, params, obs, rng=None):
         """The prefix's (KV cache, input mask), computed once per observation."""
-        return self._prefill(params, self.check_observation(obs), self._merge_rng(rng))
+        return self._prefill(params, self.check_observation(obs), self._merge_rng(rng), False)
 
-    @functools.partial(jax.jit, static_argnums=0)
-    def _prefill(self, params, obs, rng):
-        tokens, mask, ar = self._embed_prefix(params, obs, rng, False)
+    @functools.partial(jax.jit, static_argnums=(0, 4))
+    def _prefill(self, params, obs, rng, train):
+        tokens, mask, ar = self._embed_prefix(params, obs, rng, train)
         _, kv = self.llm.apply({"params": params["PaliGemma"]["llm"]}, [tokens, None], jnp.cumsum(mask, axis=1) - 1,
                                make_attn_mask(mask, ar))
         return kv, mask

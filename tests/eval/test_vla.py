@@ -55,7 +55,7 @@ def _fixed_loss(agent, data):
 
 def test_training_lowers_the_loss_and_writes_its_run(data, tmp_path):
     agent = _fresh(data)
-    config = train.TrainConfig(steps=40, batch_size=8, peak_lr=2e-3, warmup_steps=2, ema_decay=0.0,
+    config = train.TrainConfig(steps=40, batch_size=8, peak_lr=2e-3, warmup_steps=2, ema_decay=0.0, noise_samples=2,
                                checkpoint_every=20, log_every=5)
     trained = train.train(agent, data, config, tmp_path / "run", progress=False)
     assert _fixed_loss(trained, data) < 0.7 * _fixed_loss(agent, data)
@@ -83,6 +83,15 @@ def test_a_killed_run_resumes_to_identical_parameters(data, tmp_path):
     assert rows == [1, 2, 3, 4, 5, 6]  # the lost step's log line was dropped and written again
     with pytest.raises(ValueError, match="holds a run with other settings \\(train differ"):
         train.train(_fresh(data), data, train.TrainConfig(steps=7, warmup_steps=1), tmp_path / "resumed")
+
+
+def test_train_config_refuses_bad_settings():
+    with pytest.raises(ValueError, match="noise_samples must be an int >= 1, got 0"):
+        train.TrainConfig(noise_samples=0)
+    with pytest.raises(ValueError, match="warmup_steps must be an int in \\[0, steps=10\\), got 10"):
+        train.TrainConfig(steps=10, warmup_steps=10)
+    with pytest.raises(ValueError, match="need peak_lr > 0"):
+        train.TrainConfig(peak_lr=0.0, decay_lr=0.0)
 
 
 def test_agent_transforms_and_errors(data):
