@@ -84,7 +84,7 @@ def train_command(args: argparse.Namespace) -> int:
         raise SystemExit(f"--data: {e}")
     config = train_lib.TrainConfig(steps=args.steps, batch_size=args.batch_size, peak_lr=args.lr,
                                    warmup_steps=args.warmup, decay_lr=args.lr * 0.05,
-                                   noise_samples=args.noise_samples, seed=args.seed,
+                                   noise_samples=args.noise_samples, shift=args.shift, seed=args.seed,
                                    checkpoint_every=args.checkpoint_every, log_every=args.log_every)
     res = data.resolution
     if args.init:
@@ -361,6 +361,8 @@ def parser() -> argparse.ArgumentParser:
     t.add_argument("--warmup", type=int, default=300, help="warm-up steps")
     t.add_argument("--noise-samples", type=_positive("--noise-samples"), default=1,
                    help="flow-matching (noise, time) pairs per example, sharing one prefix pass (1: openpi's)")
+    t.add_argument("--shift", type=float, default=train_lib.TrainConfig.shift,
+                   help="largest random image shift, as a share of the resolution (0: none)")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--checkpoint-every", type=_positive("--checkpoint-every"), default=500)
     t.add_argument("--log-every", type=_positive("--log-every"), default=20)
@@ -437,6 +439,8 @@ def main(argv=None) -> int:
         agent_dirs("--init", [args.init] if args.init else [])
         if not 0 <= args.warmup < args.steps or not args.lr > 0:
             p.error(f"need 0 <= --warmup < --steps and --lr > 0, got {args.warmup}, {args.steps}, {args.lr}")
+        if not 0 <= args.shift < 0.5:
+            p.error(f"--shift must be in [0, 0.5), got {args.shift}")
     if args.command == "evaluate":
         if args.smoke:
             args.tasks, args.episodes, args.repeats, args.max_steps, args.stem = 1, 2, 3, 20, "vla_smoke"
