@@ -3,8 +3,11 @@
 openpi's `pi05_libero` maps the client's request to the model as follows, and so does `Agent`:
 - agent view -> `base_0_rgb`, wrist -> `left_wrist_0_rgb`, `right_wrist_0_rgb` masked (left out of the
   prefix, `Pi05Config.masked_cameras`); uint8 frames at the model's resolution;
-- the 8-D state, quantile-normalised to [-1, 1] (q01 -> -1, q99 -> +1, openpi's formula), padded to
-  the model's action_dim and written into the prompt as 256 bins (`eval.tokenizer`);
+- the 8-D state quantile-normalised to [-1, 1] (q01 -> -1, q99 -> +1, openpi's formula) and padded
+  to the model's action_dim; pi05_libero keeps it out of the prompt (`discrete_state_input=False`:
+  pi0.5 reads the state nowhere else, so the policy acts from its cameras and the task), and so
+  does an agent whose tokenizer has `discrete_state=False`; with True the prompt carries it as 256
+  bins, pi0.5's discrete state (`eval.tokenizer`);
 - actions predicted quantile-normalised for `action_horizon` steps, un-normalised, cut to the
   environment's 7 dimensions.
 The environment rejects actions outside [-1, 1]; a flow-matching policy overshoots its data's range

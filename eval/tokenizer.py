@@ -1,16 +1,18 @@
-"""A word-level tokenizer for the task language, with pi0.5's discretised state in the prompt.
+"""A word-level tokenizer for the task language, with or without pi0.5's discretised state in the prompt.
 
 PaliGemma's SentencePiece model cannot be downloaded here, so the policies of `eval` read their
 prompts through this one: a fixed vocabulary of the words of the covered tasks' instructions, plus
-the 256 state bins and the few words of pi0.5's prompt format. pi0.5 gives the robot state to the
-model as text, each entry normalised to [-1, 1] and cut into 256 bins (openpi's
-`PaligemmaTokenizer` with a discrete state): here
+the 256 state bins and the few words of pi0.5's prompt formats. openpi's `PaligemmaTokenizer` has two:
 
-    "<bos> pick up the black bowl ... plate state s127 s131 ... s255 action"
+    discrete_state=False (openpi's pi05_libero, `discrete_state_input=False`: the model never sees the state)
+        "<bos> pick up the black bowl ... plate action"
+    discrete_state=True (pi0.5's default: the state as text, each entry normalised to [-1, 1], 256 bins)
+        "<bos> pick up the black bowl ... plate state s127 s131 ... s255 action"
 
-one token per word and per state entry, left-aligned, padded to `max_len` with mask False. State
-entries outside [-1, 1] fall into the end bins, as in openpi. A word outside the vocabulary or a
-prompt longer than `max_len` raises ValueError naming it; nothing is dropped.
+("action" stands for openpi's start-of-answer "\n" / "Action: "), one token per word and per
+state entry, left-aligned, padded to `max_len` with mask False. State entries outside [-1, 1] fall
+into the end bins, as in openpi. A word outside the vocabulary or a prompt longer than `max_len`
+raises ValueError naming it; nothing is dropped or truncated.
 """
 
 from __future__ import annotations
@@ -36,15 +38,19 @@ def words(text: str) -> list[str]:
 
 @dataclasses.dataclass(frozen=True)
 class Tokenizer:
-    """A fixed vocabulary: the special tokens, the state bins s0..s255, then the task words (sorted)."""
+    """A fixed vocabulary: the special tokens, the state bins s0..s255, then the task words (sorted).
+    discrete_state: whether prompts carry the state bins (the vocabulary is the same either way)."""
 
     task_words: tuple[str, ...]
     max_len: int
+    discrete_state: bool = False
 
     def __post_init__(self):
         object.__setattr__(self, "task_words", tuple(self.task_words))
         if isinstance(self.max_len, bool) or not isinstance(self.max_len, int) or self.max_len < 1:
             raise ValueError(f"max_len must be an int >= 1, got {self.max_len!r}")
+        if not isinstance(self.discrete_state, bool):
+            raise ValueError(f"discrete_state must be a bool, got {self.discrete_state!r}")
         clash = set(self.task_words) & set(self._fixed())
         if clash or len(set(self.task_words)) != len(self.task_words) or not all(
                 _WORD.fullmatch(w) for w in self.task_words):
@@ -56,9 +62,9 @@ class Tokenizer:
         return (*SPECIAL, *(f"s{i}" for i in range(STATE_BINS)))
 
     @classmethod
-    def from_texts(cls, texts: Iterable[str], max_len: int) -> Tokenizer:
+    def from_texts(cls, texts: Iterable[str], max_len: int, discrete_state: bool = False) -> Tokenizer:
         """The vocabulary of every word in `texts`."""
-        return cls(tuple(sorted({w for t in texts for w in words(t)})), max_len)
+        return cls(tuple(sorted({w for t in texts for w in words(t)})), max_len, discrete_state)
 
     @property
     def vocab(self) -> tuple[str, ...]:
@@ -73,10 +79,12 @@ class Tokenizer:
         return {w: i for i, w in enumerate(self.vocab)}
 
     def tokens(self, prompt: str, state: np.ndarray) -> list[str]:
-        """The prompt's tokens: <bos>, its words, 'state', one bin per state entry, 'action'."""
+        """The prompt's tokens: <bos>, its words, ('state', one bin per state entry,) 'action'."""
         state = np.asarray(state, np.float64)
         if state.ndim != 1 or not np.isfinite(state).all():
             raise ValueError(f"state must be a finite 1-D vector, got shape {state.shape}")
+        if not self.discrete_state:
+            return ["<bos>", *words(prompt), "action"]
         bins = np.digitize(state, np.linspace(-1, 1, STATE_BINS + 1)[:-1]) - 1  # openpi's binning
         return ["<bos>", *words(prompt), "state", *(f"s{b}" for b in np.clip(bins, 0, STATE_BINS - 1)), "action"]
 
@@ -106,10 +114,10 @@ class Tokenizer:
         return " ".join(vocab[i] for i, m in zip(np.asarray(ids), np.asarray(mask)) if m)
 
     def to_dict(self) -> dict:
-        return {"task_words": list(self.task_words), "max_len": self.max_len}
+        return {"task_words": list(self.task_words), "max_len": self.max_len, "discrete_state": self.discrete_state}
 
     @classmethod
     def from_dict(cls, data: dict) -> Tokenizer:
-        if not isinstance(data, dict) or set(data) != {"task_words", "max_len"}:
-            raise ValueError(f"not a tokenizer dict (keys task_words, max_len): {data!r}")
-        return cls(tuple(data["task_words"]), data["max_len"])
+        if not isinstance(data, dict) or set(data) != {"task_words", "max_len", "discrete_state"}:
+            raise ValueError(f"not a tokenizer dict (keys task_words, max_len, discrete_state): {data!r}")
+        return cls(tuple(data["task_words"]), data["max_len"], data["discrete_state"])

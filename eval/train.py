@@ -84,9 +84,11 @@ class TrainConfig:
                            optax.adamw(self.schedule(), b1=0.9, b2=0.95, weight_decay=self.weight_decay))
 
 
-def new_agent(base: pi05.Pi05Config, data: Dataset, max_len: int, seed: int = 0) -> Agent:
-    """A freshly initialised agent for `data`: its task words, its state and action quantiles, its resolution."""
-    tokenizer = Tokenizer.from_texts(data.language.values(), max_len)
+def new_agent(base: pi05.Pi05Config, data: Dataset, max_len: int, seed: int = 0,
+              discrete_state: bool = False) -> Agent:
+    """A freshly initialised agent for `data`: its task words, its state and action quantiles, its resolution;
+    discrete_state: the state in the prompt (pi0.5's default) or not (openpi's pi05_libero)."""
+    tokenizer = Tokenizer.from_texts(data.language.values(), max_len, discrete_state)
     states, labels = data.all_states_and_labels()
     policy = pi05.Pi05(model_config(base, data.resolution, tokenizer.vocab_size, max_len))
     return Agent(policy, policy.init(jax.random.key(seed)), tokenizer, Quantiles.of(states), Quantiles.of(labels))

@@ -91,7 +91,8 @@ def train_command(args: argparse.Namespace) -> int:
         agent = agent_lib.load_agent(args.init, resolution=(res, res))
     else:
         model = args.model or "cpu"
-        agent = train_lib.new_agent(MODELS[model], data, PROMPT_TOKENS[model], seed=args.seed)
+        agent = train_lib.new_agent(MODELS[model], data, PROMPT_TOKENS[model], seed=args.seed,
+                                    discrete_state=args.state_tokens)
     if args.method:
         agent = agent.with_config(schedule=merge_schedule(args.method, args.keep, agent.policy.config.grid))
     print(f"training {args.out}: {len(data)} episodes at {res} px, {agent.policy.config.tokens_per_camera} tokens "
@@ -353,6 +354,9 @@ def parser() -> argparse.ArgumentParser:
     t.add_argument("--out", required=True, help="run directory (created, or resumed)")
     t.add_argument("--model", choices=sorted(MODELS), help="model size for a new agent (default cpu; not with --init)")
     t.add_argument("--init", help="agent directory to start from (fine-tuning; its resolution is resampled)")
+    t.add_argument("--state-tokens", action="store_true",
+                   help="a new agent reads the state as 256 bins in its prompt (pi0.5's default; openpi's "
+                        "pi05_libero, and the default here, leave it out)")
     t.add_argument("--method", choices=METHODS, help="train with this merge method on (needs --keep)")
     t.add_argument("--keep", type=_fraction, help="share of each camera's tokens kept by --method")
     t.add_argument("--steps", type=_positive("--steps"), default=5000)
@@ -434,8 +438,8 @@ def main(argv=None) -> int:
         if args.smoke:
             args.model = args.model or (None if args.init else "smoke")
             args.steps, args.batch_size, args.warmup, args.checkpoint_every, args.log_every = 12, 8, 2, 6, 3
-        if args.init and args.model:
-            p.error("--model sets the size of a new agent; with --init the size is the initial agent's")
+        if args.init and (args.model or args.state_tokens):
+            p.error("--model and --state-tokens set up a new agent; with --init they are the initial agent's")
         agent_dirs("--init", [args.init] if args.init else [])
         if not 0 <= args.warmup < args.steps or not args.lr > 0:
             p.error(f"need 0 <= --warmup < --steps and --lr > 0, got {args.warmup}, {args.steps}, {args.lr}")
