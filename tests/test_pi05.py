@@ -69,23 +69,29 @@ def test_reproduces_openpi_without_merging(fixture):
 
 
 def _flow_loss(policy, params, obs, actions, rng, samples):
-    """The flow-matching loss written out: `samples` (noise, time) pairs per example from openpi's draws, each
-    |v(x_t, t) - (noise - actions)|^2 with the velocity on the prefix's KV cache, averaged over the pairs."""
+    """The flow-matching loss written out as openpi's: `samples` (noise, time) pairs per example from openpi's
+    draws, each |v(x_t, t) - (noise - actions)|^2 with the velocity from one joint pass over prefix and
+    suffix (not the KV cache that compute_loss reuses), averaged over the pairs."""
     _, noise_rng, time_rng = jax.random.split(rng, 3)
     b = actions.shape[0]
     noise = jax.random.normal(noise_rng, (samples * b, *actions.shape[1:])).reshape(samples, b, *actions.shape[1:])
     t = (jax.random.beta(time_rng, 1.5, 1, (samples * b,)) * 0.999 + 0.001).reshape(samples, b)
     assert 0.001 <= t.min() and t.max() <= 1.0
-    cache = policy.prefill(params, obs)
+    prefix, prefix_mask, prefix_ar = policy.embed_prefix(params, obs)
     losses = []
     for k in range(samples):
         x_t = t[k][:, None, None] * noise[k] + (1 - t[k][:, None, None]) * actions
-        v_t = policy.velocity(params, cache, x_t, t[k])
+        suffix, cond = policy._embed_suffix(params, x_t, t[k])
+        mask = jnp.concatenate([prefix_mask, jnp.ones(suffix.shape[:2], bool)], axis=1)
+        ar = jnp.concatenate([prefix_ar, policy._suffix_ar()])
+        (_, out), _ = policy.llm.apply({"params": params["PaliGemma"]["llm"]}, [prefix, suffix],
+                                       jnp.cumsum(mask, axis=1) - 1, pi05.make_attn_mask(mask, ar), [None, cond])
+        v_t = pi05._linear(params["action_out_proj"], out)
         losses.append(jnp.mean(jnp.square(v_t - (noise[k] - actions)), axis=-1))
     return jnp.mean(jnp.stack(losses), axis=0)
 
 
-def test_loss_is_flow_matching_on_the_cached_velocity(fixture):
+def test_loss_on_the_cached_prefix_is_openpis_joint_pass(fixture):
     data, config, params, obs = fixture
     policy = pi05.Pi05(config)
     actions, rng = data["sample/actions"], jax.random.key(3)
