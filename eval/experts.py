@@ -7,10 +7,14 @@ Pushing (an object too wide to grasp, the plate): go behind it on the line to th
 closed fingers, push while re-aiming at the goal every step, retreat.
 
 Diversity: each episode draws its own speed, carry height and grasp offset, and every executed
-action gets Gaussian noise (the expert's feedback corrects it). Besides the executed action the
-expert returns its intent, the same action before the noise: the label a learner imitates (DART,
-Laskey et al. 2017: states from the noisy execution, targets without the noise that a learner
-could not predict anyway). Both stay inside [-1, 1].
+action gets Gaussian noise on position and yaw (the expert's feedback corrects it). Besides the
+executed action the expert returns its intent, the same action before the noise: the label a
+learner imitates (DART, Laskey et al. 2017: states from the noisy execution, targets without the
+noise that a learner could not predict anyway). Both stay inside [-1, 1]. Roll and pitch get no
+noise: the hand stays level, so their labels are exactly 0. With noise there, their labels were
+the corrections of a tilt of a fraction of a degree, which no camera shows and which pi05_libero's
+policy (no state input) cannot know, yet the per-dimension normalisation stretched them to the
+full action range, where they made 62% of the training loss.
 """
 
 from __future__ import annotations
@@ -105,13 +109,13 @@ class Expert(Policy):
     # -- helpers -------------------------------------------------------------------------------
     def _act(self, state, goal_pos, goal_yaw, grip, speed, key, fine):
         """(executed, intended) actions that move the servo targets toward a goal: the intended one
-        plus noise (a third of it when `fine`: near contact), both inside [-1, 1]."""
+        plus noise on position and yaw (a third of it when `fine`: near contact), both inside [-1, 1]."""
         target = state.target
         move = jnp.clip((goal_pos - target[:3]) / POS_SCALE, -1, 1) * speed
         turn = jnp.clip(_wrap(goal_yaw - target[3]) / ROT_SCALE, -1, 1)
         level = jnp.clip(-target[5:3:-1] / ROT_SCALE, -1, 1)  # roll, pitch back to level
         action = jnp.clip(jnp.concatenate([move, level, turn[None], jnp.array([grip])]), -1, 1)
-        noise = self.noise * jnp.where(fine, 0.3, 1.0) * jax.random.normal(key, (7,)) * jnp.array([1, 1, 1, .3, .3, .3, 0])
+        noise = self.noise * jnp.where(fine, 0.3, 1.0) * jax.random.normal(key, (7,)) * jnp.array([1, 1, 1, 0, 0, .3, 0])
         return jnp.clip(action + noise, -1, 1), action
 
     def _next(self, carry, advance, to=None):

@@ -27,6 +27,8 @@ def test_expert_solves_its_task(suite, name):
     labels = np.asarray(traj["labels"])
     assert np.abs(labels).max() <= 1 and labels.shape == actions.shape
     np.testing.assert_array_equal(labels[..., 6], actions[..., 6])
+    np.testing.assert_array_equal(actions[..., 3:5], 0)  # the hand stays level: no roll or pitch
+    np.testing.assert_array_equal(labels[..., 3:5], 0)
     assert 0.02 < np.std(actions[..., :3] - labels[..., :3]) < 0.1
     # Episodes differ (placement and noise), and an episode does not depend on its batch companions.
     assert not np.allclose(actions[:, 0], actions[:, 1])
