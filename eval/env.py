@@ -2,9 +2,13 @@
 
 Action (LIBERO's, 7-D in [-1, 1]): delta end-effector position (x 0.05 m per step), delta
 rotation about x, y, z (x 0.5 rad per step, applied to the gantry's roll, pitch and yaw), gripper
-(-1 open, +1 closed). Control runs at 20 Hz, 10 physics steps per action. The deltas move servo
-targets, which stay inside the gantry's joint ranges (the workspace). An action that is not finite
-or leaves [-1, 1] is not applied: the robot holds its targets for that step and the episode's
+(-1 open, +1 closed). As in robosuite's Panda gripper, which LIBERO uses, only the gripper entry's
+sign counts: it moves the fingers' command `GRIP_RATE` per step toward closed or open (robosuite:
+0.01 per 2-ms substep, so 0.25 per 20-Hz step, a full stroke in 8 steps), so a policy's one-step
+wrong sign nudges the fingers instead of dropping what they hold. Control runs at 20 Hz, 10
+physics steps per action. The deltas move servo targets, which stay inside the gantry's joint
+ranges (the workspace). An action that is not finite or leaves [-1, 1] is not applied: the robot
+holds its targets and fingers for that step and the episode's
 `invalid_actions` counter goes up (`check_actions` raises on such input outside jit).
 
 Everything is batched over a leading environment axis: `reset(keys)` and `step(state, actions)`
@@ -32,6 +36,7 @@ POS_SCALE, ROT_SCALE = 0.05, 0.5
 STATE_DIM = 8  # openpi's LIBERO state: eef position, eef axis-angle, the two finger positions
 MAX_STEPS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300}  # LIBERO's limits at 20 Hz
 GANTRY = 6  # x, y, z, yaw, pitch, roll: the first joints and actuators
+GRIP_RATE = 0.25  # change of the fingers' command per step, in [-1, 1] units (robosuite's Panda gripper)
 
 
 @struct.dataclass
@@ -40,7 +45,7 @@ class EnvState:
 
     data: mjx.Data
     target: jax.Array  # [B, 6] servo targets (x, y, z, yaw, pitch, roll)
-    grip: jax.Array  # [B] last gripper command in [-1, 1]
+    grip: jax.Array  # [B] the fingers' command in [-1, 1] (-1 open), integrated from the actions' signs
     t: jax.Array  # [B] control steps taken
     done: jax.Array  # [B] success reached or step limit
     success: jax.Array  # [B] every goal predicate held at once at some step
@@ -183,7 +188,7 @@ class Env:
         a = jnp.where(valid, action, 0.0)
         delta = jnp.concatenate([POS_SCALE * a[:3], ROT_SCALE * a[5:6], ROT_SCALE * a[4:5], ROT_SCALE * a[3:4]])
         target = jnp.clip(state.target + delta, *self._limits)
-        grip = jnp.where(valid, a[6], state.grip)
+        grip = jnp.clip(state.grip + GRIP_RATE * jnp.sign(a[6]), -1, 1)  # a[6] is 0 when invalid: held
         finger = scenes.FINGER_OPEN * (1 - grip) / 2
         data = state.data.replace(ctrl=jnp.concatenate([target, jnp.stack([finger, finger])]))
         data = jax.lax.fori_loop(0, SUBSTEPS, lambda _, d: mjx.step(self.model, d), data)

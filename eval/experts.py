@@ -28,13 +28,13 @@ import jax.numpy as jnp
 from flax import struct
 
 from eval import scenes
-from eval.env import POS_SCALE, ROT_SCALE, Env, EnvState, Policy, yaw_of
+from eval.env import GRIP_RATE, POS_SCALE, ROT_SCALE, Env, EnvState, Policy, yaw_of
 
 APPROACH, DESCEND, CLOSE, LIFT, CARRY, LOWER, RELEASE, RETREAT = range(8)
 PUSH_ABOVE, PUSH_DOWN, PUSH, PUSH_RETREAT = range(4)
 GRASPABLE_WIDTH = 2 * scenes.FINGER_OPEN - 0.015  # the widest side the open fingers straddle with margin
 PAD_BELOW = 0.025  # how far the finger pads reach below the grip point
-WAIT = 6  # control steps to let the fingers close or open
+WAIT = round(2 / GRIP_RATE)  # control steps to let the fingers close or open: a full stroke
 
 
 @struct.dataclass

@@ -142,6 +142,22 @@ def test_actions_checked_and_invalid_ones_not_applied(bowl_env):
     assert np.asarray(out_of_range.invalid_actions).tolist() == [0, 2]
 
 
+def test_gripper_follows_the_sign_at_robosuites_rate(bowl_env):
+    """As robosuite's Panda gripper: the entry's sign moves the fingers' command 0.25 per step, its size
+    does not count, 0 holds; a full stroke takes 8 steps."""
+    env, state = bowl_env, bowl_env.reset_seed(0, 3)
+    commands = []
+    for grip in ([0.3, 1.0, 0.0], [0.01, 1.0, 0.0], [-0.5, 1.0, 1.0]):
+        state = env.step(state, jnp.array([[0.0] * 6 + [g] for g in grip]))
+        commands.append(np.asarray(state.grip).tolist())
+    assert commands == [[-0.75, -0.75, -1.0], [-0.5, -0.5, -1.0], [-0.75, -0.25, -0.75]]
+    for _ in range(8):
+        state = env.step(state, jnp.array([[0.0] * 6 + [1.0]] * 3))
+    assert np.asarray(state.grip).tolist() == [1.0, 1.0, 1.0]
+    fingers = np.asarray(env.robot_state(state))[:, 6:]
+    assert (np.abs(fingers) < 0.01).all()  # closed on nothing
+
+
 def test_openpi_observation_convention(bowl_env):
     state = bowl_env.reset_seed(0, 2)
     frames = {"agentview": np.zeros((2, 32, 32, 3), np.uint8), "wrist": np.ones((2, 32, 32, 3), np.uint8)}
