@@ -14,7 +14,7 @@ noise that a learner could not predict anyway). Both stay inside [-1, 1]. Roll a
 noise: the hand stays level, so their labels are exactly 0. With noise there, their labels were
 the corrections of a tilt of a fraction of a degree, which no camera shows and which pi05_libero's
 policy (no state input) cannot know, yet the per-dimension normalisation stretched them to the
-full action range, where they made 62% of the training loss.
+full action range, where they dominated the training loss.
 """
 
 from __future__ import annotations
@@ -113,7 +113,7 @@ class Expert(Policy):
         target = state.target
         move = jnp.clip((goal_pos - target[:3]) / POS_SCALE, -1, 1) * speed
         turn = jnp.clip(_wrap(goal_yaw - target[3]) / ROT_SCALE, -1, 1)
-        level = jnp.clip(-target[5:3:-1] / ROT_SCALE, -1, 1)  # roll, pitch back to level
+        level = jnp.zeros(2)  # roll, pitch: the hand starts level and nothing tilts it
         action = jnp.clip(jnp.concatenate([move, level, turn[None], jnp.array([grip])]), -1, 1)
         noise = self.noise * jnp.where(fine, 0.3, 1.0) * jax.random.normal(key, (7,)) * jnp.array([1, 1, 1, 0, 0, .3, 0])
         return jnp.clip(action + noise, -1, 1), action
