@@ -1,20 +1,25 @@
 """Scripted experts for the covered tasks: privileged state machines that emit LIBERO actions.
 
 Pick and place (every goal but pushing): approach above the object with the fingers turned across
-its narrower side, descend, close, lift, carry the object (not the gripper) over the place point,
+its narrower side (by the smallest turn that does so: none for a round object, at most an eighth of
+a turn for a square one, a quarter for an oblong one), descend, close, lift, carry the object (not the gripper) over the place point,
 lower it onto the target, release, retreat. If the object slips out on the way, start again.
 Pushing (an object too wide to grasp, the plate): go behind it on the line to the goal, lower the
 closed fingers, push while re-aiming at the goal every step, retreat.
 
 Diversity: each episode draws its own speed, carry height and grasp offset, and every executed
-action gets Gaussian noise on position and yaw (the expert's feedback corrects it). Besides the
+action gets Gaussian noise on position (the expert's feedback corrects it). Besides the
 executed action the expert returns its intent, the same action before the noise: the label a
 learner imitates (DART, Laskey et al. 2017: states from the noisy execution, targets without the
-noise that a learner could not predict anyway). Both stay inside [-1, 1]. Roll and pitch get no
-noise: the hand stays level, so their labels are exactly 0. With noise there, their labels were
-the corrections of a tilt of a fraction of a degree, which no camera shows and which pi05_libero's
+noise that a learner could not predict anyway). Both stay inside [-1, 1]. The hand turns only where the
+object's shape asks for it: roll and pitch stay 0 (the hand is level), yaw gets no noise, and the
+hand keeps its yaw from the grasp on. With noise on roll and pitch, their labels were the
+corrections of a tilt of a fraction of a degree, which no camera shows and which pi05_libero's
 policy (no state input) cannot know, yet the per-dimension normalisation stretched them to the
-full action range, where they dominated the training loss.
+full action range, where they dominated the training loss. Turning toward a yaw of the object
+itself (a can's, invisible) and following the held object's yaw while carrying (which turns with
+the hand, so the expert spun it: up to 20 rad per episode) made the wrist camera's view turn in
+ways the cameras could not predict either.
 """
 
 from __future__ import annotations
@@ -59,6 +64,9 @@ class Expert(Policy):
         hx, hy, hz = env.scene.half(self.obj)
         self.push = 2 * min(hx, hy) > GRASPABLE_WIDTH
         self.half = (hx, hy, hz)
+        # Turns of the object that look the same to the fingers (None: any, a round object).
+        round_ = scenes.OBJECTS[env.scene.entity_category(self.obj)].kind in ("can", "disc")
+        self.yaw_period = None if round_ else math.pi / 2 if hx == hy else math.pi
         self.place = self._place_fn(pred)
 
     def __eq__(self, other):
@@ -109,13 +117,13 @@ class Expert(Policy):
     # -- helpers -------------------------------------------------------------------------------
     def _act(self, state, goal_pos, goal_yaw, grip, speed, key, fine):
         """(executed, intended) actions that move the servo targets toward a goal: the intended one
-        plus noise on position and yaw (a third of it when `fine`: near contact), both inside [-1, 1]."""
+        plus noise on position (a third of it when `fine`: near contact), both inside [-1, 1]."""
         target = state.target
         move = jnp.clip((goal_pos - target[:3]) / POS_SCALE, -1, 1) * speed
         turn = jnp.clip(_wrap(goal_yaw - target[3]) / ROT_SCALE, -1, 1)
         level = jnp.zeros(2)  # roll, pitch: the hand starts level and nothing tilts it
         action = jnp.clip(jnp.concatenate([move, level, turn[None], jnp.array([grip])]), -1, 1)
-        noise = self.noise * jnp.where(fine, 0.3, 1.0) * jax.random.normal(key, (7,)) * jnp.array([1, 1, 1, 0, 0, .3, 0])
+        noise = self.noise * jnp.where(fine, 0.3, 1.0) * jax.random.normal(key, (7,)) * jnp.array([1, 1, 1, 0, 0, 0, 0])
         return jnp.clip(action + noise, -1, 1), action
 
     def _next(self, carry, advance, to=None):
@@ -129,8 +137,11 @@ class Expert(Policy):
         grip_pos = data.site_xpos[env.grip_site]
         obj = data.xpos[env.body[self.obj]]
         yaw = yaw_of(data.xquat[env.body[self.obj]])
-        # Close across the narrower side: the gripper's finger axis (its y) along that side's normal.
-        grasp_yaw = _wrap_half(yaw - math.pi / 2 if hx <= hy else yaw)
+        hand_yaw = state.target[3]
+        # Close across the narrower side (the gripper's finger axis, its y, along that side's normal), by the
+        # smallest turn of the hand; a round object needs none.
+        grasp_yaw = hand_yaw if self.yaw_period is None else (
+            hand_yaw + _wrap_period((yaw - math.pi / 2 if hx <= hy else yaw) - hand_yaw, self.yaw_period))
         c, s = jnp.cos(yaw), jnp.sin(yaw)
         grasp_xy = obj[:2] + jnp.array([c * carry.offset[0] - s * carry.offset[1],
                                         s * carry.offset[0] + c * carry.offset[1]])
@@ -144,7 +155,7 @@ class Expert(Policy):
         held_offset = obj - grip_pos  # where the object hangs relative to the grip point
         holding = (jnp.linalg.norm(held_offset[:2]) < 0.03) & (jnp.abs(held_offset[2] + (grasp_z - obj[2])) < 0.03)
         xy_err = jnp.linalg.norm(grip_pos[:2] - grasp_xy)
-        yaw_err = jnp.abs(_wrap(grasp_yaw - state.target[3]))
+        yaw_err = jnp.abs(grasp_yaw - hand_yaw)
         p = carry.phase
         goal = jnp.select(
             [p == APPROACH, p == DESCEND, p == CLOSE, p == LIFT, p == CARRY, p == LOWER, p == RELEASE],
@@ -155,7 +166,9 @@ class Expert(Policy):
              grip_pos],
             jnp.array([grip_pos[0], grip_pos[1], top + 0.05]))
         close = (p >= CLOSE) & (p <= LOWER)
-        executed_and_intended = self._act(state, goal, grasp_yaw, jnp.where(close, 1.0, -1.0),
+        # From the grasp on the hand keeps its yaw (the held object turns with it).
+        goal_yaw = jnp.where(p <= DESCEND, grasp_yaw, hand_yaw)
+        executed_and_intended = self._act(state, goal, goal_yaw, jnp.where(close, 1.0, -1.0),
                                           jnp.where(p == LOWER, 0.35, carry.speed), key,
                                           fine=(p == DESCEND) | (p == CLOSE) | (p == LOWER) | (p == RELEASE))
         dropped = (p >= LIFT) & (p <= LOWER) & ~holding & (carry.timer > 2)
@@ -231,4 +244,9 @@ def _wrap(angle):
 def _wrap_half(angle):
     """Angle modulo pi in (-pi/2, pi/2]: the two finger orientations that grasp the same way."""
     return _wrap(2 * angle) / 2
+
+
+def _wrap_period(angle, period: float):
+    """Angle modulo `period`, in [-period/2, period/2]: the smallest turn to an equivalent yaw."""
+    return angle - period * jnp.round(angle / period)
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from eval import experts, scenes
-from eval.env import Env
+from eval.env import ROT_SCALE, Env
 
 CASES = [("libero_spatial", "pick_up_the_black_bowl_on_the_cookie_box_and_place_it_on_the_plate"),
          ("libero_object", "pick_up_the_bbq_sauce_and_place_it_in_the_basket"),
@@ -29,6 +29,14 @@ def test_expert_solves_its_task(suite, name):
     np.testing.assert_array_equal(labels[..., 6], actions[..., 6])
     np.testing.assert_array_equal(actions[..., 3:5], 0)  # the hand stays level: no roll or pitch
     np.testing.assert_array_equal(labels[..., 3:5], 0)
+    np.testing.assert_array_equal(actions[..., 5], labels[..., 5])  # no yaw noise
+    if suite != "libero_goal":
+        # The smallest turn across the narrower side, none for a round object (bbq sauce), and none after the grasp
+        # (the held object turns with the hand): no yaw beyond half the shape's symmetry period.
+        period = experts.Expert(env).yaw_period
+        turned = np.abs(labels[..., 5]).sum(0) * ROT_SCALE
+        assert (turned <= (0 if period is None else period / 2) + 1e-5).all(), turned
+        assert (period is None) == (suite == "libero_object")
     assert 0.02 < np.std(actions[..., :3] - labels[..., :3]) < 0.1
     # Episodes differ (placement and noise), and an episode does not depend on its batch companions.
     assert not np.allclose(actions[:, 0], actions[:, 1])
