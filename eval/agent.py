@@ -9,7 +9,9 @@ openpi's `pi05_libero` maps the client's request to the model as follows, and so
   does an agent whose tokenizer has `discrete_state=False`; with True the prompt carries it as 256
   bins, pi0.5's discrete state (`eval.tokenizer`);
 - actions predicted quantile-normalised for `action_horizon` steps, un-normalised, cut to the
-  environment's 7 dimensions.
+  environment's 7 dimensions. One departure from openpi: a dimension that is nearly constant
+  between its quantiles but not beyond them (sparse turns) is normalised from its min and max
+  (`Quantiles.of`).
 The environment rejects actions outside [-1, 1]; a flow-matching policy overshoots its data's range
 by a little, so `actions` clips to the action space and says which entries it clipped (the
 evaluation reports their share).
@@ -38,19 +40,28 @@ from stmerge_jax.models import pi05
 CAMERAS = {"agentview": "base_0_rgb", "wrist": "left_wrist_0_rgb"}  # scene camera -> model image key
 MASKED = ("right_wrist_0_rgb",)
 _EPS = 1e-6  # openpi's quantile normalisation guard
+SPARSE_RANGE = 0.05  # a quantile range under this share of the full range normalises from min and max
 
 
 @dataclasses.dataclass(frozen=True)
 class Quantiles:
-    """Per-dimension q01 and q99 of a quantity [D] (openpi's NormStats for pi0.5)."""
+    """Per-dimension values a quantity [D] is normalised from, q01 -> -1 and q99 -> +1 (openpi's NormStats
+    for pi0.5)."""
 
     q01: np.ndarray
     q99: np.ndarray
 
     @classmethod
     def of(cls, x: np.ndarray) -> Quantiles:
+        """openpi's 1% and 99% quantiles; except that a dimension whose quantile range is under
+        `SPARSE_RANGE` of its full range (a yaw turned in a few steps of each episode: q01 = -0.01,
+        q99 = 0.005, yet turns of 1) is normalised from its min and max, since openpi's formula would
+        stretch its rare values a hundredfold and let them swamp the loss."""
         x = np.asarray(x, np.float64).reshape(-1, np.shape(x)[-1])
-        return cls(np.quantile(x, 0.01, axis=0), np.quantile(x, 0.99, axis=0))
+        q01, q99 = np.quantile(x, 0.01, axis=0), np.quantile(x, 0.99, axis=0)
+        lo, hi = x.min(axis=0), x.max(axis=0)
+        sparse = q99 - q01 < SPARSE_RANGE * (hi - lo)
+        return cls(np.where(sparse, lo, q01), np.where(sparse, hi, q99))
 
     def normalize(self, x):
         return (x - self.q01) / (self.q99 - self.q01 + _EPS) * 2.0 - 1.0

@@ -116,6 +116,18 @@ def test_agent_transforms_and_errors(data):
         agent_lib.load_agent(data.root)
 
 
+def test_quantiles_are_openpis_unless_a_dimension_is_sparse():
+    rng = np.random.default_rng(0)
+    x = np.stack([rng.uniform(-1, 1, 10000), np.zeros(10000), np.zeros(10000)], axis=1)
+    x[:50, 2] = rng.uniform(-1, 1, 50)  # turns in 0.5% of the steps: q01 = q99 = 0
+    q = agent_lib.Quantiles.of(x)
+    assert (q.q01[0], q.q99[0]) == (np.quantile(x[:, 0], 0.01), np.quantile(x[:, 0], 0.99))
+    assert q.q01[1] == q.q99[1] == 0  # constant: normalised to -1 as by openpi
+    assert (q.q01[2], q.q99[2]) == (x[:, 2].min(), x[:, 2].max())  # openpi's would map a turn of 1 to ~2e6
+    assert np.abs(q.normalize(x)[:, 2]).max() <= 1 + 1e-6
+    np.testing.assert_allclose(q.unnormalize(q.normalize(x)), x, atol=1e-9)
+
+
 def test_commands_train_evaluate_and_tables(data, tmp_path, capsys):
     """The whole path: train, fine-tune with merging, evaluate closed-loop, tables from the results file."""
     run = tmp_path / "base"
