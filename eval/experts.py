@@ -2,8 +2,9 @@
 
 Pick and place (every goal but pushing): approach above the object with the fingers turned across
 its narrower side (by the smallest turn that does so: none for a round object, at most an eighth of
-a turn for a square one, a quarter for an oblong one), descend, close, lift, carry the object (not the gripper) over the place point,
-lower it onto the target, release, retreat. If the object slips out on the way, start again.
+a turn for a square one, a quarter for an oblong one), descend, close, lift, carry the object (not
+the gripper) over the place point, lower it onto the target, release, retreat. If the object slips
+out on the way, start again.
 Pushing (an object too wide to grasp, the plate): go behind it on the line to the goal, lower the
 closed fingers, push while re-aiming at the goal every step, retreat.
 
@@ -11,14 +12,14 @@ Diversity: each episode draws its own speed, carry height and grasp offset, and 
 action gets Gaussian noise on position (the expert's feedback corrects it). Besides the
 executed action the expert returns its intent, the same action before the noise: the label a
 learner imitates (DART, Laskey et al. 2017: states from the noisy execution, targets without the
-noise that a learner could not predict anyway). Both stay inside [-1, 1]. The hand turns only where the
-object's shape asks for it: roll and pitch stay 0 (the hand is level), yaw gets no noise, and the
-hand keeps its yaw from the grasp on. With noise on roll and pitch, their labels were the
+noise that a learner could not predict anyway). Both stay inside [-1, 1]. The hand turns only where
+the object's shape asks for it: roll and pitch stay 0 (the hand is level), yaw gets no noise, and
+the hand keeps its yaw from the grasp on. With noise on roll and pitch, their labels were the
 corrections of a tilt of a fraction of a degree, which no camera shows and which pi05_libero's
 policy (no state input) cannot know, yet the per-dimension normalisation stretched them to the
 full action range, where they dominated the training loss. Turning toward a yaw of the object
 itself (a can's, invisible) and following the held object's yaw while carrying (which turns with
-the hand, so the expert spun it: up to 20 rad per episode) made the wrist camera's view turn in
+the hand, so the expert spun it: up to 22 rad per episode) made the wrist camera's view turn in
 ways the cameras could not predict either.
 """
 
@@ -249,4 +250,3 @@ def _wrap_half(angle):
 def _wrap_period(angle, period: float):
     """Angle modulo `period`, in [-period/2, period/2]: the smallest turn to an equivalent yaw."""
     return angle - period * jnp.round(angle / period)
-
