@@ -46,3 +46,11 @@ def test_expert_solves_its_task(suite, name):
                                       keys[order], steps=160)
         np.testing.assert_allclose(np.asarray(traj2["actions"])[:, 2], actions[:, 1], atol=1e-4)
         assert int(shuffled.t[2]) == int(final.t[1])
+
+
+def test_expert_keeps_hold_of_the_tallest_object():
+    """The wine bottle (26 cm, lifted the highest): at 0.4 kg it crept down through the fingers and the
+    expert dropped it in each of these episodes of `eval.expert_success`."""
+    env = Env(scenes.get_task("libero_goal", "put_the_wine_bottle_on_the_rack"))
+    (_, final, _), = experts.run_episodes(env, [0, 1, 3], batch=3)
+    assert np.asarray(final.success).all(), np.asarray(final.t)
