@@ -4,7 +4,8 @@ As openpi's `pi05_libero` fine-tuning, scaled to this CPU: AdamW (b2 0.95) with 
 cosine decay, gradient clipping by global norm, an exponential moving average of the weights (the
 agent keeps the average), action chunks of the model's horizon. Two things differ on purpose:
 action steps past an episode's end are left out of the loss (openpi repeats the last action and
-learns it), and images get a random shift of a few pixels (openpi crops and rotates).
+learns it), and the geometric augmentation is a random shift (openpi crops 95% and rotates by up
+to 5 degrees); as in openpi, the wrist camera is never moved, and nothing gets colour jitter.
 
 A run lives in one directory:
   run.json            what the run is (configs, data, initial agent); a rerun must match it
@@ -54,7 +55,7 @@ class TrainConfig:
     clip_gradient_norm: float = 1.0
     ema_decay: float = 0.999
     noise_samples: int = 1  # (noise, time) pairs per example (`Pi05.compute_loss`); 1 is openpi's
-    shift: float = 0.0625  # largest random image shift, as a share of the resolution
+    shift: float = 0.025  # largest random shift of a non-wrist camera, as a share of its resolution (openpi's crop)
     seed: int = 0
     checkpoint_every: int = 500
     keep_checkpoints: int = 2
@@ -94,6 +95,16 @@ def new_agent(base: pi05.Pi05Config, data: Dataset, max_len: int, seed: int = 0,
     return Agent(policy, policy.init(jax.random.key(seed)), tokenizer, Quantiles.of(states), Quantiles.of(labels))
 
 
+def augment(rng: jax.Array, images: dict[str, jax.Array], max_shift: int) -> dict[str, jax.Array]:
+    """Each image of every camera but the wrists' moved by up to `max_shift` pixels (see `shift_images`).
+
+    openpi leaves its wrist cameras' geometry alone too: where the object sits in the wrist view says
+    how far the hand is off it, which a shift would blur (about a centimetre a pixel here at 32 px).
+    """
+    keys = jax.random.split(rng, len(images))
+    return {k: v if "wrist" in k else shift_images(r, v, max_shift) for r, (k, v) in zip(keys, sorted(images.items()))}
+
+
 def shift_images(rng: jax.Array, images: jax.Array, max_shift: int) -> jax.Array:
     """Each image [B, H, W, C] moved by its own random (dy, dx) in [-max_shift, max_shift], edges repeated."""
     if max_shift == 0:
@@ -121,9 +132,7 @@ class Trainer:
     def _step(self, state, obs, actions, weight, rng):
         policy = self.agent.policy
         shift_rng, loss_rng = jax.random.split(rng)
-        keys = jax.random.split(shift_rng, len(obs.images))
-        obs = obs.replace(images={k: shift_images(r, v, self.max_shift)
-                                  for r, (k, v) in zip(keys, sorted(obs.images.items()))})
+        obs = obs.replace(images=augment(shift_rng, obs.images, self.max_shift))
 
         def loss_fn(params):
             per_step = policy.compute_loss(params, loss_rng, obs, actions, train=True,

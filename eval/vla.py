@@ -366,7 +366,7 @@ def parser() -> argparse.ArgumentParser:
     t.add_argument("--noise-samples", type=_positive("--noise-samples"), default=1,
                    help="flow-matching (noise, time) pairs per example, sharing one prefix pass (1: openpi's)")
     t.add_argument("--shift", type=float, default=train_lib.TrainConfig.shift,
-                   help="largest random image shift, as a share of the resolution (0: none)")
+                   help="largest random shift of the non-wrist cameras, as a share of the resolution (0: none)")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--checkpoint-every", type=_positive("--checkpoint-every"), default=500)
     t.add_argument("--log-every", type=_positive("--log-every"), default=20)

@@ -85,6 +85,21 @@ def test_a_killed_run_resumes_to_identical_parameters(data, tmp_path):
         train.train(_fresh(data), data, train.TrainConfig(steps=7, warmup_steps=1), tmp_path / "resumed")
 
 
+def test_augmentation_shifts_the_agent_view_and_never_the_wrist():
+    rng = np.random.default_rng(0)
+    images = {k: jax.numpy.asarray(rng.integers(0, 256, (8, 16, 16, 3)), jax.numpy.uint8)
+              for k in ("base_0_rgb", "left_wrist_0_rgb")}
+    out = train.augment(jax.random.key(0), images, max_shift=2)
+    np.testing.assert_array_equal(out["left_wrist_0_rgb"], images["left_wrist_0_rgb"])
+    base, moved = np.asarray(images["base_0_rgb"]), np.asarray(out["base_0_rgb"])
+    assert moved.shape == base.shape and (moved != base).any()
+    for before, after in zip(base, moved):  # each image is its own shift of at most 2 pixels
+        padded = np.pad(before, ((2, 2), (2, 2), (0, 0)), mode="edge")
+        assert any((padded[dy:dy + 16, dx:dx + 16] == after).all() for dy in range(5) for dx in range(5))
+    unshifted = train.augment(jax.random.key(0), images, max_shift=0)
+    assert all(unshifted[k] is images[k] for k in images)
+
+
 def test_train_config_refuses_bad_settings():
     with pytest.raises(ValueError, match="noise_samples must be an int >= 1, got 0"):
         train.TrainConfig(noise_samples=0)
