@@ -91,7 +91,7 @@ OBJECTS: dict[str, Shape] = {
     "basket": Shape("container", (0.09, 0.12, 0.04), (0.62, 0.45, 0.25, 1), 0.5,
                     "open box 18 x 24 x 8 cm", wall=0.008),
     # As light as the other cans: at 0.4 kg it crept about 3 cm down through the fingers (soft contacts) in a
-    # second's carry and the expert dropped it in a quarter of the episodes.
+    # second's carry and the expert dropped it in 32 of the 100 episodes of its two tasks.
     "wine_bottle": Shape("can", (0.032, 0.032, 0.13), (0.1, 0.35, 0.15, 1), 0.2, "cylinder r 3.2 cm, 26 cm tall"),
     "cream_cheese": Shape("box", (0.02, 0.03, 0.018), (0.75, 0.85, 0.95, 1), 0.08, "box 4 x 6 x 3.6 cm"),
     "tomato_sauce": Shape("can", (0.03, 0.03, 0.06), (0.85, 0.1, 0.05, 1), 0.2, "cylinder r 3 cm, 12 cm tall"),

@@ -2,7 +2,7 @@
 
 As openpi's `pi05_libero` fine-tuning, scaled to this CPU: AdamW (b2 0.95) with linear warm-up and
 cosine decay, gradient clipping by global norm, an exponential moving average of the weights (the
-agent keeps the average), action chunks of the model's horizon. Two things differ on purpose:
+agent keeps the average), action chunks of the model's horizon. Three things differ on purpose:
 action steps past an episode's end are left out of the loss (openpi repeats the last action and
 learns it), and the geometric augmentation is a random shift (openpi crops 95% and rotates by up
 to 5 degrees); as in openpi, the wrist camera is never moved, and nothing gets colour jitter.
