@@ -5,6 +5,7 @@
     python -m eval.vla train ... --method st-merge --keep 0.1                            # fine-tune with merging on
     python -m eval.vla evaluate --agents runs/base32/agent runs/ft64/agent runs/ft128/agent --readme README.md
     python -m eval.vla tables --results results/vla.json --readme README.md             # tables from a results file
+    python -m eval.vla tables --results results/vla32.json results/vla64.json ...       # runs split by resolution
     python -m eval.vla train --smoke ... ; python -m eval.vla evaluate --smoke ...     # tiny, for CI
 
 Model sizes (`MODELS`): "cpu" is the size trained here; "paper" is openpi's pi0.5 (So400m/14, gemma_2b,
@@ -246,8 +247,36 @@ def evaluate_command(args: argparse.Namespace) -> int:
     return 0
 
 
+# what must agree between evaluate runs whose rows are shown in one table
+SHARED_SETTINGS = ("suites", "tasks", "episodes", "max_steps", "replan", "horizon", "repeats", "num_steps",
+                   "demo_seeds")
+
+
+def combine(results: list[dict]) -> dict:
+    """One results dict from several evaluate runs of the same episodes (e.g. one run per resolution, each
+    timing its baseline and methods side by side): rows concatenated, seconds summed."""
+    first = results[0]
+    for i, other in enumerate(results[1:], 1):
+        differ = [k for k in SHARED_SETTINGS if other.get(k) != first.get(k)]
+        if differ:
+            raise ValueError(f"results 0 and {i} were evaluated with different settings: {differ}")
+    keys = [(r["name"], r["resolution"]) for result in results for r in result["rows"]]
+    repeated = sorted({k for k in keys if keys.count(k) > 1})
+    if repeated:
+        raise ValueError(f"rows (name, px) found in more than one results file: {repeated}")
+    if len(results) == 1:
+        return first
+    return {**first, "rows": [r for result in results for r in result["rows"]],
+            "agents": [a for result in results for a in result["agents"]],
+            "merge_trained": [a for result in results for a in result["merge_trained"]],
+            "seconds": sum(result["seconds"] for result in results)}
+
+
 def tables_command(args: argparse.Namespace) -> int:
-    result = json.loads(pathlib.Path(args.results).read_text())
+    try:
+        result = combine([json.loads(pathlib.Path(path).read_text()) for path in args.results])
+    except ValueError as e:
+        raise SystemExit(f"--results: {e}")
     write_outputs(result, pathlib.Path(args.out), args.stem, args.readme, args.plot)
     return 0
 
@@ -413,8 +442,9 @@ def parser() -> argparse.ArgumentParser:
     c.add_argument("--readme", type=pathlib.Path, help="README whose vla_client block to refresh")
     c.set_defaults(run=client_command)
 
-    r = sub.add_parser("tables", help="the tables and the plot again, from a results file")
-    r.add_argument("--results", required=True, help="results JSON written by evaluate")
+    r = sub.add_parser("tables", help="the tables and the plot again, from results files")
+    r.add_argument("--results", required=True, nargs="+",
+                   help="results JSON written by evaluate; several (e.g. one per resolution) make one table")
     r.add_argument("--out", default="results")
     r.add_argument("--stem", default="vla")
     r.add_argument("--plot", type=pathlib.Path)
@@ -454,8 +484,10 @@ def main(argv=None) -> int:
         agent_dirs("--merge-trained", args.merge_trained)
     if args.command == "client":
         agent_dirs("--agent", [args.agent])
-    if args.command == "tables" and not pathlib.Path(args.results).is_file():
-        p.error(f"--results {args.results} does not exist")
+    if args.command == "tables":
+        for path in args.results:
+            if not pathlib.Path(path).is_file():
+                p.error(f"--results {path} does not exist")
     return args.run(args)
 
 

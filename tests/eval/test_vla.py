@@ -174,6 +174,18 @@ def test_commands_train_evaluate_and_tables(data, tmp_path, capsys):
                      "--out", str(tmp_path / "res")]) == 0
     assert (tmp_path / "res" / "again.md").read_text() == md
     assert (tmp_path / "res" / "again.png").stat().st_size > 5000
+    # a long evaluation split into runs (here: the baseline, then the rest) makes the same tables
+    parts = [{**result, "rows": result["rows"][:1], "seconds": 1.0},
+             {**result, "rows": result["rows"][1:], "seconds": result["seconds"] - 1.0}]
+    for i, part in enumerate(parts):
+        (tmp_path / f"part{i}.json").write_text(json.dumps(part))
+    assert vla.main(["tables", "--results", str(tmp_path / "part0.json"), str(tmp_path / "part1.json"), "--stem",
+                     "parts", "--out", str(tmp_path / "res")]) == 0
+    assert (tmp_path / "res" / "parts.md").read_text() == md
+    with pytest.raises(ValueError, match="different settings: \\['episodes'\\]"):
+        vla.combine([parts[0], {**parts[1], "episodes": 3}])
+    with pytest.raises(ValueError, match="more than one results file: \\[\\('baseline', 32\\)\\]"):
+        vla.combine([parts[0], result])
 
 
 def test_evaluation_is_independent_of_batch_companions(data, tmp_path):
