@@ -264,8 +264,6 @@ def combine(results: list[dict]) -> dict:
     repeated = sorted({k for k in keys if keys.count(k) > 1})
     if repeated:
         raise ValueError(f"rows (name, px) found in more than one results file: {repeated}")
-    if len(results) == 1:
-        return first
     return {**first, "rows": [r for result in results for r in result["rows"]],
             "agents": [a for result in results for a in result["agents"]],
             "merge_trained": [a for result in results for a in result["merge_trained"]],

@@ -184,6 +184,9 @@ def test_commands_train_evaluate_and_tables(data, tmp_path, capsys):
     assert (tmp_path / "res" / "parts.md").read_text() == md
     with pytest.raises(ValueError, match="different settings: \\['episodes'\\]"):
         vla.combine([parts[0], {**parts[1], "episodes": 3}])
+    (tmp_path / "other.json").write_text(json.dumps({**parts[1], "episodes": 3}))
+    with pytest.raises(SystemExit, match="--results: results 0 and 1 were evaluated with different settings"):
+        vla.main(["tables", "--results", str(tmp_path / "part0.json"), str(tmp_path / "other.json")])
     with pytest.raises(ValueError, match="more than one results file: \\[\\('baseline', 32\\)\\]"):
         vla.combine([parts[0], result])
 
