@@ -250,6 +250,19 @@ def evaluate_command(args: argparse.Namespace) -> int:
 # what must agree between evaluate runs whose rows are shown in one table
 SHARED_SETTINGS = ("suites", "tasks", "episodes", "max_steps", "replan", "horizon", "repeats", "num_steps",
                    "demo_seeds")
+RESULT_KEYS = SHARED_SETTINGS + ("rows", "agents", "merge_trained", "seconds")
+
+
+def read_results(path: str | pathlib.Path) -> dict:
+    """An evaluate run's results JSON; ValueError naming the file if it is not one."""
+    try:
+        result = json.loads(pathlib.Path(path).read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path} is not JSON ({e})") from None
+    missing = [k for k in RESULT_KEYS if k not in result] if isinstance(result, dict) else list(RESULT_KEYS)
+    if missing:
+        raise ValueError(f"{path} is not an evaluate results file: it lacks {missing}")
+    return result
 
 
 def combine(results: list[dict]) -> dict:
@@ -272,7 +285,7 @@ def combine(results: list[dict]) -> dict:
 
 def tables_command(args: argparse.Namespace) -> int:
     try:
-        result = combine([json.loads(pathlib.Path(path).read_text()) for path in args.results])
+        result = combine([read_results(path) for path in args.results])
     except ValueError as e:
         raise SystemExit(f"--results: {e}")
     write_outputs(result, pathlib.Path(args.out), args.stem, args.readme, args.plot)

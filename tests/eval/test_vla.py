@@ -189,6 +189,12 @@ def test_commands_train_evaluate_and_tables(data, tmp_path, capsys):
         vla.main(["tables", "--results", str(tmp_path / "part0.json"), str(tmp_path / "other.json")])
     with pytest.raises(ValueError, match="more than one results file: \\[\\('baseline', 32\\)\\]"):
         vla.combine([parts[0], result])
+    (tmp_path / "notes.json").write_text(json.dumps({"rows": []}))
+    with pytest.raises(SystemExit, match="notes.json is not an evaluate results file: it lacks \\['suites'"):
+        vla.main(["tables", "--results", str(tmp_path / "part0.json"), str(tmp_path / "notes.json")])
+    (tmp_path / "broken.json").write_text("{")
+    with pytest.raises(SystemExit, match="broken.json is not JSON"):
+        vla.main(["tables", "--results", str(tmp_path / "broken.json")])
 
 
 def test_evaluation_is_independent_of_batch_companions(data, tmp_path):
