@@ -120,3 +120,70 @@ def tome_step(x: np.ndarray, keys: np.ndarray, r: int) -> list[tuple[frozenset, 
     out = [(frozenset([int(a[e])]), np.asarray(x[a[e]], np.float64)) for e in edges[r:]]
     out += [(frozenset(g), np.asarray(x[g], np.float64).mean(0)) for g in groups.values()]
     return out
+
+
+def qwen_vit_reference(params: dict, video: np.ndarray, config) -> np.ndarray:
+    """Qwen2.5-VL's vision encoder without merging, one example, float64, from its description.
+
+    video (T, H, W, 3) -> (T/2 * rows/2 * cols/2, out_width): output tokens per temporal slice, groups in
+    raster order. Every patch is handled by its (slice, row, col); attention runs per slice over explicit
+    index sets (the slice in full-attention layers, its 8 x 8-patch window otherwise, partial at borders).
+    """
+    p = _float64_tree(params)
+    c = config
+    tp, ps, ms = c.temporal_patch, c.patch, c.merge_size
+    t, h, w, _ = video.shape
+    slices, rows, cols = t // tp, h // ps, w // ps
+    kernel = p["patch_embed"]["proj"]["kernel"]  # (tp, ps, ps, 3, D)
+    cells = [(s, i, j) for s in range(slices) for i in range(rows) for j in range(cols)]
+    x = np.stack([np.einsum("abcd,abcde->e", video[s * tp:(s + 1) * tp, i * ps:(i + 1) * ps, j * ps:(j + 1) * ps],
+                            kernel) for s, i, j in cells])
+    dh = c.head_dim
+    dim = dh // 2  # rotary of each head: dim/2 frequencies for the row, the same for the column
+    inv_freq = 1.0 / c.theta ** (np.arange(0, dim, 2) / dim)
+    angles = np.stack([np.concatenate([i * inv_freq, j * inv_freq]) for _, i, j in cells])
+    emb = np.concatenate([angles, angles], axis=-1)  # (N, dh): rotate_half pairs i and i + dh/2
+    cos, sin = np.cos(emb)[:, None], np.sin(emb)[:, None]
+
+    def rms(v, scale):
+        return v / np.sqrt((v * v).mean(-1, keepdims=True) + c.eps) * scale
+
+    def rotate_half(v):
+        return np.concatenate([-v[..., dh // 2:], v[..., :dh // 2]], axis=-1)
+
+    def dense(v, layer):
+        return v @ layer["kernel"] + layer["bias"]
+
+    for layer in range(c.depth):
+        block = p[f"blocks_{layer}"]
+        full = layer in c.full_attention
+        qkv = dense(rms(x, block["norm1"]["scale"]), block["attn"]["qkv"]).reshape(len(cells), 3, c.num_heads, dh)
+        q, k, v = qkv[:, 0], qkv[:, 1], qkv[:, 2]
+        q, k = q * cos + rotate_half(q) * sin, k * cos + rotate_half(k) * sin
+        group = [(s,) if full else (s, i // c.window, j // c.window) for s, i, j in cells]
+        y = np.zeros_like(q)
+        for g in set(group):
+            idx = [n for n, other in enumerate(group) if other == g]
+            logits = np.einsum("qhd,khd->hqk", q[idx], k[idx]) / math.sqrt(dh)
+            weights = np.exp(logits - logits.max(-1, keepdims=True))
+            weights /= weights.sum(-1, keepdims=True)
+            y[idx] = np.einsum("hqk,khd->qhd", weights, v[idx])
+        x = x + dense(y.reshape(len(cells), -1), block["attn"]["proj"])
+        hidden = rms(x, block["norm2"]["scale"])
+        gate = dense(hidden, block["mlp"]["gate_proj"])
+        x = x + dense(gate / (1 + np.exp(-gate)) * dense(hidden, block["mlp"]["up_proj"]), block["mlp"]["down_proj"])
+
+    merger = p["merger"]
+    x = rms(x, merger["ln_q"]["scale"])
+    index = {cell: n for n, cell in enumerate(cells)}
+    groups = np.stack([np.concatenate([x[index[(s, gi * ms + a, gj * ms + b)]] for a in range(ms) for b in range(ms)])
+                       for s in range(slices) for gi in range(rows // ms) for gj in range(cols // ms)])
+    hidden = dense(groups, merger["mlp_0"])
+    hidden = 0.5 * hidden * (1 + np.vectorize(math.erf)(hidden / math.sqrt(2)))
+    return dense(hidden, merger["mlp_2"])
+
+
+def _float64_tree(tree):
+    if isinstance(tree, dict):
+        return {k: _float64_tree(v) for k, v in tree.items()}
+    return np.asarray(tree, np.float64)
