@@ -77,6 +77,51 @@ def vit_flops(size: ViTSize, grid: Triple, schedule: MergeSchedule | None = None
     return {"total": total, "embed": embed, "layers": layers, "merge": merge, "head": head}
 
 
+def rope_vit_flops(config, grid: Triple, per_unit: int, schedule: MergeSchedule | None = None) -> dict:
+    """FLOPs of one forward pass of one example of the RoPE ViT (`models.qwen_vit`), as it computes them.
+
+    config: the encoder's sizes (`qwen_vit.Config`); grid: its merge units' grid (slices, rows, cols),
+    `per_unit` tokens each (4: merging whole 2 x 2 groups, 1: single tokens, unmerged before the merger).
+    Attention runs blockwise (per slice, or per window where windows tile the grid) until the first merge,
+    then densely over the example with a mask: 4 N C D for N queries over C keys. The gated MLP 6 N D M.
+    Returns "total", "embed", "layers" (list), "merge", "merger".
+    """
+    schedule = schedule or MergeSchedule()
+    plan = schedule.plan(grid, config.depth)
+    d, m, heads = config.width, config.mlp_dim, config.num_heads
+    side = config.merge_size if per_unit > 1 else 1
+    window = config.window // side
+    window_tiles = grid[1] % window == 0 and grid[2] % window == 0
+    n0 = math.prod(grid) * per_unit
+    embed = 2.0 * n0 * config.temporal_patch * config.patch**2 * 3 * d
+    layers, merge, merged = [], 0.0, False
+    for layer, (before, after) in enumerate(plan):
+        n, kept = before * per_unit, after * per_unit
+        full = layer in config.full_attention
+        if merged or not (full or window_tiles):
+            context = n
+        else:
+            context = math.prod(grid[1:]) * per_unit if full else window * window * per_unit
+        matmul = 8 * n * d * d + 4 * n * context * d + 6 * kept * d * m
+        elementwise = 14 * n * d + 4 * heads * n * context + 8 * kept * d + 4 * kept * m
+        layers.append(float(matmul + elementwise))
+        step = schedule.at(layer)
+        if step is not None:
+            config_ = step.config
+            lattice = tuple(-(-g // st) for g, st in zip(grid, config_.stride))
+            cells = None if config_.window is None else math.prod(2 * w + 1 for w in window_radius(config_.window, lattice))
+            merge += merge_flops(before, anchor_count(grid, config_.stride), per_unit * d // heads, cells)
+            # the masks of the later layers: keys' patches per slice, and per window, shared with each query
+            blocks = grid[0] * (1 + -(-grid[1] // window) * -(-grid[2] // window))
+            merge += 2.0 * after * after * blocks
+            merged = True
+    groups = (plan[-1][1] if plan and per_unit > 1 else math.prod(grid) * per_unit // config.merge_size**2)
+    g = config.merge_size**2 * d
+    merger = 2.0 * groups * g * (g + config.out_width) + 8.0 * groups * g + 8.0 * groups * g
+    total = embed + sum(layers) + merge + merger
+    return {"total": total, "embed": embed, "layers": layers, "merge": merge, "merger": merger}
+
+
 def budget_schedule(size: ViTSize, grid: Triple, budget: float, config, layers) -> MergeSchedule:
     """The schedule that keeps the most tokens within `budget` x the unmerged encoder's FLOPs.
 

@@ -60,3 +60,19 @@ def test_budget_schedule_is_the_largest_that_fits():
         assert vit_flops(size, grid, bigger)["total"] > budget * base
     with pytest.raises(ValueError, match="budget must be a fraction"):
         budget_schedule(size, grid, 0.0, sm.MergeConfig(), layers=[0])
+
+
+@pytest.mark.parametrize("unit, merging", [("group", False), ("group", True), ("token", True)])
+def test_rope_vit_matches_xla_cost_analysis(unit, merging):
+    from stmerge_jax.flops import rope_vit_flops
+    from stmerge_jax.models import qwen_vit
+
+    config = qwen_vit.Config(width=64, depth=4, num_heads=2, mlp_dim=172, out_width=64, patch=4, window=4,
+                             full_attention=(1, 3))
+    shape = (1, 4, 48, 48, 3)
+    grid, per_unit = qwen_vit.unit_grid(config, shape, unit)
+    schedule = (MergeSchedule.uniform(sm.MergeConfig(sigma=1.0, sigma_t=1.0), [1], [sm.max_merge(
+        sm.init_state(1, grid), sm.MergeConfig()) // 2]) if merging else MergeSchedule())
+    model = qwen_vit.QwenViT(config, schedule, merge_unit=unit)
+    predicted = rope_vit_flops(config, grid, per_unit, schedule)["total"]
+    assert abs(predicted / _xla_flops(model, shape) - 1) < 0.10
