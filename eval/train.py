@@ -26,7 +26,7 @@ import json
 import pathlib
 import shutil
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 import jax
 import jax.numpy as jnp
@@ -116,36 +116,45 @@ def shift_images(rng: jax.Array, images: jax.Array, max_shift: int) -> jax.Array
 
 
 class Trainer:
-    """The jitted training step of one agent configuration."""
+    """The jitted training step for a loss: AdamW with clipping, and the weights' moving average.
 
-    def __init__(self, agent: Agent, config: TrainConfig):
-        self.agent, self.config = agent, config
+    loss_fn(params, inputs, rng) -> scalar; `inputs` is whatever the caller's batches hold (a pytree).
+    """
+
+    def __init__(self, loss_fn: Callable, config: TrainConfig):
+        self.loss_fn, self.config = loss_fn, config
         self.tx = config.optimizer()
-        self.max_shift = round(config.shift * agent.resolution)
         self.step = jax.jit(self._step, donate_argnums=0)
 
-    def init_state(self) -> dict:
-        # copies: the step donates its state, and the agent's own arrays must outlive it
-        params = jax.tree.map(jnp.array, self.agent.params)
+    def init_state(self, params) -> dict:
+        # copies: the step donates its state, and the caller's arrays must outlive it
+        params = jax.tree.map(jnp.array, params)
         return {"params": params, "opt_state": self.tx.init(params), "ema": jax.tree.map(jnp.array, params)}
 
-    def _step(self, state, obs, actions, weight, rng):
-        policy = self.agent.policy
-        shift_rng, loss_rng = jax.random.split(rng)
-        obs = obs.replace(images=augment(shift_rng, obs.images, self.max_shift))
-
-        def loss_fn(params):
-            per_step = policy.compute_loss(params, loss_rng, obs, actions, train=True,
-                                           noise_samples=self.config.noise_samples)  # [B, H]
-            return jnp.sum(per_step * weight) / jnp.maximum(jnp.sum(weight), 1.0)
-
-        loss, grads = jax.value_and_grad(loss_fn)(state["params"])
+    def _step(self, state, inputs, rng):
+        loss, grads = jax.value_and_grad(self.loss_fn)(state["params"], inputs, rng)
         updates, opt_state = self.tx.update(grads, state["opt_state"], state["params"])
         params = optax.apply_updates(state["params"], updates)
         d = self.config.ema_decay
         ema = jax.tree.map(lambda e, p: d * e + (1 - d) * p, state["ema"], params)
         return {"params": params, "opt_state": opt_state, "ema": ema}, {"loss": loss,
                                                                         "grad_norm": optax.tree_utils.tree_norm(grads)}
+
+
+class AgentLoss:
+    """openpi's flow-matching loss of an agent on dataset batches, with the camera shift augmentation."""
+
+    def __init__(self, agent: Agent, config: TrainConfig):
+        self.agent, self.config = agent, config
+        self.max_shift = round(config.shift * agent.resolution)
+
+    def __call__(self, params, inputs, rng):
+        obs, actions, weight = inputs
+        shift_rng, loss_rng = jax.random.split(rng)
+        obs = obs.replace(images=augment(shift_rng, obs.images, self.max_shift))
+        per_step = self.agent.policy.compute_loss(params, loss_rng, obs, actions, train=True,
+                                                  noise_samples=self.config.noise_samples)  # [B, H]
+        return jnp.sum(per_step * weight) / jnp.maximum(jnp.sum(weight), 1.0)
 
     def inputs(self, batch: dict) -> tuple[pi05.Observation, jax.Array, jax.Array]:
         """A dataset batch as the model's observation, normalised action targets and loss weights [B, H]."""
@@ -196,14 +205,39 @@ def train(agent: Agent, data: Dataset, config: TrainConfig, workdir: str | pathl
         raise ValueError("data must be a non-empty Dataset")
     if data.resolution != agent.resolution:
         raise ValueError(f"the data's frames are {data.resolution} px but the agent sees {agent.resolution} px")
-    workdir.mkdir(parents=True, exist_ok=True)
-    _check_run(workdir, describe(agent, config, data, init))
     final = workdir / "agent"
+    start_run(workdir, describe(agent, config, data, init))
     if (final / "agent.json").exists():
         return load_agent(final)
+    loss = AgentLoss(agent, config)
+    params = fit(workdir, Trainer(loss, config), agent.params, config,
+                 lambda start: (loss.inputs(b) for b in data.batches(config.batch_size, agent.horizon, seed=config.seed,
+                                                                     start=start)),
+                 on_step=on_step, progress=progress)
+    finished = dataclasses.replace(agent, params=params)
+    staging = workdir / ".agent.tmp"  # written whole, then renamed: a run killed while saving saves again
+    shutil.rmtree(staging, ignore_errors=True)
+    finished.save(staging)
+    staging.rename(final)
+    return finished
 
-    trainer = Trainer(agent, config)
-    state = trainer.init_state()
+
+def start_run(workdir: pathlib.Path, description: dict) -> None:
+    """Create the run directory with its run.json, or check that the run there is this one."""
+    workdir.mkdir(parents=True, exist_ok=True)
+    _check_run(workdir, description)
+
+
+def fit(workdir: pathlib.Path, trainer: Trainer, params, config: TrainConfig,
+        batches: Callable[[int], Iterator], *, on_step: Callable[[int], None] | None = None,
+        progress: bool = True):
+    """The resumable loop: steps from the last checkpoint in `workdir` to `config.steps`; returns the average.
+
+    batches(start) yields the inputs of steps start + 1, start + 2, ... (each a function of its step
+    alone, so that a resumed run sees what an uninterrupted one saw). Logs metrics.jsonl every
+    `log_every` steps, checkpoints every `checkpoint_every`, draws loss.png at the end.
+    """
+    state = trainer.init_state(params)
     options = ocp.CheckpointManagerOptions(max_to_keep=config.keep_checkpoints, create=True,
                                            enable_async_checkpointing=False)
     with ocp.CheckpointManager((workdir / "checkpoints").resolve(), options=options) as manager:
@@ -213,15 +247,14 @@ def train(agent: Agent, data: Dataset, config: TrainConfig, workdir: str | pathl
         metrics_path = workdir / "metrics.jsonl"
         rows = _metrics(metrics_path, start)
         atomic_write(metrics_path, "".join(json.dumps(r) + "\n" for r in rows).encode())
-        batches = data.batches(config.batch_size, agent.horizon, seed=config.seed, start=start)
+        inputs = batches(start)
         base_rng, schedule = jax.random.key(config.seed), config.schedule()
         bar = tqdm(total=config.steps, initial=start, desc="train", unit="step", disable=not progress)
         tick, done_since = time.perf_counter(), 0
         elapsed = rows[-1]["elapsed_s"] if rows else 0.0  # wall time of the steps kept, across restarts
         with bar, metrics_path.open("a") as log:
             for step in range(start + 1, config.steps + 1):
-                obs, actions, weight = trainer.inputs(next(batches))
-                state, out = trainer.step(state, obs, actions, weight, jax.random.fold_in(base_rng, step))
+                state, out = trainer.step(state, next(inputs), jax.random.fold_in(base_rng, step))
                 done_since += 1
                 if step % config.log_every == 0 or step == config.steps:
                     out = jax.device_get(out)
@@ -242,9 +275,4 @@ def train(agent: Agent, data: Dataset, config: TrainConfig, workdir: str | pathl
                     on_step(step)
     if rows:
         plots.training_curve(rows, workdir / "loss.png", title=f"training {workdir.name}")
-    finished = dataclasses.replace(agent, params=jax.device_get(state["ema"]))
-    staging = workdir / ".agent.tmp"  # written whole, then renamed: a run killed while saving saves again
-    shutil.rmtree(staging, ignore_errors=True)
-    finished.save(staging)
-    staging.rename(final)
-    return finished
+    return jax.device_get(state["ema"])

@@ -47,8 +47,7 @@ CONFIG = train.TrainConfig(steps=6, batch_size=4, peak_lr=1e-3, warmup_steps=1, 
 
 
 def _fixed_loss(agent, data):
-    trainer = train.Trainer(agent, CONFIG)
-    obs, actions, weight = trainer.inputs(next(data.batches(16, agent.horizon, seed=123)))
+    obs, actions, weight = train.AgentLoss(agent, CONFIG).inputs(next(data.batches(16, agent.horizon, seed=123)))
     per_step = agent.policy.compute_loss(agent.params, jax.random.key(7), obs, actions)
     return float(np.sum(per_step * weight) / np.sum(weight))
 
