@@ -108,3 +108,20 @@ def success_latency(rows: list[dict], path, title: str | None = None) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def fidelity_curves(curves: dict[str, dict[str, float]], path, title: str | None = None) -> None:
+    """Cosine similarity to the unmerged encoder after each layer, one line per method (`eval.video`)."""
+    fig, ax = plt.subplots(figsize=(6.4, 3.8))
+    for name, per_layer in curves.items():
+        layers = sorted(per_layer)
+        ax.plot(range(len(layers)), [per_layer[k] for k in layers], marker="o", ms=3, lw=1.2, label=name)
+    ax.set_xlabel("encoder layer")
+    ax.set_ylabel("cosine similarity to the baseline")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="lower left")
+    if title:
+        ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,163 @@
+"""eval.video_data, eval.answer_model and the eval.video commands, on the smoke size and synthetic episodes."""
+
+import json
+import re
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from eval import answer_model, dataset, render, scenes, video, video_data
+from eval.report import markers
+
+TASK = scenes.covered_tasks()[0]
+
+
+def _write_demos(root, episodes=3, length=20):
+    """Episodes whose object rises steadily while the gripper closes: every clip's answers are known."""
+    scene = scenes.build_scene(TASK)
+    m = scene.mj_model
+    key = m.key("home")
+    adr = int(m.jnt_qposadr[m.joint(f"{scene.dynamic[0]}/free").id])
+    w = dataset.DatasetWriter(root, 32, render.CAMERAS, 20)
+    for seed in range(episodes):
+        qpos = np.repeat(key.qpos[None], length, 0)
+        qpos[:, adr:adr + 3] = [0.0, 0.0, 0.9]
+        qpos[:, adr + 2] += np.linspace(0.0, 0.3, length)
+        state = np.zeros((length, 8), np.float32)
+        state[:, 6] = np.linspace(0.055, 0.0, length)
+        state[:, 7] = -state[:, 6]
+        w.add(TASK.suite, TASK.name, TASK.language, seed, {
+            "agentview": np.zeros((length, 32, 32, 3), np.uint8), "wrist": np.zeros((length, 32, 32, 3), np.uint8),
+            "state": state, "labels": np.zeros((length, 7), np.float32), "actions": np.zeros((length, 7), np.float32),
+            "qpos": qpos, "mocap_pos": np.repeat(key.mpos.reshape(1, -1, 3), length, 0),
+            "mocap_quat": np.repeat(key.mquat.reshape(1, -1, 4), length, 0), "success": np.asarray(True)})
+    return root, scene.entity_category(scene.dynamic[0])
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    return _write_demos(tmp_path_factory.mktemp("demos"))
+
+
+def test_answers_follow_what_the_clip_shows(demos):
+    root, category = demos
+    data = dataset.Dataset(root)
+    clips = video_data.make_split(data, [0, 1], 32, 4, 6, seed=0, progress=False)
+    assert clips["video"].shape == (12, 4, 32, 32, 3) and clips["video"].dtype == np.uint8
+    keys = [q.key for q in video_data.QUESTIONS]
+    for answers, backwards in zip(clips["answers"], clips["reversed"]):
+        said = {k: video_data.QUESTIONS[i].answers[a] for i, (k, a) in enumerate(zip(keys, answers))}
+        assert said == {"object": category, "gripper": "opens" if backwards else "closes",
+                        "direction": "backwards" if backwards else "forwards",
+                        "motion": "falls" if backwards else "rises"}
+    assert 0 < clips["reversed"].sum() < 12
+    # a still clip: nothing moves, the gripper neither closes nor opens
+    still = video_data.answers({"x": np.zeros((4, 3))}, np.full(4, 0.05), {"x": category}, False)
+    assert still == [video_data.QUESTIONS[0].answers.index("nothing"), 2, 0, 2]
+
+
+def test_clip_sampling_is_reproducible_and_in_bounds():
+    lengths = [20, 40, 7]
+    clips = video_data.sample_clips(lengths, 4, 5, seed=3)
+    assert clips == video_data.sample_clips(lengths, 4, 5, seed=3) != video_data.sample_clips(lengths, 4, 5, seed=4)
+    for e, start, step, _ in clips:
+        assert step >= 1 and 0 <= start and start + 3 * step < lengths[e]
+    with pytest.raises(ValueError, match="episode 0 has 3 steps, fewer than the 4 frames"):
+        video_data.sample_clips([3], 4, 1, seed=0)
+
+
+def test_splits_hold_out_seeds_and_detect_corruption(demos, tmp_path):
+    root, _ = demos
+    data = dataset.Dataset(root)
+    train, test = video_data.split_episodes(data, 1)
+    assert [data.episodes[i]["seed"] for i in test] == [2] and len(train) == 2
+    with pytest.raises(ValueError, match="too few to hold 3 out"):
+        video_data.split_episodes(data, 3)
+    split = video_data.make_split(data, test, 32, 4, 2, seed=0, progress=False)
+    video_data.write_split(tmp_path, "test", split, {"any": 1})
+    back = video_data.read_split(tmp_path, "test")
+    np.testing.assert_array_equal(back["video"], split["video"])
+    (tmp_path / "test.npz").write_bytes((tmp_path / "test.npz").read_bytes()[:-10])
+    with pytest.raises(dataset.DatasetError, match="corrupt or truncated"):
+        video_data.read_split(tmp_path, "test")
+    with pytest.raises(dataset.DatasetError, match="need format 1 with split 'train'"):
+        video_data.read_split(tmp_path, "train")
+
+
+def test_commands_make_train_evaluate_and_tables(demos, tmp_path):
+    root, _ = demos
+    clips = tmp_path / "clips"
+    assert video.main(["make", "--demos", str(root), "--out", str(clips), "--smoke"]) == 0
+    meta = json.loads((clips / "videoqa.json").read_text())
+    assert meta["splits"]["train"]["clips"] == 4 and meta["splits"]["test"]["clips"] == 2
+    with pytest.raises(SystemExit, match="other settings"):
+        video.main(["make", "--demos", str(root), "--out", str(clips), "--smoke", "--seed", "1"])
+    run = tmp_path / "run"
+    assert video.main(["train", "--data", str(clips), "--out", str(run), "--smoke"]) == 0
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == list(range(2, 13, 2)) and rows[-1]["loss"] < rows[0]["loss"]
+    assert (run / "loss.png").stat().st_size > 5000
+    readme = tmp_path / "README.md"
+    start, end = markers("video_ablation")
+    readme.write_text(f"# x\n{start}\n{end}\n")
+    assert video.main(["evaluate", "--model", str(run / "model"), "--data", str(clips), "--smoke", "--out",
+                       str(tmp_path / "res"), "--readme", str(readme)]) == 0
+    result = json.loads((tmp_path / "res" / "video_ablation.json").read_text())
+    names = [r["name"] for r in result["rows"]]
+    assert names[0] == "baseline" and "+ positional correction (ST-Merge)" in names and len(names) == 8
+    for r in result["rows"]:
+        assert 0 <= r["accuracy"] <= 1 and r["ms"] > 0 and r["gflops"] > 0 and set(r["per_question"]) == set(
+            result["questions"])
+        assert all(-1.0 <= c <= 1.0 + 1e-6 for c in r["fidelity"].values())
+    base = result["rows"][0]
+    assert base["difference"][0] == 0 and all(abs(c - 1) < 1e-6 for c in base["fidelity"].values())
+    merged = next(r for r in result["rows"] if r["name"].startswith("+ positional"))
+    assert merged["visual_tokens"] == round(0.3 * base["visual_tokens"]) and merged["gflops"] < base["gflops"]
+    md = (tmp_path / "res" / "video_ablation.md").read_text()
+    assert md in readme.read_text()
+    assert video.main(["tables", "--results", str(tmp_path / "res" / "video_ablation.json"), "--out",
+                       str(tmp_path / "again")]) == 0
+    assert (tmp_path / "again" / "video_ablation.md").read_text() == md
+
+
+def test_pruning_keeps_each_questions_most_attended_tokens():
+    enc = video.qwen_vit.VARIANTS["smoke"]
+    dec = answer_model.DecoderConfig(width=32, depth=2, num_heads=2, mlp_dim=64, fourier=4)
+    video_in = jax.random.uniform(jax.random.key(0), (2, 4, 32, 32, 3), minval=-1, maxval=1)
+    questions = jnp.array([[0, 1, 2], [3, 2, 1]])
+    full = answer_model.AnswerModel(enc, dec, 4, 5)
+    params = full.init(jax.random.key(1), video_in, questions)
+    logits, extras = full.apply(params, video_in, questions)
+    assert logits.shape == (2, 3, 5) and extras["tokens"].shape == (2, 32, 32)
+    # keeping every visual token changes nothing
+    same, _ = answer_model.AnswerModel(enc, dec, 4, 5, prune=(1, 32)).apply(params, video_in, questions)
+    np.testing.assert_allclose(same, logits, atol=1e-5)
+    pruned, _ = answer_model.AnswerModel(enc, dec, 4, 5, prune=(1, 5)).apply(params, video_in, questions)
+    assert pruned.shape == logits.shape and not np.allclose(pruned, logits, atol=1e-4)
+    # questions do not see each other: asking one alone gives the same answer
+    alone, _ = full.apply(params, video_in, questions[:, :1])
+    np.testing.assert_allclose(alone[:, 0], logits[:, 0], atol=1e-5)
+    with pytest.raises(ValueError, match="prune must be \\(layer, keep\\) with 1 <= layer < 2"):
+        answer_model.AnswerModel(enc, dec, 4, 5, prune=(2, 3)).init(jax.random.key(1), video_in, questions)
+    with pytest.raises(ValueError, match="prune keeps 33 visual tokens but the encoder gives 32"):
+        answer_model.AnswerModel(enc, dec, 4, 5, prune=(1, 33)).init(jax.random.key(1), video_in, questions)
+
+
+def test_bad_command_lines_exit_with_a_message(demos, tmp_path, capsys):
+    root, _ = demos
+    for argv, message in [
+        (["make", "--demos", str(tmp_path), "--out", str(tmp_path / "c")], "--demos: "),
+        (["train", "--data", str(tmp_path), "--out", str(tmp_path / "r")], "--data: .* no videoqa.json"),
+        (["train", "--data", str(tmp_path), "--out", str(tmp_path / "r"), "--warmup", "5", "--steps", "5"],
+         "--warmup must be in"),
+        (["evaluate", "--model", str(tmp_path / "none"), "--data", str(tmp_path)], "does not exist"),
+        (["evaluate", "--model", str(tmp_path), "--data", str(tmp_path)], "--model: .* \\(no model.json\\)"),
+        (["evaluate", "--model", str(tmp_path), "--data", str(tmp_path), "--keep", "1.5"], "--keep must be in"),
+        (["tables", "--results", str(tmp_path / "none.json")], "does not exist"),
+    ]:
+        with pytest.raises(SystemExit) as e:
+            video.main(argv)
+        said = capsys.readouterr().err + (e.value.code if isinstance(e.value.code, str) else "")
+        assert e.value.code != 0 and re.search(message, said), (argv, said)
