@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import matplotlib
+import matplotlib.ticker
 
 matplotlib.use("Agg")
 
@@ -98,11 +99,14 @@ def success_latency(rows: list[dict], path, title: str | None = None) -> None:
     for method, marker in markers.items():
         ax.plot([], [], marker, color="k", label=method)
     ax.set_xscale("log")
+    ax.xaxis.set_major_locator(matplotlib.ticker.LogLocator(subs=(1.0, 2.0, 5.0)))
+    ax.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
+    ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
     ax.set_xlabel("policy call latency, batch 1 (ms, log scale)")
     ax.set_ylabel("success rate (%)")
     ax.set_ylim(-2, 102)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, ncol=2, loc="lower right")
+    ax.legend(fontsize=7, ncol=2, loc="upper right")  # the points sit low while success is low
     if title:
         ax.set_title(title, fontsize=10)
     fig.tight_layout()
