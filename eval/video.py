@@ -97,13 +97,15 @@ def masked_logits(logits: jax.Array) -> jax.Array:
     return jnp.where(VALID, logits, -jnp.inf)
 
 
-def predict_fn(model: VideoModel, module: answer_model.AnswerModel):
-    """Jitted (params, uint8 video (B, T, R, R, 3)) -> (answers int (B, Q), extras)."""
+def predict_fn(module: answer_model.AnswerModel, extras: bool = False):
+    """Jitted (params, uint8 video (B, T, R, R, 3)) -> answers int (B, Q), and the model's extras if asked
+    (what is timed and counted computes the answers alone)."""
 
     def predict(params, video):
         questions = jnp.broadcast_to(QUESTION_IDS, (video.shape[0], len(QUESTION_IDS)))
-        logits, extras = module.apply({"params": params}, to_float(video), questions)
-        return jnp.argmax(masked_logits(logits), axis=-1), extras
+        logits, more = module.apply({"params": params}, to_float(video), questions)
+        answers = jnp.argmax(masked_logits(logits), axis=-1)
+        return (answers, more) if extras else answers
 
     return jax.jit(predict)
 
@@ -256,17 +258,17 @@ def evaluate_command(args) -> int:
     sample = jnp.asarray(clips[:1])
     for name, row in tqdm(rows.items(), desc="evaluate", unit="row"):
         module = model.module(row["schedule"], row.get("merge_unit", "group"), row.get("prune"))
-        predict = predict_fn(model, module)
-        answers = np.concatenate([np.asarray(predict(model.params, jnp.asarray(clips[i:i + args.batch]))[0])
+        predict = predict_fn(module)
+        answers = np.concatenate([np.asarray(predict(model.params, jnp.asarray(clips[i:i + args.batch])))
                                   for i in range(0, len(clips), args.batch)])
         correct = answers == truth
-        _, extras = predict(model.params, jnp.asarray(clips[:args.batch]))
+        _, extras = predict_fn(module, extras=True)(model.params, jnp.asarray(clips[:args.batch]))
         blocks = {k: np.asarray(v) for k, v in extras["blocks"].items()}
         if base_blocks is None:
             base_blocks, base_correct = blocks, correct
         analysis = predict.lower(model.params, sample).compile().cost_analysis()
         flops = (analysis[0] if isinstance(analysis, list) else analysis)["flops"]
-        fns[name] = lambda predict=predict: predict(model.params, sample)[0]
+        fns[name] = lambda predict=predict: predict(model.params, sample)
         tokens = row["schedule"].plan(extras["merge_state"].grid, model.encoder.depth)
         results.append({"name": name, "what": row["what"], "schedule": row["schedule"].to_dict(),
                         "merge_unit": row.get("merge_unit", "group"), "prune": row.get("prune"),
