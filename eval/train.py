@@ -2,7 +2,7 @@
 
 As openpi's `pi05_libero` fine-tuning, scaled to this CPU: AdamW (b2 0.95) with linear warm-up and
 cosine decay, gradient clipping by global norm, an exponential moving average of the weights (the
-agent keeps the average), action chunks of the model's horizon. Three things differ on purpose:
+agent keeps the average; its decay warms up, `ema_decay`), action chunks of the model's horizon. Three things differ on purpose:
 action steps past an episode's end are left out of the loss (openpi repeats the last action and
 learns it), and the geometric augmentation is a random shift (openpi crops 95% and rotates by up
 to 5 degrees); as in openpi, the wrist camera is never moved, and nothing gets colour jitter.
@@ -131,14 +131,23 @@ class Trainer:
         params = jax.tree.map(jnp.array, params)
         return {"params": params, "opt_state": self.tx.init(params), "ema": jax.tree.map(jnp.array, params)}
 
-    def _step(self, state, inputs, rng):
+    def _step(self, state, inputs, rng, step):
         loss, grads = jax.value_and_grad(self.loss_fn)(state["params"], inputs, rng)
         updates, opt_state = self.tx.update(grads, state["opt_state"], state["params"])
         params = optax.apply_updates(state["params"], updates)
-        d = self.config.ema_decay
+        d = ema_decay(self.config.ema_decay, step)
         ema = jax.tree.map(lambda e, p: d * e + (1 - d) * p, state["ema"], params)
         return {"params": params, "opt_state": opt_state, "ema": ema}, {"loss": loss,
                                                                         "grad_norm": optax.tree_utils.tree_norm(grads)}
+
+
+def ema_decay(decay: float, step) -> jax.Array:
+    """The average's decay at a (1-based) step, warmed up as (1 + step) / (10 + step) until it reaches `decay`.
+
+    A fixed 0.999 would keep 0.999^n of the initial weights after n steps: 74% after a 300-step
+    fine-tune, whose average then scored a loss of 0.24 where its weights scored 0.076.
+    """
+    return jnp.minimum(decay, (1.0 + step) / (10.0 + step))
 
 
 class AgentLoss:
@@ -254,7 +263,7 @@ def fit(workdir: pathlib.Path, trainer: Trainer, params, config: TrainConfig,
         elapsed = rows[-1]["elapsed_s"] if rows else 0.0  # wall time of the steps kept, across restarts
         with bar, metrics_path.open("a") as log:
             for step in range(start + 1, config.steps + 1):
-                state, out = trainer.step(state, next(inputs), jax.random.fold_in(base_rng, step))
+                state, out = trainer.step(state, next(inputs), jax.random.fold_in(base_rng, step), step)
                 done_since += 1
                 if step % config.log_every == 0 or step == config.steps:
                     out = jax.device_get(out)

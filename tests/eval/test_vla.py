@@ -54,7 +54,9 @@ def _fixed_loss(agent, data):
 
 def test_training_lowers_the_loss_and_writes_its_run(data, tmp_path):
     agent = _fresh(data)
-    config = train.TrainConfig(steps=40, batch_size=8, peak_lr=2e-3, warmup_steps=2, ema_decay=0.0, noise_samples=2,
+    # the agent keeps the weights' average with openpi-like decay 0.999: after 40 steps it must follow the
+    # weights (a fixed 0.999 would still hold 96% of the initial ones and not lower the loss)
+    config = train.TrainConfig(steps=40, batch_size=8, peak_lr=2e-3, warmup_steps=2, ema_decay=0.999, noise_samples=2,
                                checkpoint_every=20, log_every=5)
     trained = train.train(agent, data, config, tmp_path / "run", progress=False)
     assert _fixed_loss(trained, data) < 0.7 * _fixed_loss(agent, data)
@@ -64,6 +66,11 @@ def test_training_lowers_the_loss_and_writes_its_run(data, tmp_path):
     loaded = agent_lib.load_agent(tmp_path / "run" / "agent")
     assert loaded.tokenizer == agent.tokenizer and loaded.policy == agent.policy
     jax.tree.map(np.testing.assert_array_equal, loaded.params, jax.device_get(trained.params))
+
+
+def test_the_average_warms_up():
+    decays = [float(train.ema_decay(0.999, step)) for step in (1, 10, 100, 10_000)]
+    np.testing.assert_allclose(decays, [2 / 11, 11 / 20, 101 / 110, 0.999], rtol=1e-6)
 
 
 def test_a_killed_run_resumes_to_identical_parameters(data, tmp_path):
