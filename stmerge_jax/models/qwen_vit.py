@@ -307,9 +307,10 @@ class QwenViT(nn.Module):
         x = x.reshape(b, t, gy, side, gx, side, c.width).transpose(0, 1, 2, 4, 3, 5, 6).reshape(b, -1, c.width)
 
         cos0, sin0 = unit_rope(c, grid, side)
-        blocks = {"full": (gy, gx), "window": (c.window // side, c.window // side)}
-        seg0 = {kind: segments(grid, block) for kind, block in blocks.items()}
-        tiles = {kind: gy % by == 0 and gx % bx == 0 for kind, (by, bx) in blocks.items()}
+        # the attention blocks in units: a slice in full-attention layers, a window in the others
+        extent = {"full": (gy, gx), "window": (c.window // side, c.window // side)}
+        seg0 = {kind: segments(grid, shape) for kind, shape in extent.items()}
+        tiles = {kind: gy % by == 0 and gx % bx == 0 for kind, (by, bx) in extent.items()}
         state = init_state(b, grid)
         cos, sin = (jnp.broadcast_to(a.reshape(1, -1, c.head_dim // 2), (b, a.shape[0] * per_unit, c.head_dim // 2))
                     for a in (cos0, sin0))
@@ -317,7 +318,7 @@ class QwenViT(nn.Module):
         for layer in range(c.depth):
             kind = "full" if layer in c.full_attention else "window"
             if proportional is None and tiles[kind]:
-                attend = functools.partial(blockwise_attention, grid=grid, per_unit=per_unit, block=blocks[kind])
+                attend = functools.partial(blockwise_attention, grid=grid, per_unit=per_unit, block=extent[kind])
             else:
                 if kind not in biases:
                     biases[kind] = _bias(shared_patches(state, seg0[kind]), bool(proportional), per_unit)
