@@ -224,11 +224,16 @@ def train(agent: Agent, data: Dataset, config: TrainConfig, workdir: str | pathl
                                                                      start=start)),
                  on_step=on_step, progress=progress)
     finished = dataclasses.replace(agent, params=params)
-    staging = workdir / ".agent.tmp"  # written whole, then renamed: a run killed while saving saves again
-    shutil.rmtree(staging, ignore_errors=True)
-    finished.save(staging)
-    staging.rename(final)
+    publish(final, finished.save)
     return finished
+
+
+def publish(final: pathlib.Path, save: Callable[[pathlib.Path], object]) -> None:
+    """save(dir) into a staging folder beside `final`, then renamed: a run killed while saving saves again."""
+    staging = final.parent / f".{final.name}.tmp"
+    shutil.rmtree(staging, ignore_errors=True)
+    save(staging)
+    staging.rename(final)
 
 
 def start_run(workdir: pathlib.Path, description: dict) -> None:

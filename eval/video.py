@@ -24,7 +24,6 @@ import dataclasses
 import json
 import math
 import pathlib
-import shutil
 import sys
 import time
 
@@ -67,7 +66,7 @@ class VideoModel:
     def meta(self) -> dict:
         return {"encoder": dataclasses.asdict(self.encoder), "decoder": dataclasses.asdict(self.decoder),
                 "resolution": self.resolution, "frames": self.frames,
-                "questions": [dataclasses.asdict(q) for q in video_data.QUESTIONS]}
+                "questions": video_data.questions_json()}
 
     def save(self, path: pathlib.Path) -> None:
         path.mkdir(parents=True)
@@ -80,7 +79,7 @@ def load_model(path: str | pathlib.Path) -> VideoModel:
     if not (path / "model.json").is_file():
         raise ValueError(f"{path} is not a video model directory (no model.json)")
     meta = json.loads((path / "model.json").read_text())
-    if meta["questions"] != json.loads(json.dumps([dataclasses.asdict(q) for q in video_data.QUESTIONS])):
+    if meta["questions"] != video_data.questions_json():
         raise ValueError(f"{path} was trained on other questions than this code asks")
     encoder = {**meta["encoder"], "full_attention": tuple(meta["encoder"]["full_attention"])}
     return VideoModel(qwen_vit.Config(**encoder), answer_model.DecoderConfig(**meta["decoder"]), meta["resolution"],
@@ -174,10 +173,7 @@ def train_command(args) -> int:
             yield jnp.asarray(data["video"][pick]), jnp.asarray(data["answers"][pick])
 
     params = train_lib.fit(workdir, train_lib.Trainer(loss_fn, config), params, config, batches)
-    staging = workdir / ".model.tmp"  # written whole, then renamed: a run killed while saving saves again
-    shutil.rmtree(staging, ignore_errors=True)
-    dataclasses.replace(model, params=params).save(staging)
-    staging.rename(final)
+    train_lib.publish(final, dataclasses.replace(model, params=params).save)
     print(f"model: {final}; curve: {workdir / 'loss.png'}")
     return 0
 

@@ -64,6 +64,11 @@ QUESTIONS = (
 NUM_ANSWERS = max(len(q.answers) for q in QUESTIONS)
 
 
+def questions_json() -> list[dict]:
+    """The questions as a manifest stores them (and reads them back)."""
+    return json.loads(json.dumps([dataclasses.asdict(q) for q in QUESTIONS]))
+
+
 def answers(object_pos: dict[str, np.ndarray], fingers: np.ndarray, category: dict[str, str], reversed_: bool) -> list[int]:
     """The answer index of every question for one clip, from the positions of its frames in display order.
 
@@ -158,7 +163,7 @@ def write_split(root: pathlib.Path, name: str, arrays: dict[str, np.ndarray], se
     atomic_write(root / f"{name}.npz", payload)
     manifest = root / "videoqa.json"
     meta = json.loads(manifest.read_text()) if manifest.exists() else {"format": FORMAT, "settings": settings,
-                                                                       "questions": [dataclasses.asdict(q) for q in QUESTIONS],
+                                                                       "questions": questions_json(),
                                                                        "splits": {}}
     meta["splits"][name] = {"clips": int(len(arrays["video"])), "sha256": hashlib.sha256(payload).hexdigest()}
     atomic_write(manifest, json.dumps(meta, indent=1).encode())
@@ -174,7 +179,7 @@ def read_split(root: str | pathlib.Path, name: str) -> dict[str, np.ndarray]:
     if meta.get("format") != FORMAT or name not in meta.get("splits", {}):
         raise DatasetError(f"{manifest}: format {meta.get('format')!r}, splits {sorted(meta.get('splits', {}))}; "
                            f"need format {FORMAT} with split {name!r}")
-    if meta["questions"] != [dataclasses.asdict(q) | {"answers": list(q.answers)} for q in QUESTIONS]:
+    if meta["questions"] != questions_json():
         raise DatasetError(f"{manifest} was made with other questions than this code asks: make it again")
     path = root / f"{name}.npz"
     try:
