@@ -61,6 +61,20 @@ def test_unmerged_tokens_keep_their_rope():
     np.testing.assert_allclose(sin[0], sin0, rtol=1e-6)
 
 
+def test_tokens_at_one_place_keep_its_rope():
+    """The same (y, x) in two frames rotates alike (t is not rotated): merging them changes nothing."""
+    grid = (2, 3, 3)
+    frame = jax.random.normal(jax.random.key(0), (1, 9, 8))
+    x = jnp.concatenate([frame, frame], axis=1)  # each token's twin is its best match
+    _, state = sm.merge(x, x, sm.init_state(1, grid), 9, sm.MergeConfig(stride=(2, 1, 1)))
+    assert state.num_tokens == 9 and np.all(np.asarray(state.size) == 2)
+    cos0, sin0 = sm.rope_2d(jnp.asarray(sm.grid_coords(grid)), head_dim=16)
+    cos, sin = sm.merged_rope(cos0, sin0, state)
+    root = np.asarray(state.root[0])
+    np.testing.assert_allclose(cos[0], np.asarray(cos0)[root], atol=1e-6)
+    np.testing.assert_allclose(sin[0], np.asarray(sin0)[root], atol=1e-6)
+
+
 def test_cancelling_sources_fall_back_to_the_root():
     """Two sources half a period apart at a frequency average to ~0 there: keep the root's."""
     grid = (1, 1, 2)
