@@ -349,10 +349,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     m.add_argument("--demos", required=True, help="dataset folder (eval.demos)")
     m.add_argument("--out", required=True, help="video QA folder (created, or completed)")
     m.add_argument("--size", choices=sorted(SIZES), default="cpu", help="the model size whose input the clips are")
-    m.add_argument("--clips-per-episode", type=int, default=2)
+    m.add_argument("--clips-per-episode", type=int, default=6)
     m.add_argument("--test-seeds", type=int, default=10, help="each task's highest seeds held out for testing")
     m.add_argument("--seed", type=int, default=0)
-    m.add_argument("--smoke", action="store_true", help="the smoke size, one test seed per task (CI)")
+    m.add_argument("--smoke", action="store_true", help="the smoke size, 2 clips per episode, one test seed per task (CI)")
     m.set_defaults(run=make_command)
 
     t = sub.add_parser("train", help="train the answer model without merging")
@@ -402,7 +402,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 def _check(p: argparse.ArgumentParser, args) -> None:
     """Exit with a message naming the bad option, before any compute."""
     if getattr(args, "smoke", False):
-        smoke = {"make": {"size": "smoke", "test_seeds": 1},
+        smoke = {"make": {"size": "smoke", "test_seeds": 1, "clips_per_episode": 2},
                  "train": {"size": "smoke", "steps": 12, "batch_size": 4, "warmup": 2, "checkpoint_every": 6,
                            "log_every": 2},
                  "evaluate": {"repeats": 3, "batch": 4}}[args.command]
