@@ -29,7 +29,6 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-import stmerge_jax as sm
 from eval.cli import check_schedule_arguments, schedule_parser
 from eval.demo import tabletop
 from eval.report import write_results
@@ -37,6 +36,7 @@ from eval.timing import machine_info, time_call
 from stmerge_jax.flops import vit_flops
 from stmerge_jax.models import siglip
 from stmerge_jax.schedule import METHODS, MergeSchedule, method_schedule
+from stmerge_jax.tuner import fidelity as fidelity_score
 
 FIXTURE = pathlib.Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "openpi_siglip_small.npz"
 FIXTURE_SIZE = dict(num_classes=32, patch_size=(14, 14), width=64, depth=6, mlp_dim=128, num_heads=4)
@@ -70,17 +70,14 @@ def fidelity(resolution: int, schedules: dict, count: int) -> dict[str, float]:
     params = flax.traverse_util.unflatten_dict({tuple(k.split("/")[1:]): data[k] for k in data.files
                                                 if k.startswith("params/")})
     images = views(resolution, count)[0]
-    out = {}
-    base = None
-    for name, schedule in schedules.items():
+
+    def encode(schedule):
         model = siglip.Module(**FIXTURE_SIZE, pool_type="none", scan=True, schedule=schedule)
         tokens, aux = jax.jit(model.apply)({"params": params}, images)
-        dense = np.asarray(sm.unmerge(tokens, aux["merge_state"]))
-        if base is None:
-            base = dense
-        cos = np.sum(dense * base, -1) / (np.linalg.norm(dense, axis=-1) * np.linalg.norm(base, axis=-1))
-        out[name] = float(cos.mean())
-    return out
+        return tokens, aux["merge_state"]
+
+    score = fidelity_score(encode)
+    return {name: score(schedule) for name, schedule in schedules.items()}
 
 
 def run(variant: str, resolutions, keeps, layers, count: int, repeats: int) -> dict:

@@ -39,6 +39,7 @@ from eval.timing import machine_info, time_interleaved
 from stmerge_jax import checkpoints
 from stmerge_jax.models import qwen_vit
 from stmerge_jax.schedule import MergeConfig, MergeSchedule, ablation_configs, keep_ratio_schedule
+from stmerge_jax.tuner import mean_cosine
 
 SIZES = {  # encoder variant, decoder, resolution (px), frames
     "cpu": ("cpu", answer_model.DecoderConfig(), 112, 16),
@@ -223,12 +224,6 @@ def paired_difference(correct: np.ndarray, base: np.ndarray) -> tuple[float, flo
     return float(d.mean()), float(d.mean() - half), float(d.mean() + half)
 
 
-def cosine(a: jax.Array, b: jax.Array) -> float:
-    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    num = (a * b).sum(-1)
-    return float(np.mean(num / np.maximum(np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1), 1e-12)))
-
-
 def evaluate_command(args) -> int:
     start = time.perf_counter()
     try:
@@ -272,7 +267,7 @@ def evaluate_command(args) -> int:
                         "encoder_units": [n for n, _ in tokens] + [tokens[-1][1]],
                         "gflops": flops / 1e9, **accuracy(correct),
                         "difference": paired_difference(correct, base_correct),
-                        "fidelity": {k: cosine(v, base_blocks[k]) for k, v in blocks.items()}})
+                        "fidelity": {k: mean_cosine(v, base_blocks[k]) for k, v in blocks.items()}})
     times = time_interleaved(list(fns.values()), repeats=args.repeats)
     for r, ms in zip(results, times):
         r["ms"], r["speedup"] = ms, times[0] / ms

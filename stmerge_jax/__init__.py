@@ -17,6 +17,7 @@ from stmerge_jax.schedule import (
     covering_window,
     keep_ratio_schedule,
     method_schedule,
+    removal_schedule,
     tome_config,
 )
 
@@ -35,6 +36,7 @@ __all__ = [
     "max_merge",
     "merge",
     "merged_rope",
+    "removal_schedule",
     "rope_2d",
     "tome_config",
     "unmerge",

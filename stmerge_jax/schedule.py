@@ -230,9 +230,7 @@ class MergeSchedule:
 def keep_ratio_schedule(grid: Triple, keep: float, config: MergeConfig, layers: Sequence[int]) -> MergeSchedule:
     """A schedule that leaves round(keep * N) of the N = prod(grid) tokens after `layers`.
 
-    The removal is split as evenly as possible over the layers; where a step's stride
-    cannot remove its share (too few candidates left), the stride is coarsened by the
-    config's own stride (e.g. (1, 2, 2) -> (1, 4, 4); ToMe's (1, 1, 2) -> (1, 1, 4)).
+    The removal is split as evenly as possible over the layers (`removal_schedule`).
     """
     if isinstance(keep, bool) or not isinstance(keep, (int, float)) or not 0.0 < keep <= 1.0:
         raise ValueError(f"keep must be a fraction in (0, 1], got {keep!r}")
@@ -242,12 +240,31 @@ def keep_ratio_schedule(grid: Triple, keep: float, config: MergeConfig, layers: 
     n = math.prod(grid)
     remove = n - max(1, round(keep * n))
     shares = [remove // len(layers) + (i < remove % len(layers)) for i in range(len(layers))]
-    steps, tokens, stride = [], n, config.stride
-    for layer, r in zip(layers, shares):
+    try:
+        return removal_schedule(grid, shares, config, layers)
+    except ValueError:
+        raise ValueError(f"keep={keep} is out of reach for stride {config.stride} on grid {grid} in "
+                         f"{len(layers)} layers") from None
+
+
+def removal_schedule(grid: Triple, removals: Sequence[int], config: MergeConfig, layers: Sequence[int]) -> MergeSchedule:
+    """`removals[i]` tokens merged away in `layers[i]`, with `config`.
+
+    Where a step's stride cannot remove its share (too few candidates left), the stride is
+    coarsened by the config's own stride (e.g. (1, 2, 2) -> (1, 4, 4); ToMe's (1, 1, 2) ->
+    (1, 1, 4)); ValueError where no coarsening can.
+    """
+    grid = check_grid(grid)
+    layers, removals = list(layers), list(removals)
+    if len(layers) != len(removals):
+        raise ValueError(f"got {len(removals)} removals for {len(layers)} layers")
+    steps, tokens, stride = [], math.prod(grid), config.stride
+    for layer, r in zip(layers, removals):
         while r > tokens - anchor_count(grid, stride):
             coarser = tuple(s * b for s, b in zip(stride, config.stride))
             if coarser == stride or anchor_count(grid, coarser) == anchor_count(grid, stride):
-                raise ValueError(f"keep={keep} is out of reach for stride {config.stride} on grid {grid} in {len(layers)} layers")
+                raise ValueError(f"removing {r} of {tokens} tokens in layer {layer} is out of reach for stride "
+                                 f"{config.stride} on grid {grid}")
             stride = coarser
         steps.append(MergeStep(layer, r, dataclasses.replace(config, stride=stride)))
         tokens -= r
