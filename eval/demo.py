@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import stmerge_jax as sm
-from eval.plots import merge_map, save_panels
+from eval.plots import merge_map, panels
 
 PATCH = 14
 
@@ -87,7 +87,7 @@ def main(argv=None) -> None:
         "ST-Merge, keep 25% (1 step)": [(st_merge((1, 3, 3)), 3 * n // 4)],
     }
     coords = sm.grid_coords(grid)
-    panels = [("input, %d tokens" % n, image)]
+    items = [("input, %d tokens" % n, image)]
     print("PSNR: the image as the merged tokens carry it; spread: RMS distance of a patch from its token's centroid")
     print(f"{'schedule':30s} {'tokens':>6s} {'PSNR dB':>8s} {'spread':>7s} {'max reach':>9s}")
     for name, steps in schedules.items():
@@ -98,9 +98,9 @@ def main(argv=None) -> None:
         spread = np.sqrt(np.mean(np.sum((coords - np.asarray(state.pos[0])[source]) ** 2, -1)))
         reach = np.linalg.norm(coords - coords[root[source]], axis=-1).max()  # patch -> its token's anchor
         print(f"{name:30s} {x.shape[1]:6d} {psnr:8.2f} {spread:7.2f} {reach:9.2f}")
-        panels.append((f"{name}\nPSNR {psnr:.1f} dB, spread {spread:.2f}", merge_map(image, source.reshape(rows, cols), PATCH)))
+        items.append((f"{name}\nPSNR {psnr:.1f} dB, spread {spread:.2f}", merge_map(image, source.reshape(rows, cols), PATCH)))
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    save_panels(panels, args.out, title="Merge groups (mean colour per merged token)")
+    panels(items, args.out, title="Merge groups (mean colour per merged token)")
     print(f"saved {args.out}")
 
 

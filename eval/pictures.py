@@ -31,7 +31,7 @@ def task_grid(path, resolution: int = 128, columns: int = 5) -> None:
     for task in scenes.covered_tasks():
         caption = f"{task.suite.removeprefix('libero_')}: {task.language}"
         panels.append((caption if len(caption) < 60 else caption[:57] + "...", initial_views(task, resolution)))
-    plots.save_panels(panels, path, title="Covered LIBERO tasks (agent view | wrist view)", columns=columns, size=3.6)
+    plots.panels(panels, path, title="Covered LIBERO tasks (agent view | wrist view)", columns=columns, size=3.6)
 
 
 def episode_sheet(path, suite: str, task_name: str, frames: int = 8, resolution: int = 160, seed: int = 0) -> bool:
@@ -44,7 +44,7 @@ def episode_sheet(path, suite: str, task_name: str, frames: int = 8, resolution:
         shots = renderer.render(*(np.asarray(traj[k])[steps, 0] for k in ("qpos", "mocap_pos", "mocap_quat")))
     panels = [(f"step {s}", np.concatenate([shots["agentview"][i], shots["wrist"][i]], 0)) for i, s in enumerate(steps)]
     success = bool(final.success[0])
-    plots.save_panels(panels, path, title=f"Expert: {env.task.language} ({'success' if success else 'failure'} "
+    plots.panels(panels, path, title=f"Expert: {env.task.language} ({'success' if success else 'failure'} "
                                             f"at step {n})", size=2.2)
     return success
 

@@ -1,14 +1,36 @@
-"""Pictures: merge maps (which patches ended up in which token), training curves, success against latency."""
+"""Pictures: merge maps (which patches ended up in which token), training curves, success against latency.
+
+Each plotting function returns its matplotlib Figure (a notebook shows it) and, given a `path`,
+also writes it there and closes it (scripts and the README's pictures).
+"""
 
 from __future__ import annotations
+
+import sys
 
 import matplotlib
 import matplotlib.ticker
 
-matplotlib.use("Agg")
+if "ipykernel" not in sys.modules:  # scripts draw off-screen; a notebook keeps its inline backend
+    matplotlib.use("Agg")
 
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+
+
+def _finish(fig: Figure, path, title: str | None, ax=None) -> Figure:
+    """The title (over `ax`, or over the whole figure), a tight layout, and the file if a path is given
+    (then the figure is closed)."""
+    if title and ax is not None:
+        ax.set_title(title, fontsize=10)
+    elif title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout(rect=(0, 0, 1, 0.93) if title and ax is None else None)
+    if path is not None:
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+    return fig
 
 
 def group_borders(groups: np.ndarray) -> np.ndarray:
@@ -41,27 +63,25 @@ def merge_map(image: np.ndarray, groups: np.ndarray, patch: int) -> np.ndarray:
     return out
 
 
-def save_panels(panels: list[tuple[str, np.ndarray]], path, title: str | None = None, columns: int | None = None,
-                size: float = 3.2) -> None:
+def panels(items: list[tuple[str, np.ndarray]], path=None, title: str | None = None, columns: int | None = None,
+           size: float = 3.2) -> Figure:
     """Images in a grid (one row unless `columns` is given), each with its caption; float images
     in [0, 1] or uint8."""
-    columns = columns or len(panels)
-    rows = -(-len(panels) // columns)
-    aspect = panels[0][1].shape[0] / panels[0][1].shape[1]
+    if not items:
+        raise ValueError("panels needs at least one (caption, image)")
+    columns = columns or len(items)
+    rows = -(-len(items) // columns)
+    aspect = items[0][1].shape[0] / items[0][1].shape[1]
     fig, axes = plt.subplots(rows, columns, figsize=(size * columns, (size * aspect + 0.7) * rows), squeeze=False)
     for ax in axes.ravel():
         ax.axis("off")
-    for ax, (caption, img) in zip(axes.ravel(), panels):
+    for ax, (caption, img) in zip(axes.ravel(), items):
         ax.imshow(img if img.dtype == np.uint8 else np.clip(img, 0, 1), interpolation="nearest")
         ax.set_title(caption, fontsize=9)
-    if title:
-        fig.suptitle(title, fontsize=10)
-    fig.tight_layout(rect=(0, 0, 1, 0.93) if title else None)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    return _finish(fig, path, title)
 
 
-def training_curve(rows: list[dict], path, title: str | None = None) -> None:
+def training_curve(rows: list[dict], path=None, title: str | None = None) -> Figure:
     """Loss (log scale) and learning rate against the step, from training's metrics rows."""
     steps = [r["step"] for r in rows]
     fig, ax = plt.subplots(figsize=(6, 3.4))
@@ -73,14 +93,10 @@ def training_curve(rows: list[dict], path, title: str | None = None) -> None:
     lr.plot(steps, [r["lr"] for r in rows], color="tab:gray", lw=0.8, ls="--", label="learning rate")
     lr.set_ylabel("learning rate")
     fig.legend(loc="upper right", fontsize=8)
-    if title:
-        ax.set_title(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    return _finish(fig, path, title, ax)
 
 
-def success_latency(rows: list[dict], path, title: str | None = None) -> None:
+def success_latency(rows: list[dict], path=None, title: str | None = None) -> Figure:
     """Average closed-loop success (with its 95% interval) against batch-1 latency, one point per
     evaluated policy: colour by resolution, marker by method (evaluation rows of `eval.vla`)."""
     resolutions = sorted({r["resolution"] for r in rows})
@@ -107,14 +123,10 @@ def success_latency(rows: list[dict], path, title: str | None = None) -> None:
     ax.set_ylim(-2, 102)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, ncol=2, loc="upper right")  # the points sit low while success is low
-    if title:
-        ax.set_title(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    return _finish(fig, path, title, ax)
 
 
-def fidelity_curves(curves: dict[str, dict[str, float]], path, title: str | None = None) -> None:
+def fidelity_curves(curves: dict[str, dict[str, float]], path=None, title: str | None = None) -> Figure:
     """Cosine similarity to the unmerged encoder after each layer, one line per method (`eval.video`)."""
     fig, ax = plt.subplots(figsize=(6.4, 3.8))
     for name, per_layer in curves.items():
@@ -124,8 +136,4 @@ def fidelity_curves(curves: dict[str, dict[str, float]], path, title: str | None
     ax.set_ylabel("cosine similarity to the baseline")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="lower left")
-    if title:
-        ax.set_title(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    return _finish(fig, path, title, ax)

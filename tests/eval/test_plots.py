@@ -1,0 +1,57 @@
+"""eval.plots: each picture from given inputs, at its size, as a figure and as a file."""
+
+import matplotlib.image
+import numpy as np
+import pytest
+from matplotlib.figure import Figure
+
+from eval import plots
+
+
+def _png_shape(path):
+    return matplotlib.image.imread(path).shape[:2]
+
+
+def test_merge_map_fills_groups_and_draws_borders():
+    groups = np.array([[0, 0], [1, 1]])
+    image = np.zeros((4, 4, 3))
+    image[:2] = 1.0
+    out = plots.merge_map(image, groups, patch=2)
+    assert out.shape == (4, 4, 3)
+    np.testing.assert_allclose(out[0, 0], 1.0)  # group 0: the white half, inside its border
+    np.testing.assert_allclose(out[1, 0], 0.1)  # its lower edge is a border
+    np.testing.assert_allclose(out[3, 3], 0.0)
+    with pytest.raises(ValueError, match="does not match 2x2 patches of 3 px"):
+        plots.merge_map(image, groups, patch=3)
+
+
+def test_panels_size_and_file(tmp_path):
+    items = [(f"panel {i}", np.full((20, 40, 3), i * 60, np.uint8)) for i in range(3)]
+    fig = plots.panels(items, tmp_path / "p.png", title="three", columns=2, size=2.0)
+    assert isinstance(fig, Figure)
+    height, width = fig.get_size_inches()[::-1] * 110
+    assert _png_shape(tmp_path / "p.png") == (round(height), round(width))
+    assert width == pytest.approx(2 * 2.0 * 110)
+    with pytest.raises(ValueError, match="at least one"):
+        plots.panels([])
+
+
+def test_curves_return_figures_and_write_files(tmp_path):
+    rows = [{"step": s, "loss": 1.0 / s, "lr": 1e-3} for s in range(1, 30, 5)]
+    fig = plots.training_curve(rows)
+    assert isinstance(fig, Figure) and tuple(fig.get_size_inches()) == (6, 3.4)
+    plots.training_curve(rows, tmp_path / "loss.png")
+    assert _png_shape(tmp_path / "loss.png") == (round(3.4 * 110), 6 * 110)
+
+    evaluated = [{"name": name, "resolution": res, "latency_ms": ms,
+                  "suites": {"all": {"rate": rate, "ci95": [max(rate - 0.1, 0), min(rate + 0.1, 1)]}}}
+                 for name, res, ms, rate in [("baseline", 32, 12.0, 0.3), ("st-merge 50%", 32, 10.0, 0.2),
+                                             ("baseline", 64, 20.0, 0.4), ("tome 25%", 64, 14.0, 0.1)]]
+    plots.success_latency(evaluated, tmp_path / "s.png", title="success")
+    assert _png_shape(tmp_path / "s.png") == (4 * 110, round(6.4 * 110))
+
+    fidelity = {"ToMe": {f"block{i:02d}": 1 - 0.1 * i for i in range(4)},
+                "ST-Merge": {f"block{i:02d}": 1 - 0.05 * i for i in range(4)}}
+    fig = plots.fidelity_curves(fidelity, tmp_path / "f.png")
+    assert _png_shape(tmp_path / "f.png") == (round(3.8 * 110), round(6.4 * 110))
+    assert [len(line.get_xdata()) for line in fig.axes[0].get_lines()] == [4, 4]
