@@ -356,7 +356,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     t.add_argument("--size", choices=sorted(SIZES), default="cpu")
     t.add_argument("--steps", type=int, default=3000)
     t.add_argument("--batch-size", type=int, default=16)
-    t.add_argument("--lr", type=float, default=1e-3)
+    t.add_argument("--lr", type=float, default=3e-4)
     t.add_argument("--warmup", type=int, default=100)
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--checkpoint-every", type=int, default=200)
