@@ -137,3 +137,40 @@ def fidelity_curves(curves: dict[str, dict[str, float]], path=None, title: str |
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="lower left")
     return _finish(fig, path, title, ax)
+
+
+def cost_curves(series: dict[str, tuple], xlabel: str, ylabel: str, path=None, title: str | None = None,
+                logy: bool = False) -> Figure:
+    """One line per series (name -> (x values, y values)): e.g. GFLOPs or ms against the keep ratio."""
+    fig, ax = plt.subplots(figsize=(6.4, 3.8))
+    for name, (xs, ys) in series.items():
+        if len(xs) != len(ys):
+            raise ValueError(f"series {name!r}: {len(xs)} x values and {len(ys)} y values")
+        ax.plot(xs, ys, marker="o", ms=4, lw=1.2, label=name)
+    if logy:
+        ax.set_yscale("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    return _finish(fig, path, title, ax)
+
+
+def predicted_measured(points: dict[str, tuple], path=None, title: str | None = None,
+                       label: str = "speed-up") -> Figure:
+    """Measured against predicted values (name -> (predicted, measured) sequences), with the diagonal."""
+    fig, ax = plt.subplots(figsize=(4.6, 4.2))
+    high = 1.0
+    for name, (predicted, measured) in points.items():
+        if len(predicted) != len(measured):
+            raise ValueError(f"points {name!r}: {len(predicted)} predicted and {len(measured)} measured")
+        ax.plot(predicted, measured, "o", ms=5, label=name)
+        high = max(high, *predicted, *measured)
+    ax.plot([0, high * 1.05], [0, high * 1.05], color="gray", lw=0.8, ls="--", label="measured = predicted")
+    ax.set_xlim(0, high * 1.05)
+    ax.set_ylim(0, high * 1.05)
+    ax.set_xlabel(f"predicted {label} (FLOPs ratio)")
+    ax.set_ylabel(f"measured {label}")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    return _finish(fig, path, title, ax)

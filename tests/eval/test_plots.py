@@ -55,3 +55,17 @@ def test_curves_return_figures_and_write_files(tmp_path):
     fig = plots.fidelity_curves(fidelity, tmp_path / "f.png")
     assert _png_shape(tmp_path / "f.png") == (round(3.8 * 110), round(6.4 * 110))
     assert [len(line.get_xdata()) for line in fig.axes[0].get_lines()] == [4, 4]
+
+
+def test_cost_curves_and_predicted_measured(tmp_path):
+    fig = plots.cost_curves({"layer 0": ([1.0, 0.5, 0.1], [10.0, 6.0, 2.0]), "layer 2": ([1.0, 0.5], [10.0, 8.0])},
+                            "keep ratio", "GFLOPs", tmp_path / "c.png", logy=True)
+    assert _png_shape(tmp_path / "c.png") == (round(3.8 * 110), round(6.4 * 110))
+    assert [len(line.get_xdata()) for line in fig.axes[0].get_lines()] == [3, 2]
+    with pytest.raises(ValueError, match="3 x values and 2 y values"):
+        plots.cost_curves({"bad": ([1, 2, 3], [1, 2])}, "x", "y")
+    fig = plots.predicted_measured({"SigLIP": ([1.0, 2.0, 4.0], [1.0, 1.8, 3.1])}, tmp_path / "p.png")
+    assert _png_shape(tmp_path / "p.png") == (round(4.2 * 110), round(4.6 * 110))
+    assert fig.axes[0].get_xlim()[1] == pytest.approx(4.2)
+    with pytest.raises(ValueError, match="2 predicted and 1 measured"):
+        plots.predicted_measured({"bad": ([1, 2], [1])})
