@@ -55,3 +55,13 @@ def test_schedule_dict_round_trip():
         sm.MergeSchedule.from_dict({"steps": [{"layer": 0}]})
     with pytest.raises(ValueError, match="sigma must be"):
         sm.MergeSchedule.from_dict({"steps": [{"layer": 0, "r": 1, "config": {"sigma": -1.0}}]})
+
+
+def test_removal_schedule_coarsens_and_refuses_what_it_cannot_reach():
+    config = sm.MergeConfig(stride=(1, 2, 2), sigma=1.0)
+    schedule = sm.removal_schedule((1, 8, 8), [40, 20], config, [0, 2])
+    assert [(s.layer, s.r, s.config.stride) for s in schedule.steps] == [(0, 40, (1, 2, 2)), (2, 20, (1, 4, 4))]
+    with pytest.raises(ValueError, match="got 1 removals for 2 layers"):
+        sm.removal_schedule((1, 8, 8), [40], config, [0, 2])
+    with pytest.raises(ValueError, match="removing 64 of 64 tokens in layer 0 is out of reach"):
+        sm.removal_schedule((1, 8, 8), [64], config, [0])
