@@ -85,7 +85,7 @@ def training_curve(rows: list[dict], path=None, title: str | None = None) -> Fig
     """Loss (log scale) and learning rate against the step, from training's metrics rows."""
     steps = [r["step"] for r in rows]
     fig, ax = plt.subplots(figsize=(6, 3.4))
-    ax.plot(steps, [r["loss"] for r in rows], color="tab:blue", lw=1.2, label="flow-matching loss")
+    ax.plot(steps, [r["loss"] for r in rows], color="tab:blue", lw=1.2, label="training loss")
     ax.set_yscale("log")
     ax.set_xlabel("step")
     ax.set_ylabel("loss")
