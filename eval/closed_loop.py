@@ -123,6 +123,12 @@ def evaluate(entries: list[Entry], tasks: list[Task], episodes: int, replan: int
     names = [e.name for e in entries]
     if len(set(zip(names, (e.agent.resolution for e in entries)))) != len(entries):
         raise ValueError(f"entry names must be distinct per resolution, got {names}")
+    for entry in entries:  # before any episode: a task the policy cannot read would fail mid-run
+        unread = {t.name: entry.agent.tokenizer.unknown_words(t.language) for t in tasks
+                  if entry.agent.tokenizer.unknown_words(t.language)}
+        if unread:
+            raise ValueError(f"entry {entry.name!r}: the agent's vocabulary lacks words of {len(unread)} of the "
+                             f"{len(tasks)} tasks' instructions: {unread} (evaluate it on the suites it was trained on)")
     batch = batch or episodes
     seeds = list(range(EVAL_SEED, EVAL_SEED + episodes))
     results = [{"tasks": {}, "seconds": 0.0, "calls": 0, "call_ms": [], "clipped": 0, "action_entries": 0,

@@ -78,6 +78,10 @@ class Tokenizer:
     def _ids(self) -> dict[str, int]:
         return {w: i for i, w in enumerate(self.vocab)}
 
+    def unknown_words(self, prompt: str) -> list[str]:
+        """The words of `prompt` outside the vocabulary (empty if it can be encoded)."""
+        return [w for w in words(prompt) if w not in self._ids]
+
     def tokens(self, prompt: str, state: np.ndarray) -> list[str]:
         """The prompt's tokens: <bos>, its words, ('state', one bin per state entry,) 'action'."""
         state = np.asarray(state, np.float64)
@@ -97,7 +101,7 @@ class Tokenizer:
         mask = np.zeros((len(prompts), self.max_len), bool)
         for i, (prompt, state) in enumerate(zip(prompts, states)):
             toks = self.tokens(prompt, state)
-            unknown = [w for w in toks if w not in vocab]
+            unknown = self.unknown_words(prompt)
             if unknown:
                 raise ValueError(f"words {unknown} of prompt {prompt!r} are not in the vocabulary "
                                  f"({len(self.task_words)} task words)")

@@ -214,6 +214,9 @@ def test_evaluation_is_independent_of_batch_companions(data, tmp_path):
             closed_loop.run_episodes(agent, env, renderer, seeds, replan=11)
         with pytest.raises(ValueError, match="max_steps must be in \\[1, 220\\]"):
             closed_loop.run_episodes(agent, env, renderer, seeds, replan=5, max_steps=221)
+    unread = next(t for t in scenes.covered_tasks() if agent.tokenizer.unknown_words(t.language))
+    with pytest.raises(ValueError, match=f"vocabulary lacks words of 1 of the 2 tasks' instructions: .*{unread.name}"):
+        closed_loop.evaluate([closed_loop.Entry("x", agent, "no merging")], [TASK, unread], 1, 5, 1)
     assert both["calls"] == 5 and (both["length"] == 23).all()  # cut at 23 steps: the last call executes 3
     assert both["length"][1] == alone["length"][0] and both["success"][1] == alone["success"][0]
     # the same episode sees the same frames and noise whatever its companions: it ends in the same state
