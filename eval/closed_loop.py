@@ -124,8 +124,8 @@ def evaluate(entries: list[Entry], tasks: list[Task], episodes: int, replan: int
     if len(set(zip(names, (e.agent.resolution for e in entries)))) != len(entries):
         raise ValueError(f"entry names must be distinct per resolution, got {names}")
     for entry in entries:  # before any episode: a task the policy cannot read would fail mid-run
-        unread = {t.name: entry.agent.tokenizer.unknown_words(t.language) for t in tasks
-                  if entry.agent.tokenizer.unknown_words(t.language)}
+        unknown = {t.name: entry.agent.tokenizer.unknown_words(t.language) for t in tasks}
+        unread = {name: w for name, w in unknown.items() if w}
         if unread:
             raise ValueError(f"entry {entry.name!r}: the agent's vocabulary lacks words of {len(unread)} of the "
                              f"{len(tasks)} tasks' instructions: {unread} (evaluate it on the suites it was trained on)")

@@ -188,6 +188,24 @@ def tables(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def tuner_table(result: dict) -> str:
+    """The tuner's closed-loop comparison (notebook 3's results file): each schedule's merges, cost, calibration
+    scores, success and latency, the speed-up over its "baseline" row."""
+    rows = result["rows"]
+    base = next((r for r in rows if r["name"] == "baseline"), None)
+    if base is None:
+        raise ValueError(f"the rows need a 'baseline' row to give speed-ups, got {[r['name'] for r in rows]}")
+    lines = ["| schedule | merges (layer: tokens removed) | tokens/camera | encoder FLOPs | fidelity | action change "
+             "| success (95% CI) | ms/call | speed-up |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        s = r["suites"]["all"]
+        merges = ", ".join(f"{layer}: {removed}" for layer, removed in r["steps"]) or "-"
+        lines.append(f"| {r['name']} | {merges} | {r['tokens_per_camera']} | {r['encoder_flops']:.2f} | "
+                     f"{r['fidelity']:.3f} | {r['action_error']:.3f} | {s['successes']}/{s['episodes']}, {_pct(s)} | "
+                     f"{r['latency_ms']:.1f} | {base['latency_ms'] / r['latency_ms']:.2f}x |")
+    return "\n".join(lines) + "\n"
+
+
 def task_table(result: dict) -> str:
     """Success per task and evaluated policy."""
     rows = result["rows"]

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from eval import agent as agent_lib
-from eval import closed_loop, dataset, scenes, train, vla
+from eval import closed_loop, dataset, report, scenes, train, vla
 from eval.env import Env
 from eval.render import Renderer
 from eval.report import markers
@@ -201,6 +201,21 @@ def test_commands_train_evaluate_and_tables(data, tmp_path, capsys):
     (tmp_path / "broken.json").write_text("{")
     with pytest.raises(SystemExit, match="broken.json is not JSON"):
         vla.main(["tables", "--results", str(tmp_path / "broken.json")])
+
+
+def test_tuner_table_gives_each_schedule_its_speed_up_over_the_baseline():
+    def row(name, steps, tokens, ms, successes):
+        return {"name": name, "steps": steps, "tokens_per_camera": tokens, "encoder_flops": 1 - 0.1 * len(steps),
+                "fidelity": 1 - 0.01 * len(steps), "action_error": 0.1 * len(steps), "latency_ms": ms,
+                "suites": {"all": {"successes": successes, "episodes": 10, "rate": successes / 10,
+                                   "ci95": list(report.wilson(successes, 10))}}}
+
+    rows = [row("baseline", [], 256, 40.0, 5), row("tuned", [[0, 100], [2, 20]], 136, 20.0, 2)]
+    lines = vla.tuner_table({"rows": rows}).splitlines()
+    assert len(lines) == 4 and lines[2].startswith("| baseline | - | 256 | 1.00 | 1.000 | 0.000 | 5/10, 50.0% (")
+    assert lines[3] == "| tuned | 0: 100, 2: 20 | 136 | 0.80 | 0.980 | 0.200 | 2/10, 20.0% (6%-51%) | 20.0 | 2.00x |"
+    with pytest.raises(ValueError, match="need a 'baseline' row"):
+        vla.tuner_table({"rows": rows[1:]})
 
 
 def test_evaluation_is_independent_of_batch_companions(data, tmp_path):
