@@ -5,10 +5,11 @@ views (as pi0.5 feeds it) without merging, and with ToMe and ST-Merge schedules 
 keep 50%, 30% and 10% of the tokens (removed in the first layers, as the paper merges
 in shallow layers). For each: latency per batch, speed-up over the baseline, the
 speed-up the FLOPs model predicts, and measured / predicted. Fidelity is measured
-apart, with the weights of openpi's small SigLIP fixture (the only trained-shaped
-weights here until the evaluation trains one) on structured tabletop images: the mean
-cosine similarity between the merged encoder's tokens, unmerged to the patch grid, and
-the baseline's tokens.
+apart, with a trained encoder: the SigLIP of the shipped 128-px agent (`agents/ft128`,
+8-px patches, its position embedding resampled) on structured tabletop images drawn at
+the same patch grid as the benchmark's resolution (the same schedules): the mean cosine
+similarity between the merged encoder's tokens, unmerged to the patch grid, and the
+baseline's tokens. The timed encoder has random weights: latency does not depend on them.
 
   python -m eval.bench_siglip                          # B/14 at 224, 512, 1024 px (~10 min)
   python -m eval.bench_siglip --variant So400m/14 --resolutions 224 512
@@ -21,6 +22,7 @@ from __future__ import annotations
 
 import eval  # noqa: F401  (XLA flags before jax)
 
+import os
 import pathlib
 
 import flax
@@ -29,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
+from eval.agent import load_agent
 from eval.cli import check_schedule_arguments, schedule_parser
 from eval.demo import tabletop
 from eval.report import write_results
@@ -38,8 +41,8 @@ from stmerge_jax.models import siglip
 from stmerge_jax.schedule import METHODS, MergeSchedule, method_schedule
 from stmerge_jax.tuner import fidelity as fidelity_score
 
-FIXTURE = pathlib.Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "openpi_siglip_small.npz"
-FIXTURE_SIZE = dict(num_classes=32, patch_size=(14, 14), width=64, depth=6, mlp_dim=128, num_heads=4)
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+FIDELITY_AGENT = ROOT / "agents" / "ft128"
 
 
 def methods(grid, keeps, layers) -> dict[str, MergeSchedule]:
@@ -64,23 +67,25 @@ def random_params(model, shape, seed=0):
     return treedef.unflatten([0.02 * jax.random.normal(k, leaf.shape, leaf.dtype) for k, leaf in zip(keys, leaves)])
 
 
-def fidelity(resolution: int, schedules: dict, count: int) -> dict[str, float]:
-    """Mean cosine similarity of unmerged merged tokens with the baseline's, fixture weights."""
-    data = np.load(FIXTURE)
-    params = flax.traverse_util.unflatten_dict({tuple(k.split("/")[1:]): data[k] for k in data.files
-                                                if k.startswith("params/")})
-    images = views(resolution, count)[0]
+def fidelity(agent, grid, schedules: dict, count: int) -> dict[str, float]:
+    """Mean cosine similarity of unmerged merged tokens with the baseline's, through `agent`'s trained
+    SigLIP on `count` tabletop images of the patch grid `grid` (1, h, w)."""
+    patch = agent.policy.config.vision_size.patch
+    if patch[0] != patch[1] or grid[1] != grid[2]:
+        raise ValueError(f"fidelity needs square patches and a square grid, got patch {patch}, grid {grid}")
+    images = views(grid[1] * patch[0], count)[0]
+    vision = agent.params["PaliGemma"]["img"]
 
     def encode(schedule):
-        model = siglip.Module(**FIXTURE_SIZE, pool_type="none", scan=True, schedule=schedule)
-        tokens, aux = jax.jit(model.apply)({"params": params}, images)
+        tokens, aux = jax.jit(agent.with_config(schedule=schedule).policy.img.apply)({"params": vision}, images)
         return tokens, aux["merge_state"]
 
     score = fidelity_score(encode)
     return {name: score(schedule) for name, schedule in schedules.items()}
 
 
-def run(variant: str, resolutions, keeps, layers, count: int, repeats: int) -> dict:
+def run(variant: str, resolutions, keeps, layers, count: int, repeats: int, agent, agent_name: str) -> dict:
+    """Timing rows of `variant` (random weights) with fidelity scored through `agent`'s SigLIP."""
     rows = []
     for resolution in tqdm(resolutions, desc="bench_siglip", unit="res"):
         probe = siglip.Module(variant=variant, pool_type="none", scan=True)
@@ -88,7 +93,7 @@ def run(variant: str, resolutions, keeps, layers, count: int, repeats: int) -> d
         images = jnp.asarray(views(resolution, count))
         schedules = methods(grid, keeps, layers)
         params = random_params(probe, images.shape)
-        scores = fidelity(resolution, schedules, count)
+        scores = fidelity(agent, grid, schedules, count)
         base_ms = base_flops = None
         for name, schedule in tqdm(schedules.items(), desc=f"{resolution}px", unit="method", leave=False):
             model = siglip.Module(variant=variant, pool_type="none", scan=True, schedule=schedule)
@@ -104,6 +109,7 @@ def run(variant: str, resolutions, keeps, layers, count: int, repeats: int) -> d
                 "cosine": scores[name], "schedule": [(s.layer, s.r, s.config.stride) for s in schedule.steps],
             })
     return {"variant": variant, "views": count, "layers": list(layers), "repeats": repeats,
+            "fidelity_agent": agent_name,
             "machine": machine_info(), "rows": rows}
 
 
@@ -117,8 +123,9 @@ def markdown(result: dict) -> str:
     m = result["machine"]
     lines += ["", f"{result['variant']}, {result['views']} views per batch, float32, merges in layers "
               f"{result['layers']}; median of {result['repeats']} calls after one compile call; jax {m['jax']} on "
-              f"{m['backend']} ({m['cpu']}), {m['date']}. Cosine: openpi's small SigLIP fixture weights on tabletop "
-              "images, merged tokens unmerged to the patch grid."]
+              f"{m['backend']} ({m['cpu']}), {m['date']}. Cosine: the trained SigLIP of "
+              f"`{result['fidelity_agent']}` (position embedding resampled) on tabletop images at the same patch grid, "
+              "merged tokens unmerged to the patch grid; the timed encoder has random weights."]
     return "\n".join(lines) + "\n"
 
 
@@ -127,6 +134,8 @@ def main(argv=None) -> None:
     parser.add_argument("--variant", default="B/14", help="ViT variant, e.g. B/14, So400m/14 (default B/14)")
     parser.add_argument("--views", type=int, default=3)
     parser.add_argument("--block", default="bench_siglip", help="name of the README block (default bench_siglip)")
+    parser.add_argument("--fidelity-agent", default=FIDELITY_AGENT, type=pathlib.Path,
+                        help="agent directory whose trained SigLIP scores fidelity (default agents/ft128)")
     args = parser.parse_args(argv)
     if args.smoke:
         args.variant, args.resolutions, args.keeps, args.layers, args.repeats = "mu/14", [112, 224], [0.5, 0.2], [0], 1
@@ -134,7 +143,16 @@ def main(argv=None) -> None:
     check_schedule_arguments(args, size.depth, size.patch[0])
     if args.views < 1:
         raise SystemExit(f"--views must be >= 1, got {args.views}")
-    result = run(args.variant, args.resolutions, args.keeps, args.layers, args.views, args.repeats)
+    try:
+        agent = load_agent(args.fidelity_agent)
+    except (ValueError, OSError) as e:
+        raise SystemExit(f"--fidelity-agent: {e}") from None
+    depth = agent.policy.config.vision_size.depth
+    if max(args.layers) >= depth:
+        raise SystemExit(f"--layers: the fidelity agent's SigLIP ({args.fidelity_agent}) has {depth} layers, "
+                         f"so merge layers must be < {depth}; got {args.layers}")
+    result = run(args.variant, args.resolutions, args.keeps, args.layers, args.views, args.repeats, agent,
+                 os.path.relpath(args.fidelity_agent, ROOT))
     stem = "bench_siglip_smoke" if args.smoke else args.block
     write_results(args.out, stem, result, markdown(result), args.readme, args.block)
 

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import pathlib
 import shutil
 import time
@@ -177,7 +178,7 @@ class AgentLoss:
 def describe(agent: Agent, config: TrainConfig, data: Dataset, init: str | None) -> dict:
     """What identifies a run: a rerun in the same directory must describe itself the same way."""
     return {"train": dataclasses.asdict(config), "model": agent.policy.config.to_dict(), "agent": agent.meta(),
-            "data": {"root": str(pathlib.Path(data.root).resolve()), "episodes": len(data),
+            "data": {"root": os.path.normpath(data.root), "episodes": len(data),
                      "resolution": data.resolution}, "init": init}
 
 

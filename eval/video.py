@@ -23,6 +23,7 @@ import argparse
 import dataclasses
 import json
 import math
+import os
 import pathlib
 import sys
 import time
@@ -150,7 +151,7 @@ def train_command(args) -> int:
     module = model.module()
     workdir = pathlib.Path(args.out)
     train_lib.start_run(workdir, {"train": dataclasses.asdict(config), "model": model.meta(),
-                                  "data": {"root": str(pathlib.Path(args.data).resolve()), "clips": len(data["video"])}})
+                                  "data": {"root": os.path.normpath(args.data), "clips": len(data["video"])}})
     final = workdir / "model"
     if (final / "model.json").exists():
         print(f"{final} is finished")

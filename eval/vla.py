@@ -24,6 +24,7 @@ import argparse
 import collections
 import dataclasses
 import json
+import os
 import pathlib
 import statistics
 import sys
@@ -99,7 +100,7 @@ def train_command(args: argparse.Namespace) -> int:
     print(f"training {args.out}: {len(data)} episodes at {res} px, {agent.policy.config.tokens_per_camera} tokens "
           "per camera, "
           f"{config.steps} steps of {config.batch_size}")
-    train_lib.train(agent, data, config, args.out, init=str(pathlib.Path(args.init).resolve()) if args.init else None)
+    train_lib.train(agent, data, config, args.out, init=os.path.normpath(args.init) if args.init else None)
     print(f"agent: {pathlib.Path(args.out) / 'agent'}; curve: {pathlib.Path(args.out) / 'loss.png'}")
     return 0
 

@@ -30,6 +30,9 @@ def save_params(path: str | pathlib.Path, params: dict) -> pathlib.Path:
         raise ValueError("params must be a non-empty dict of arrays")
     with ocp.PyTreeCheckpointer() as checkpointer:
         checkpointer.save(path, {"params": params})  # orbax writes to a temporary directory, then renames
+    # orbax's marker names the absolute path it saved to; only commit-file (cloud) storage reads it, and a
+    # checkpoint that is shipped or moved must not carry this machine's paths.
+    (path / "commit_success.txt").unlink(missing_ok=True)
     return path
 
 

@@ -15,7 +15,7 @@ from stmerge_jax import checkpoints
 from stmerge_jax.flops import ViTSize, vit_flops
 from stmerge_jax.models import gemma, pi05
 
-FIXTURES = pathlib.Path(__file__).resolve().parents[2] / "shared" / "fixtures"
+FIXTURES = pathlib.Path(__file__).resolve().parent / "fixtures"
 WRIST = "right_wrist_0_rgb"
 
 

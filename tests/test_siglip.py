@@ -13,7 +13,7 @@ import stmerge_jax as sm
 from stmerge_jax.models import siglip
 from stmerge_jax.schedule import MergeSchedule
 
-FIXTURES = pathlib.Path(__file__).resolve().parents[2] / "shared" / "fixtures"
+FIXTURES = pathlib.Path(__file__).resolve().parent / "fixtures"
 SMALL = dict(num_classes=32, patch_size=(14, 14), width=64, depth=6, mlp_dim=128, num_heads=4, pool_type="none")
 
 

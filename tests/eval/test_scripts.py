@@ -73,6 +73,10 @@ def test_bench_siglip_rejects_bad_arguments():
         bench_siglip.main(["--variant", "Q/14"])
     with pytest.raises(SystemExit, match="--keeps must be fractions"):
         bench_siglip.main(["--keeps", "1.5"])
+    with pytest.raises(SystemExit, match="--fidelity-agent: .* is not an agent directory"):
+        bench_siglip.main(["--smoke", "--fidelity-agent", "docs"])
+    with pytest.raises(SystemExit, match="--layers: the fidelity agent's SigLIP .* has 4 layers"):
+        bench_siglip.main(["--layers", "0", "5"])
 
 
 def test_bench_pi05_smoke(tmp_path):
