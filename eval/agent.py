@@ -33,7 +33,7 @@ import numpy as np
 
 from eval.dataset import atomic_write
 from eval.env import ACTION_DIM, STATE_DIM
-from eval.tokenizer import Tokenizer
+from eval.tokenizer import SentencePieceTokenizer, Tokenizer, tokenizer_from_dict
 from stmerge_jax import checkpoints
 from stmerge_jax.models import pi05
 
@@ -95,7 +95,7 @@ class Agent:
 
     policy: pi05.Pi05
     params: dict
-    tokenizer: Tokenizer
+    tokenizer: Tokenizer | SentencePieceTokenizer
     state_stats: Quantiles
     action_stats: Quantiles
     num_steps: int = 10
@@ -179,7 +179,7 @@ def load_agent(path: str | pathlib.Path, **overrides) -> Agent:
         raise ValueError(f"{path} is not an agent directory (no agent.json)")
     meta = json.loads((path / "agent.json").read_text())
     policy, params = checkpoints.load_policy(path / "policy", **overrides)
-    return Agent(policy, params, Tokenizer.from_dict(meta["tokenizer"]),
+    return Agent(policy, params, tokenizer_from_dict(meta["tokenizer"]),
                  Quantiles.from_dict(meta["state_stats"], STATE_DIM),
                  Quantiles.from_dict(meta["action_stats"], ACTION_DIM), meta["num_steps"])
 
@@ -205,7 +205,7 @@ class AgentPolicy:
         r = self.agent.resolution
         return {"observation/image": np.zeros((r, r, 3), np.uint8), "observation/wrist_image":
                 np.zeros((r, r, 3), np.uint8), "observation/state": np.zeros(STATE_DIM, np.float32),
-                "prompt": self.agent.tokenizer.task_words[0]}
+                "prompt": "put the bowl on the plate"}
 
     def infer(self, request: Mapping) -> dict:
         if not isinstance(request, Mapping) or set(request) != set(self.KEYS):

@@ -1,24 +1,38 @@
-"""A word-level tokenizer for the task language, with or without pi0.5's discretised state in the prompt.
+"""Prompt tokenizers for the task language, with or without pi0.5's discretised state in the prompt.
 
 PaliGemma's SentencePiece model cannot be downloaded here, so the policies of `eval` read their
-prompts through this one: a fixed vocabulary of the words of the covered tasks' instructions, plus
-the 256 state bins and the few words of pi0.5's prompt formats. openpi's `PaligemmaTokenizer` has two:
+prompts through one of two tokenizers that share pi0.5's prompt formats:
+
+- `SentencePieceTokenizer` (new agents): a SentencePiece model trained on the instructions of every
+  LIBERO suite's BDDL files (`python -m eval.tokenizer`, shipped as `eval/assets/libero_prompts.model`),
+  BPE on lower-cased text, with byte fallback, so that no instruction is refused: a word it never saw is spelt in
+  smaller pieces or bytes. PaliGemma's tokenizer is a SentencePiece model too.
+- `Tokenizer`, word-level (the agents made before it): a fixed vocabulary of the covered tasks' words;
+  a word outside it raises ValueError naming it.
+
+openpi's `PaligemmaTokenizer` has two prompt formats:
 
     discrete_state=False (openpi's pi05_libero, `discrete_state_input=False`: the model never sees the state)
         "<bos> pick up the black bowl ... plate action"
     discrete_state=True (pi0.5's default: the state as text, each entry normalised to [-1, 1], 256 bins)
         "<bos> pick up the black bowl ... plate state s127 s131 ... s255 action"
 
-("action" stands for openpi's start-of-answer "\n" / "Action: "), one token per word and per
-state entry, left-aligned, padded to `max_len` with mask False. State entries outside [-1, 1] fall
-into the end bins, as in openpi. A word outside the vocabulary or a prompt longer than `max_len`
-raises ValueError naming it; nothing is dropped or truncated.
+("action" stands for openpi's start-of-answer "\n" / "Action: "), one token per state entry,
+left-aligned, padded to `max_len` with mask False. The ids of the special tokens and the state bins
+come first, the text's pieces after them. State entries outside [-1, 1] fall into the end bins, as in
+openpi. A prompt longer than `max_len` raises ValueError; nothing is dropped or truncated.
+
+    python -m eval.tokenizer --out eval/assets/libero_prompts.model   # train the SentencePiece model again
 """
 
 from __future__ import annotations
 
+import argparse
+import base64
 import dataclasses
 import functools
+import hashlib
+import pathlib
 import re
 from collections.abc import Iterable, Sequence
 
@@ -26,7 +40,10 @@ import numpy as np
 
 SPECIAL = ("<pad>", "<bos>", "state", "action")
 STATE_BINS = 256
+FIXED = (*SPECIAL, *(f"s{i}" for i in range(STATE_BINS)))
 _WORD = re.compile(r"[a-z0-9]+")
+SENTENCEPIECE_MODEL = pathlib.Path(__file__).resolve().parent / "assets" / "libero_prompts.model"
+SENTENCEPIECE_VOCAB = 512  # pieces, of which 256 are the byte fallback's and 1 is <unk>
 
 
 def words(text: str) -> list[str]:
@@ -36,9 +53,68 @@ def words(text: str) -> list[str]:
     return _WORD.findall(text.lower())
 
 
+def normalize(text: str) -> str:
+    """A prompt as the SentencePiece model reads it: lower case, underscores and line breaks as spaces (as
+    openpi cleans its prompts), runs of spaces as one."""
+    if not isinstance(text, str):
+        raise ValueError(f"a prompt must be a str, got {type(text).__name__}")
+    return " ".join(text.lower().replace("_", " ").split())
+
+
+class _PromptFormat:
+    """pi0.5's prompt around a text's token ids: subclasses give `max_len`, `discrete_state`, `vocab` and
+    `text_ids(text)` (ids after the fixed tokens)."""
+
+    max_len: int
+    discrete_state: bool
+
+    def _check_sizes(self):
+        if isinstance(self.max_len, bool) or not isinstance(self.max_len, int) or self.max_len < 1:
+            raise ValueError(f"max_len must be an int >= 1, got {self.max_len!r}")
+        if not isinstance(self.discrete_state, bool):
+            raise ValueError(f"discrete_state must be a bool, got {self.discrete_state!r}")
+
+    @property
+    def vocab_size(self) -> int:
+        return len(self.vocab)
+
+    def ids(self, prompt: str, state: np.ndarray) -> list[int]:
+        """The prompt's token ids: <bos>, its text, ('state', one bin per state entry,) 'action'."""
+        state = np.asarray(state, np.float64)
+        if state.ndim != 1 or not np.isfinite(state).all():
+            raise ValueError(f"state must be a finite 1-D vector, got shape {state.shape}")
+        text = self.text_ids(prompt)
+        if not self.discrete_state:
+            return [FIXED.index("<bos>"), *text, FIXED.index("action")]
+        bins = np.digitize(state, np.linspace(-1, 1, STATE_BINS + 1)[:-1]) - 1  # openpi's binning
+        return [FIXED.index("<bos>"), *text, FIXED.index("state"),
+                *(len(SPECIAL) + int(b) for b in np.clip(bins, 0, STATE_BINS - 1)), FIXED.index("action")]
+
+    def encode(self, prompts: Sequence[str], states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Prompts (B strings) and normalised states [B, S] -> token ids int32 [B, max_len], mask bool [B, max_len]."""
+        states = np.asarray(states)
+        if isinstance(prompts, str) or len(prompts) != len(states):
+            raise ValueError(f"expected a sequence of {len(states)} prompts (one per state), got {prompts!r}")
+        ids = np.zeros((len(prompts), self.max_len), np.int32)
+        mask = np.zeros((len(prompts), self.max_len), bool)
+        for i, (prompt, state) in enumerate(zip(prompts, states)):
+            toks = self.ids(prompt, state)
+            if len(toks) > self.max_len:
+                raise ValueError(f"prompt {prompt!r} with a {len(state)}-entry state needs {len(toks)} tokens, "
+                                 f"more than max_len={self.max_len}")
+            ids[i, :len(toks)] = toks
+            mask[i, :len(toks)] = True
+        return ids, mask
+
+    def decode(self, ids: np.ndarray, mask: np.ndarray) -> str:
+        """The tokens of one encoded prompt, space-separated (for inspection)."""
+        vocab = self.vocab
+        return " ".join(vocab[i] for i, m in zip(np.asarray(ids), np.asarray(mask)) if m)
+
+
 @dataclasses.dataclass(frozen=True)
-class Tokenizer:
-    """A fixed vocabulary: the special tokens, the state bins s0..s255, then the task words (sorted).
+class Tokenizer(_PromptFormat):
+    """Word-level: the fixed tokens, then the task words (sorted); a word outside them is refused.
     discrete_state: whether prompts carry the state bins (the vocabulary is the same either way)."""
 
     task_words: tuple[str, ...]
@@ -47,19 +123,12 @@ class Tokenizer:
 
     def __post_init__(self):
         object.__setattr__(self, "task_words", tuple(self.task_words))
-        if isinstance(self.max_len, bool) or not isinstance(self.max_len, int) or self.max_len < 1:
-            raise ValueError(f"max_len must be an int >= 1, got {self.max_len!r}")
-        if not isinstance(self.discrete_state, bool):
-            raise ValueError(f"discrete_state must be a bool, got {self.discrete_state!r}")
-        clash = set(self.task_words) & set(self._fixed())
+        self._check_sizes()
+        clash = set(self.task_words) & set(FIXED)
         if clash or len(set(self.task_words)) != len(self.task_words) or not all(
                 _WORD.fullmatch(w) for w in self.task_words):
             raise ValueError(f"task_words must be distinct lower-case words, none of {SPECIAL} or a state bin; "
                              f"got {self.task_words!r}")
-
-    @staticmethod
-    def _fixed() -> tuple[str, ...]:
-        return (*SPECIAL, *(f"s{i}" for i in range(STATE_BINS)))
 
     @classmethod
     def from_texts(cls, texts: Iterable[str], max_len: int, discrete_state: bool = False) -> Tokenizer:
@@ -68,11 +137,7 @@ class Tokenizer:
 
     @property
     def vocab(self) -> tuple[str, ...]:
-        return (*self._fixed(), *self.task_words)
-
-    @property
-    def vocab_size(self) -> int:
-        return len(self.vocab)
+        return (*FIXED, *self.task_words)
 
     @functools.cached_property
     def _ids(self) -> dict[str, int]:
@@ -82,46 +147,142 @@ class Tokenizer:
         """The words of `prompt` outside the vocabulary (empty if it can be encoded)."""
         return [w for w in words(prompt) if w not in self._ids]
 
-    def tokens(self, prompt: str, state: np.ndarray) -> list[str]:
-        """The prompt's tokens: <bos>, its words, ('state', one bin per state entry,) 'action'."""
-        state = np.asarray(state, np.float64)
-        if state.ndim != 1 or not np.isfinite(state).all():
-            raise ValueError(f"state must be a finite 1-D vector, got shape {state.shape}")
-        if not self.discrete_state:
-            return ["<bos>", *words(prompt), "action"]
-        bins = np.digitize(state, np.linspace(-1, 1, STATE_BINS + 1)[:-1]) - 1  # openpi's binning
-        return ["<bos>", *words(prompt), "state", *(f"s{b}" for b in np.clip(bins, 0, STATE_BINS - 1)), "action"]
-
-    def encode(self, prompts: Sequence[str], states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Prompts (B strings) and normalised states [B, S] -> token ids int32 [B, max_len], mask bool [B, max_len]."""
-        states = np.asarray(states)
-        if isinstance(prompts, str) or len(prompts) != len(states):
-            raise ValueError(f"expected a sequence of {len(states)} prompts (one per state), got {prompts!r}")
-        ids, vocab = np.zeros((len(prompts), self.max_len), np.int32), self._ids
-        mask = np.zeros((len(prompts), self.max_len), bool)
-        for i, (prompt, state) in enumerate(zip(prompts, states)):
-            toks = self.tokens(prompt, state)
-            unknown = self.unknown_words(prompt)
-            if unknown:
-                raise ValueError(f"words {unknown} of prompt {prompt!r} are not in the vocabulary "
-                                 f"({len(self.task_words)} task words)")
-            if len(toks) > self.max_len:
-                raise ValueError(f"prompt {prompt!r} with a {len(state)}-entry state needs {len(toks)} tokens, "
-                                 f"more than max_len={self.max_len}")
-            ids[i, :len(toks)] = [vocab[w] for w in toks]
-            mask[i, :len(toks)] = True
-        return ids, mask
-
-    def decode(self, ids: np.ndarray, mask: np.ndarray) -> str:
-        """The tokens of one encoded prompt, space-separated (for inspection)."""
-        vocab = self.vocab
-        return " ".join(vocab[i] for i, m in zip(np.asarray(ids), np.asarray(mask)) if m)
+    def text_ids(self, prompt: str) -> list[int]:
+        unknown = self.unknown_words(prompt)
+        if unknown:
+            raise ValueError(f"words {unknown} of prompt {prompt!r} are not in the vocabulary "
+                             f"({len(self.task_words)} task words)")
+        return [self._ids[w] for w in words(prompt)]
 
     def to_dict(self) -> dict:
         return {"task_words": list(self.task_words), "max_len": self.max_len, "discrete_state": self.discrete_state}
 
+
+@dataclasses.dataclass(frozen=True)
+class SentencePieceTokenizer(_PromptFormat):
+    """A SentencePiece model (its serialised bytes) after the fixed tokens; reads any text."""
+
+    model: bytes
+    max_len: int
+    discrete_state: bool = False
+
+    def __post_init__(self):
+        self._check_sizes()
+        if not isinstance(self.model, bytes) or not self.model:
+            raise ValueError("model must be the non-empty bytes of a SentencePiece model")
+        self._processor  # a model that does not load fails here, not at the first prompt
+
     @classmethod
-    def from_dict(cls, data: dict) -> Tokenizer:
-        if not isinstance(data, dict) or set(data) != {"task_words", "max_len", "discrete_state"}:
-            raise ValueError(f"not a tokenizer dict (keys task_words, max_len, discrete_state): {data!r}")
-        return cls(tuple(data["task_words"]), data["max_len"], data["discrete_state"])
+    def load(cls, max_len: int, discrete_state: bool = False,
+             path: str | pathlib.Path = SENTENCEPIECE_MODEL) -> SentencePieceTokenizer:
+        """The tokenizer of a SentencePiece model file (default: the shipped LIBERO model)."""
+        path = pathlib.Path(path)
+        if not path.is_file():
+            raise ValueError(f"no SentencePiece model at {path}; make one with `python -m eval.tokenizer --out {path}`")
+        return cls(path.read_bytes(), max_len, discrete_state)
+
+    @functools.cached_property
+    def _processor(self):
+        import sentencepiece  # only agents that use it need it
+
+        try:
+            return sentencepiece.SentencePieceProcessor(model_proto=self.model)
+        except RuntimeError as e:
+            raise ValueError(f"model is not a SentencePiece model: {e}") from None
+
+    @functools.cached_property
+    def vocab(self) -> tuple[str, ...]:
+        sp = self._processor
+        return (*FIXED, *(sp.id_to_piece(i) for i in range(sp.get_piece_size())))
+
+    def unknown_words(self, prompt: str) -> list[str]:
+        """Always empty: byte fallback spells any word."""
+        normalize(prompt)  # still only a str is a prompt
+        return []
+
+    def text_ids(self, prompt: str) -> list[int]:
+        return [len(FIXED) + i for i in self._processor.encode(normalize(prompt), out_type=int)]
+
+    def pieces(self, prompt: str) -> list[str]:
+        """The text's pieces (for inspection)."""
+        return [self.vocab[i] for i in self.text_ids(prompt)]
+
+    def to_dict(self) -> dict:
+        return {"kind": "sentencepiece", "model_base64": base64.b64encode(self.model).decode(),
+                "model_sha256": hashlib.sha256(self.model).hexdigest(), "max_len": self.max_len,
+                "discrete_state": self.discrete_state}
+
+
+def tokenizer_from_dict(data: dict) -> Tokenizer | SentencePieceTokenizer:
+    """A tokenizer as `to_dict` wrote it (an agent's agent.json)."""
+    if isinstance(data, dict) and data.get("kind") == "sentencepiece":
+        keys = {"kind", "model_base64", "model_sha256", "max_len", "discrete_state"}
+        if set(data) != keys:
+            raise ValueError(f"not a SentencePiece tokenizer dict (keys {sorted(keys)}): {sorted(data)}")
+        model = base64.b64decode(data["model_base64"])
+        if hashlib.sha256(model).hexdigest() != data["model_sha256"]:
+            raise ValueError("the SentencePiece model's bytes do not match their SHA-256: the file is corrupt")
+        return SentencePieceTokenizer(model, data["max_len"], data["discrete_state"])
+    if not isinstance(data, dict) or set(data) != {"task_words", "max_len", "discrete_state"}:
+        raise ValueError(f"not a tokenizer dict (keys task_words, max_len, discrete_state; or kind "
+                         f"'sentencepiece'): {data!r}")
+    return Tokenizer(tuple(data["task_words"]), data["max_len"], data["discrete_state"])
+
+
+def instructions() -> list[str]:
+    """The distinct instructions of every LIBERO suite's BDDL files, sorted."""
+    from eval import bddl
+
+    return sorted({task.language for suite in sorted(p.name for p in bddl.bddl_root().iterdir() if p.is_dir())
+                   for task in bddl.load_suite(suite)})
+
+
+def train_sentencepiece(texts: Sequence[str], out: str | pathlib.Path, vocab_size: int = SENTENCEPIECE_VOCAB) -> bytes:
+    """Train a BPE SentencePiece model with byte fallback on `texts` (normalised as prompts are); write it to `out`
+    (atomically) and return its bytes. One thread: the same texts give the same model."""
+    import sentencepiece
+
+    from eval.dataset import atomic_write
+
+    texts = [normalize(t) for t in texts]
+    if not texts or not all(texts):
+        raise ValueError("texts must be a non-empty list of non-empty strings")
+    model = _Writer()
+    sentencepiece.SentencePieceTrainer.train(
+        sentence_iterator=iter(texts), model_writer=model, vocab_size=vocab_size, model_type="bpe",
+        byte_fallback=True, normalization_rule_name="identity", character_coverage=1.0,
+        hard_vocab_limit=False, bos_id=-1, eos_id=-1, pad_id=-1, unk_id=0, num_threads=1,
+        minloglevel=2)
+    atomic_write(pathlib.Path(out), model.data)
+    return model.data
+
+
+class _Writer:
+    """SentencePiece's model_writer: keeps the serialised model."""
+
+    data = b""
+
+    def write(self, data: bytes) -> None:
+        self.data = data
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m eval.tokenizer", description="Train the SentencePiece model "
+                                     "of the prompts on the instructions of every LIBERO suite's BDDL files.")
+    parser.add_argument("--out", type=pathlib.Path, default=SENTENCEPIECE_MODEL,
+                        help="model file to write (default: the shipped eval/assets/libero_prompts.model)")
+    parser.add_argument("--vocab-size", type=int, default=SENTENCEPIECE_VOCAB,
+                        help=f"pieces, 256 of them bytes (default {SENTENCEPIECE_VOCAB})")
+    args = parser.parse_args(argv)
+    if args.vocab_size <= 257:
+        raise SystemExit(f"--vocab-size must exceed the 256 byte pieces and <unk>, got {args.vocab_size}")
+    texts = instructions()
+    data = train_sentencepiece(texts, args.out, args.vocab_size)
+    tok = SentencePieceTokenizer(data, max_len=10**6)
+    longest = max(texts, key=lambda t: len(tok.text_ids(t)))
+    print(f"{args.out}: {len(data)} bytes, {tok.vocab_size - len(FIXED)} pieces, trained on {len(texts)} "
+          f"instructions; the longest takes {len(tok.text_ids(longest))} pieces: {longest!r}")
+
+
+if __name__ == "__main__":
+    main()

@@ -37,9 +37,9 @@ import orbax.checkpoint as ocp
 from tqdm import tqdm
 
 from eval import plots
-from eval.agent import Agent, Quantiles, load_agent, model_config
+from eval.agent import STATE_DIM, Agent, Quantiles, load_agent, model_config
 from eval.dataset import Dataset, atomic_write
-from eval.tokenizer import Tokenizer
+from eval.tokenizer import SentencePieceTokenizer
 from stmerge_jax.models import pi05
 
 
@@ -88,9 +88,12 @@ class TrainConfig:
 
 def new_agent(base: pi05.Pi05Config, data: Dataset, max_len: int, seed: int = 0,
               discrete_state: bool = False) -> Agent:
-    """A freshly initialised agent for `data`: its task words, its state and action quantiles, its resolution;
-    discrete_state: the state in the prompt (pi0.5's default) or not (openpi's pi05_libero)."""
-    tokenizer = Tokenizer.from_texts(data.language.values(), max_len, discrete_state)
+    """A freshly initialised agent for `data`: the shipped SentencePiece prompt tokenizer, the data's state and
+    action quantiles, its resolution; discrete_state: the state in the prompt (pi0.5's default) or not (openpi's
+    pi05_libero)."""
+    tokenizer = SentencePieceTokenizer.load(max_len, discrete_state)
+    for prompt in data.language.values():  # a prompt too long for max_len is found now, not mid-training
+        tokenizer.encode([prompt], np.zeros((1, STATE_DIM)))
     states, labels = data.all_states_and_labels()
     policy = pi05.Pi05(model_config(base, data.resolution, tokenizer.vocab_size, max_len))
     return Agent(policy, policy.init(jax.random.key(seed)), tokenizer, Quantiles.of(states), Quantiles.of(labels))

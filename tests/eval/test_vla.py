@@ -1,6 +1,7 @@
 """eval.agent, eval.train, eval.closed_loop and the eval.vla commands, on the smoke model and tiny data."""
 
 import json
+import pathlib
 import re
 
 import jax
@@ -15,6 +16,7 @@ from eval.report import markers
 
 TASK = scenes.covered_tasks()[0]
 RES = 32
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 
 
 def _write_dataset(root, episodes=4, length=12):
@@ -129,8 +131,10 @@ def test_agent_transforms_and_errors(data):
         agent.observation({**frames, "wrist": np.zeros((2, 64, 64, 3), np.uint8)}, np.zeros((2, 8)), ["x"] * 2)
     with pytest.raises(ValueError, match="robot_state must be finite"):
         agent.observation(frames, np.zeros((2, 7)), ["x"] * 2)
-    with pytest.raises(ValueError, match="not in the vocabulary"):
-        agent.observation(frames, np.zeros((2, 8)), ["open the microwave"] * 2)
+    obs = agent.observation(frames, np.zeros((2, 8)), ["open the microwave, then close it"] * 2)  # any words
+    assert obs.tokenized_prompt_mask.sum() > 2 * 7
+    with pytest.raises(ValueError, match="more than max_len=32"):
+        agent.observation(frames, np.zeros((2, 8)), ["open the microwave " * 12] * 2)
     with pytest.raises(ValueError, match="do not match the tokenizer"):
         agent.with_config(max_token_len=40)
     with pytest.raises(ValueError, match="not an agent directory"):
@@ -229,9 +233,10 @@ def test_evaluation_is_independent_of_batch_companions(data, tmp_path):
             closed_loop.run_episodes(agent, env, renderer, seeds, replan=11)
         with pytest.raises(ValueError, match="max_steps must be in \\[1, 220\\]"):
             closed_loop.run_episodes(agent, env, renderer, seeds, replan=5, max_steps=221)
-    unread = next(t for t in scenes.covered_tasks() if agent.tokenizer.unknown_words(t.language))
+    old = agent_lib.load_agent(ROOT / "agents" / "base32")  # word-level: made before the SentencePiece tokenizer
+    unread = next(t for t in scenes.covered_tasks() if old.tokenizer.unknown_words(t.language))
     with pytest.raises(ValueError, match=f"vocabulary lacks words of 1 of the 2 tasks' instructions: .*{unread.name}"):
-        closed_loop.evaluate([closed_loop.Entry("x", agent, "no merging")], [TASK, unread], 1, 5, 1)
+        closed_loop.evaluate([closed_loop.Entry("x", old, "no merging")], [TASK, unread], 1, 5, 1)
     assert both["calls"] == 5 and (both["length"] == 23).all()  # cut at 23 steps: the last call executes 3
     assert both["length"][1] == alone["length"][0] and both["success"][1] == alone["success"][0]
     # the same episode sees the same frames and noise whatever its companions: it ends in the same state
