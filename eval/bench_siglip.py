@@ -45,12 +45,13 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 FIDELITY_AGENT = ROOT / "agents" / "ft128"
 
 
-def methods(grid, keeps, layers) -> dict[str, MergeSchedule]:
-    """name -> schedule: the baseline, then ToMe and ST-Merge at each keep ratio."""
+def methods(grid, keeps, layers, depth: int) -> dict[str, MergeSchedule]:
+    """name -> schedule: the baseline, then ToMe and ST-Merge at each keep ratio after `layers` of an encoder of
+    `depth` layers (ToMe, which removes at most half a layer, in the layers after them as it needs)."""
     out = {"baseline": MergeSchedule()}
     for keep in keeps:
         for method in METHODS:
-            out[f"{method} {keep:.0%}"] = method_schedule(method, grid, keep, layers)
+            out[f"{method} {keep:.0%}"] = method_schedule(method, grid, keep, layers, depth=depth)
     return out
 
 
@@ -91,7 +92,7 @@ def run(variant: str, resolutions, keeps, layers, count: int, repeats: int, agen
         probe = siglip.Module(variant=variant, pool_type="none", scan=True)
         grid = probe.grid((1, count, resolution, resolution, 3))
         images = jnp.asarray(views(resolution, count))
-        schedules = methods(grid, keeps, layers)
+        schedules = methods(grid, keeps, layers, probe.depth)
         params = random_params(probe, images.shape)
         scores = fidelity(agent, grid, schedules, count)
         base_ms = base_flops = None
@@ -138,7 +139,8 @@ def main(argv=None) -> None:
                         help="agent directory whose trained SigLIP scores fidelity (default agents/ft128)")
     args = parser.parse_args(argv)
     if args.smoke:
-        args.variant, args.resolutions, args.keeps, args.layers, args.repeats = "mu/14", [112, 224], [0.5, 0.2], [0], 1
+        # mu/14 has one layer, and ToMe's split removes at most half of a layer's tokens
+        args.variant, args.resolutions, args.keeps, args.layers, args.repeats = "mu/14", [112, 224], [0.75, 0.5], [0], 1
     size = siglip.Module(variant=args.variant).size  # a clear error for an unknown variant before any compute
     check_schedule_arguments(args, size.depth, size.patch[0])
     if args.views < 1:

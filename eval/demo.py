@@ -78,12 +78,12 @@ def main(argv=None) -> None:
         prior = sm.MergeConfig(stride=stride, sigma=1.5)
         return dataclasses.replace(prior, window=sm.covering_window(prior, grid))
 
-    # ToMe's bipartite split removes at most half of the tokens per step (a coarser split
-    # continues); ST-Merge's K queues remove up to (K-1)/K in one step.
+    # ToMe's bipartite split removes at most half of the tokens per step (a second step
+    # re-splits what the first left); ST-Merge's K queues remove up to (K-1)/K in one step.
     schedules = {
         "ToMe, keep 50%": [(tome, n // 2)],
         "ST-Merge, keep 50%": [(st_merge((1, 2, 2)), n // 2)],
-        "ToMe, keep 25% (2 steps)": [(tome, n // 2), (dataclasses.replace(tome, stride=(1, 1, 4)), n // 4)],
+        "ToMe, keep 25% (2 steps)": [(tome, n // 2), (tome, n // 4)],
         "ST-Merge, keep 25% (1 step)": [(st_merge((1, 3, 3)), 3 * n // 4)],
     }
     coords = sm.grid_coords(grid)

@@ -194,7 +194,8 @@ def variants(model: VideoModel, keep: float, layers: list[int], sigma: float, si
     visual = math.prod(groups)
     rows = {"baseline": {"schedule": MergeSchedule(), "what": "Qwen2.5-VL-style encoder, no merging"}}
     rows.update({
-        "ToMe": {"schedule": on(stages["tome"]), "what": "bipartite soft matching (alternate columns), no prior"},
+        "ToMe's split on a fixed lattice": {"schedule": on(stages["tome-lattice"]),
+                                            "what": "ToMe's alternation frozen into a (1, 1, 2) lattice, no prior"},
         "+ queue partitioning": {"schedule": on(stages["+queues"]), "what": "1 anchor + 7 candidate queues (2x2x2 cells)"},
         "+ spatio-temporal prior": {"schedule": on(stages["+prior"]),
                                     "what": f"Gaussian prior, sigma {sigma} groups, sigma_t {sigma_t} slices"},

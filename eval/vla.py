@@ -69,13 +69,16 @@ DEFAULT_KEEP = {res: keep for ladder in LADDERS.values() for res, keep in ladder
 REPLAN_STEPS = 5  # openpi's LIBERO example executes 5 of the 10 predicted actions, then asks again
 
 
-def merge_schedule(method: str | None, keep: float | None, grid, layers=MERGE_LAYERS) -> MergeSchedule:
-    """No merging (method None), or a method's reference schedule keeping `keep` of each camera's tokens."""
+def merge_schedule(method: str | None, keep: float | None, config: pi05.Pi05Config,
+                   layers=MERGE_LAYERS) -> MergeSchedule:
+    """No merging (method None), or a method's reference schedule keeping `keep` of each camera's tokens
+    after `layers` of the config's SigLIP (ToMe, which removes at most half a layer, in the layers after them
+    as it needs)."""
     if method is None:
         return MergeSchedule()
     if keep is None:
         raise ValueError(f"method {method!r} needs a keep ratio")
-    return method_schedule(method, grid, keep, layers)
+    return method_schedule(method, config.grid, keep, layers, depth=config.vision_size.depth)
 
 
 # -- train -------------------------------------------------------------------------------------------------------
@@ -96,7 +99,7 @@ def train_command(args: argparse.Namespace) -> int:
         agent = train_lib.new_agent(MODELS[model], data, PROMPT_TOKENS[model], seed=args.seed,
                                     discrete_state=args.state_tokens)
     if args.method:
-        agent = agent.with_config(schedule=merge_schedule(args.method, args.keep, agent.policy.config.grid))
+        agent = agent.with_config(schedule=merge_schedule(args.method, args.keep, agent.policy.config))
     print(f"training {args.out}: {len(data)} episodes at {res} px, {agent.policy.config.tokens_per_camera} tokens "
           "per camera, "
           f"{config.steps} steps of {config.batch_size}")
@@ -117,7 +120,7 @@ def entries(agents: list[agent_lib.Agent], keeps: list[float], methods: list[str
         base = agent.with_config(schedule=MergeSchedule())
         out.append(closed_loop.Entry("baseline", base, "no merging"))
         for method in methods:
-            schedule = merge_schedule(method, keep, base.policy.config.grid)
+            schedule = merge_schedule(method, keep, base.policy.config)
             out.append(closed_loop.Entry(f"{method} {keep:.0%}", base.with_config(schedule=schedule), "no merging"))
         if ablation and agent.resolution == top:
             grid = base.policy.config.grid
@@ -131,13 +134,15 @@ def entries(agents: list[agent_lib.Agent], keeps: list[float], methods: list[str
 
 
 def describe_schedule(config: pi05.Pi05Config) -> str:
-    """"st-merge 10%"-style name of a config's schedule: ST-Merge has a prior, ToMe alternates along rows
-    only, the ablation's "+queues" partitions without a prior; the share is of each camera's tokens."""
+    """"st-merge 10%"-style name of a config's schedule: ST-Merge has a prior, ToMe splits the sequence, its
+    lattice form alternates along rows only, the ablation's "+queues" partitions without a prior; the share is
+    of each camera's tokens."""
     steps = config.schedule.steps
     if not steps:
         return "no merging"
     first = steps[0].config
-    method = "st-merge" if first.sigma is not None else "tome" if first.stride[1] == 1 else "+queues"
+    method = ("st-merge" if first.sigma is not None else "tome" if first.bipartite else
+              "tome-lattice" if first.stride[1] == 1 else "+queues")
     return f"{method} {config.tokens_per_camera / (config.grid[1] * config.grid[2]):.0%}"
 
 
@@ -342,7 +347,7 @@ def client_command(args: argparse.Namespace) -> int:
         raise SystemExit("the client run needs openpi's client: pip install --no-deps openpi-client") from None
     agent = agent_lib.load_agent(args.agent)
     if args.method:
-        agent = agent.with_config(schedule=merge_schedule(args.method, args.keep, agent.policy.config.grid))
+        agent = agent.with_config(schedule=merge_schedule(args.method, args.keep, agent.policy.config))
     server = PolicyServer(agent_lib.AgentPolicy(agent), host="127.0.0.1", port=0)
     started = threading.Event()
     threading.Thread(target=server.serve_forever, args=(started,), daemon=True).start()

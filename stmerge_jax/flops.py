@@ -20,7 +20,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
-from stmerge_jax.schedule import MergeSchedule, Triple, anchor_count, keep_ratio_schedule, window_radius
+from stmerge_jax.schedule import MergeSchedule, Triple, keep_ratio_schedule, step_matches
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,9 +44,9 @@ def layer_flops(size: ViTSize, n: int, m: int) -> float:
     return float(matmul + elementwise)
 
 
-def merge_flops(n: int, anchors: int, key_dim: int, window_cells: int | None) -> float:
-    """Matching cost of one step: every candidate against all anchors or its window."""
-    candidates = n - anchors
+def merge_flops(grid: Triple, n: int, config, key_dim: int) -> float:
+    """Matching cost of one step on n tokens: every candidate against all anchors or its window."""
+    candidates, anchors, window_cells = step_matches(grid, n, config)
     return float(2 * candidates * (anchors if window_cells is None else window_cells) * key_dim)
 
 
@@ -65,11 +65,7 @@ def vit_flops(size: ViTSize, grid: Triple, schedule: MergeSchedule | None = None
     for step in schedule.steps:
         if step.r == 0:
             continue
-        n = plan[step.layer][0]
-        config = step.config
-        lattice = tuple(-(-g // st) for g, st in zip(grid, config.stride))
-        window = None if config.window is None else math.prod(2 * w + 1 for w in window_radius(config.window, lattice))
-        merge += merge_flops(n, anchor_count(grid, config.stride), size.width // size.num_heads, window)
+        merge += merge_flops(grid, plan[step.layer][0], step.config, size.width // size.num_heads)
     out_tokens = plan[-1][1] if plan else n0
     head = 2.0 * out_tokens * size.width * size.num_classes if size.num_classes else 0.0
     final_norm = 8.0 * out_tokens * size.width
@@ -107,10 +103,7 @@ def rope_vit_flops(config, grid: Triple, per_unit: int, schedule: MergeSchedule 
         layers.append(float(matmul + elementwise))
         step = schedule.at(layer)
         if step is not None:
-            config_ = step.config
-            lattice = tuple(-(-g // st) for g, st in zip(grid, config_.stride))
-            cells = None if config_.window is None else math.prod(2 * w + 1 for w in window_radius(config_.window, lattice))
-            merge += merge_flops(before, anchor_count(grid, config_.stride), per_unit * d // heads, cells)
+            merge += merge_flops(grid, before, step.config, per_unit * d // heads)
             # the masks of the later layers: keys' patches per slice, and per window, shared with each query
             blocks = grid[0] * (1 + -(-grid[1] // window) * -(-grid[2] // window))
             merge += 2.0 * after * after * blocks
@@ -152,6 +145,23 @@ def budget_schedule(size: ViTSize, grid: Triple, budget: float, config, layers) 
     if best is None:
         raise ValueError(f"no schedule at layers {list(layers)} with stride {config.stride} fits {budget} of the FLOPs")
     return best
+
+
+def constant_r_schedule(size: ViTSize, grid: Triple, target_flops: float, config) -> MergeSchedule:
+    """ToMe's own schedule (its `model.r = r`): the same r in every layer, the r whose encoder FLOPs (one
+    example, as `vit_flops`) come closest to `target_flops`, among the r that every layer can take."""
+    if isinstance(target_flops, bool) or not isinstance(target_flops, (int, float)) or not target_flops > 0:
+        raise ValueError(f"target_flops must be a number > 0, got {target_flops!r}")
+    best = None
+    for r in range(math.prod(grid) + 1):
+        schedule = MergeSchedule.uniform(config, range(size.depth), r)
+        try:
+            gap = abs(vit_flops(size, grid, schedule)["total"] - target_flops)
+        except ValueError:  # r is above some layer's cap, and so is every larger r
+            break
+        if best is None or gap < best[0]:
+            best = (gap, schedule)
+    return best[1]
 
 
 def decoder_layer_flops(experts, keys: int) -> float:

@@ -27,6 +27,14 @@ Anchors stay and candidates move into them: that is what allows a one-to-many me
 that removes up to (K-1)/K of the tokens in one step (ToMe's bipartite split: 1/2).
 With the same stride at every step the anchors stay the same and the candidates
 drain into them over the layers.
+
+ToMe as published (`MergeConfig(stride=None)`, `tome_config()`; Bolya et al., "Token
+Merging: Your ViT but Faster", ICLR 2023, facebookresearch/ToMe `bipartite_soft_matching`)
+has no lattice: each step splits the current sequence, whatever its order, into sources
+(even positions) and destinations (odd positions), every source picks its most similar
+destination, the r sources with the best scores merge, and the sequence becomes
+[unmerged sources by falling score | destinations in order]. After such a step the state
+has no anchor lattice (`spacing` None) and only ToMe steps can follow.
 """
 
 from __future__ import annotations
@@ -40,7 +48,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from stmerge_jax.positions import check_grid, grid_coords
-from stmerge_jax.schedule import MergeConfig, Triple, anchor_count, lattice_stride, window_radius
+from stmerge_jax.schedule import MergeConfig, Triple, lattice_stride, step_cap, window_radius
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,7 +62,8 @@ class MergeState:
       source: int32 (B, N0) index of the token now holding each original patch.
       grid: (T, H, W) original patch grid, N0 = T*H*W.
       spacing: (t, y, x) spacing of the anchor lattice in patches (the stride of the
-        last step that merged, (1, 1, 1) before any).
+        last step that merged, (1, 1, 1) before any); None after a ToMe step, whose
+        token order is no lattice.
     """
 
     size: jax.Array
@@ -62,11 +71,13 @@ class MergeState:
     root: jax.Array
     source: jax.Array
     grid: Triple
-    spacing: Triple = (1, 1, 1)
+    spacing: Triple | None = (1, 1, 1)
 
     @property
-    def lattice(self) -> Triple:
-        """Shape of the anchor lattice that heads the token sequence."""
+    def lattice(self) -> Triple | None:
+        """Shape of the anchor lattice that heads the token sequence (None after a ToMe step)."""
+        if self.spacing is None:
+            return None
         return tuple(-(-g // s) for g, s in zip(self.grid, self.spacing))
 
     @property
@@ -187,14 +198,14 @@ def window_match(kc, pc, home, ka, pa, lattice: Triple, config: MergeConfig) -> 
 
 def max_merge(state: MergeState, config: MergeConfig) -> int:
     """The largest r that one step with this config can take from this state."""
-    lattice_stride(state.spacing, config.stride)
-    return state.num_tokens - anchor_count(state.grid, config.stride)
+    return step_cap(state.grid, state.num_tokens, state.spacing, config)[0]
 
 
 def merge(
     x: jax.Array, keys: jax.Array, state: MergeState, r: int, config: MergeConfig, rng: jax.Array | None = None
 ) -> tuple[jax.Array, MergeState]:
-    """One ST-Merge step: remove r tokens by merging candidates into anchors.
+    """One merge step: remove r tokens by merging candidates into anchors (or ToMe's sources into its
+    destinations, with `config.stride` None).
 
     Args:
       x: (B, N, D) float tokens.
@@ -210,7 +221,64 @@ def merge(
     _check_merge_args(x, keys, state, r, config, rng)
     if r == 0:
         return x, state
+    if config.bipartite:
+        return _bipartite_merge(x, keys, state, int(r), config)
     return _merge(x, keys, state, int(r), config, rng)
+
+
+def unit_keys(keys: jax.Array) -> jax.Array:
+    """(B, N, C) or (B, N, H, Dh) keys -> (B, N, C') float32, averaged over heads and L2-normalised."""
+    metric = keys.astype(jnp.float32)
+    if metric.ndim == 4:
+        metric = metric.mean(axis=2)
+    # A zero key has no direction: its cosine with everything is 0.
+    return metric * jax.lax.rsqrt(jnp.maximum(jnp.sum(metric * metric, -1, keepdims=True), 1e-24))
+
+
+def _weighted_merge(x, size, pos, src, dst, into):
+    """One example's size-weighted means of the tokens `into` (destinations) with the tokens `src` merging
+    into them (`dst`: their slots among `into`): float32 features, summed sizes, centroids."""
+    weight = size[:, None]
+    xw, pw = x.astype(jnp.float32) * weight, pos * weight
+    sum_x = xw[into].at[dst].add(xw[src])
+    sum_p = pw[into].at[dst].add(pw[src])
+    sum_s = size[into].at[dst].add(size[src])
+    return sum_x / sum_s[:, None], sum_s, sum_p / sum_s[:, None]
+
+
+@functools.partial(jax.jit, static_argnames=("r", "config"))
+def _bipartite_merge(x, keys, state: MergeState, r: int, config: MergeConfig):
+    """ToMe's step after validation: sources at even positions, destinations at odd ones."""
+    n = state.num_tokens
+    sources, dests = jnp.arange(0, n, 2), jnp.arange(1, n, 2)
+    metric = unit_keys(keys)
+
+    def one(x, k, size, pos, root, source):
+        score = match_score(k[sources] @ k[dests].T, pos[sources][:, None] - pos[dests][None], config)
+        choice = jnp.argmax(score, axis=-1)  # the lowest destination among ties
+        best = jnp.take_along_axis(score, choice[:, None], axis=-1)[:, 0]
+        _, order = jax.lax.top_k(best, sources.size)  # falling score, the lowest source first among ties
+        merged, unmerged = order[:r], order[r:]
+        dst = choice[merged]
+        mean_x, sum_s, mean_p = _weighted_merge(x, size, pos, sources[merged], dst, dests)
+        kept = sources[unmerged]
+        u = kept.size
+        new_index = (
+            jnp.zeros(n, jnp.int32)
+            .at[kept].set(jnp.arange(u, dtype=jnp.int32))
+            .at[dests].set(jnp.arange(u, u + dests.size, dtype=jnp.int32))
+            .at[sources[merged]].set((u + dst).astype(jnp.int32))
+        )
+        return (
+            jnp.concatenate([x[kept], mean_x.astype(x.dtype)]),
+            jnp.concatenate([size[kept], sum_s]),
+            jnp.concatenate([pos[kept], mean_p]),
+            jnp.concatenate([root[kept], root[dests]]),
+            new_index[source],
+        )
+
+    new_x, size, pos, root, source = jax.vmap(one)(x, metric, state.size, state.pos, state.root, state.source)
+    return new_x, MergeState(size=size, pos=pos, root=root, source=source, grid=state.grid, spacing=None)
 
 
 @functools.partial(jax.jit, static_argnames=("r", "config"))
@@ -224,11 +292,7 @@ def _merge(x, keys, state: MergeState, r: int, config: MergeConfig, rng):
     anchors, candidates = queue_partition(state.lattice, state.num_tokens, stride, offset)
     spacing = config.stride
     new_lattice = tuple(-(-g // s) for g, s in zip(state.grid, spacing))
-    metric = keys.astype(jnp.float32)
-    if metric.ndim == 4:
-        metric = metric.mean(axis=2)
-    # A zero key has no direction: its cosine with everything is 0.
-    metric = metric * jax.lax.rsqrt(jnp.maximum(jnp.sum(metric * metric, -1, keepdims=True), 1e-24))
+    metric = unit_keys(keys)
 
     def one(x, k, size, pos, root, source):
         ka, pa, kc, pc = k[anchors], pos[anchors], k[candidates], pos[candidates]
@@ -243,12 +307,8 @@ def _merge(x, keys, state: MergeState, r: int, config: MergeConfig, rng):
         stays = jnp.ones(candidates.size, bool).at[merged].set(False)
         kept = candidates[jnp.nonzero(stays, size=candidates.size - r)[0]]
 
-        weight = size[:, None]
-        xw, pw = x.astype(jnp.float32) * weight, pos * weight
-        sum_x = xw[anchors].at[dst].add(xw[src])
-        sum_p = pw[anchors].at[dst].add(pw[src])
-        sum_s = size[anchors].at[dst].add(size[src])
-        new_x = jnp.concatenate([(sum_x / sum_s[:, None]).astype(x.dtype), x[kept]])
+        mean_x, sum_s, mean_p = _weighted_merge(x, size, pos, src, dst, anchors)
+        new_x = jnp.concatenate([mean_x.astype(x.dtype), x[kept]])
         new_index = (
             jnp.zeros(size.shape, jnp.int32)
             .at[anchors].set(jnp.arange(anchors.size, dtype=jnp.int32))
@@ -258,7 +318,7 @@ def _merge(x, keys, state: MergeState, r: int, config: MergeConfig, rng):
         return (
             new_x,
             jnp.concatenate([sum_s, size[kept]]),
-            jnp.concatenate([sum_p / sum_s[:, None], pos[kept]]),
+            jnp.concatenate([mean_p, pos[kept]]),
             jnp.concatenate([root[anchors], root[kept]]),
             new_index[source],
         )
@@ -306,6 +366,9 @@ def _check_merge_args(x, keys, state, r, config, rng) -> None:
         raise ValueError(f"r must be a static Python int, got {r!r}")
     cap = max_merge(state, config)
     if not 0 <= r <= cap:
+        if config.bipartite:
+            raise ValueError(f"r={r} is outside [0, {cap}]: ToMe's split merges at most half of the "
+                             f"{state.num_tokens} tokens")
         raise ValueError(
             f"r={r} is outside [0, {cap}]: {state.num_tokens} tokens with stride {config.stride} on the "
             f"{state.lattice} anchor lattice keep {state.num_tokens - cap} anchors"

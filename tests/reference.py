@@ -102,24 +102,39 @@ def reference_step(example: dict, grid, spacing, r: int, config, offset=None) ->
     return out, new_spacing
 
 
-def tome_step(x: np.ndarray, keys: np.ndarray, r: int) -> list[tuple[frozenset, np.ndarray]]:
-    """ToMe's bipartite soft matching on one sequence, as its paper defines it.
+def tome_reference(x: np.ndarray, keys: np.ndarray, r: int, size: np.ndarray | None = None,
+                   source: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One step of ToMe as published (facebookresearch/ToMe, tome/merge.py: `bipartite_soft_matching`,
+    `merge_wavg`, `merge_source`), transcribed to NumPy for one sequence without class token.
 
-    Even positions are sources, odd positions destinations; each source takes its most
-    similar destination, the r best edges merge by size-weighted (all sizes 1) means.
-    Returns the output tokens as (set of original positions, feature) pairs.
+    Sources are the tokens at even positions, destinations those at odd positions; each source takes
+    its most similar destination (cosine of the keys), the r sources with the highest scores merge
+    (ties: the lowest index first, where torch's unstable sort leaves the order open), and the output is
+    [unmerged sources in falling score order | destinations]. Features are size-weighted means, sizes
+    add up, and `source` (N, N0) is ToMe's 0/1 map of the original patches each token holds.
+    Returns (x, size, source) after the step; float64.
     """
+    n = len(x)
+    if r > n // 2:
+        raise ValueError(f"ToMe merges at most {n // 2} of {n} tokens, got r={r}")
+    size = np.ones(n) if size is None else np.asarray(size, np.float64)
+    source = np.eye(n) if source is None else np.asarray(source, np.float64)
     k = unit_keys(keys)
-    a, b = np.arange(0, len(x), 2), np.arange(1, len(x), 2)
-    scores = k[a] @ k[b].T
+    scores = k[0::2] @ k[1::2].T
     node_max, node_idx = scores.max(-1), scores.argmax(-1)
-    edges = np.argsort(-node_max, kind="stable")
-    groups = {int(j): [int(j)] for j in b}
-    for e in edges[:r]:
-        groups[int(b[node_idx[e]])].append(int(a[e]))
-    out = [(frozenset([int(a[e])]), np.asarray(x[a[e]], np.float64)) for e in edges[r:]]
-    out += [(frozenset(g), np.asarray(x[g], np.float64).mean(0)) for g in groups.values()]
-    return out
+    edge_idx = np.argsort(-node_max, kind="stable")
+    unm_idx, src_idx = edge_idx[r:], edge_idx[:r]
+    dst_idx = node_idx[src_idx]
+
+    def merge(t: np.ndarray, reduce) -> np.ndarray:
+        src, dst = t[0::2], t[1::2].copy()
+        for s, d in zip(src_idx, dst_idx):
+            dst[d] = reduce(dst[d], src[s])
+        return np.concatenate([src[unm_idx], dst])
+
+    weighted = merge(np.asarray(x, np.float64) * size[:, None], np.add)
+    new_size = merge(size[:, None], np.add)
+    return weighted / new_size, new_size[:, 0], merge(source, np.maximum)
 
 
 def qwen_vit_reference(params: dict, video: np.ndarray, config) -> np.ndarray:

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import pytest
 
 import stmerge_jax as sm
-from stmerge_jax.flops import ViTSize, budget_schedule, vit_flops
+from stmerge_jax.flops import ViTSize, budget_schedule, constant_r_schedule, vit_flops
 from stmerge_jax.models import siglip
 from stmerge_jax.schedule import MergeSchedule, keep_ratio_schedule
 
@@ -40,8 +40,8 @@ def test_keep_ratio_schedule_hits_its_target_and_coarsens():
             schedule = keep_ratio_schedule(grid, keep, config, layers=[0, 1, 2, 3])
             plan = schedule.plan(grid, depth=6)
             assert plan[-1][1] == round(keep * 73 * 73)
-    tome = keep_ratio_schedule(grid, 0.1, sm.tome_config(), layers=[0, 1, 2, 3])
-    assert [s.config.stride for s in tome.steps] == [(1, 1, 2), (1, 1, 2), (1, 1, 4), (1, 1, 16)]
+    lattice = keep_ratio_schedule(grid, 0.1, sm.lattice_tome_config(), layers=[0, 1, 2, 3])
+    assert [s.config.stride for s in lattice.steps] == [(1, 1, 2), (1, 1, 2), (1, 1, 4), (1, 1, 16)]
     with pytest.raises(ValueError, match="out of reach"):
         keep_ratio_schedule((1, 4, 4), 0.01, sm.MergeConfig(stride=(1, 1, 1)), layers=[0])
     with pytest.raises(ValueError, match=r"keep must be a fraction in \(0, 1\]"):
@@ -76,3 +76,23 @@ def test_rope_vit_matches_xla_cost_analysis(unit, merging):
     model = qwen_vit.QwenViT(config, schedule, merge_unit=unit)
     predicted = rope_vit_flops(config, grid, per_unit, schedule)["total"]
     assert abs(predicted / _xla_flops(model, shape) - 1) < 0.10
+
+
+def test_tomes_own_schedule_matches_a_flops_target():
+    size = ViTSize(width=64, depth=6, mlp_dim=128, num_heads=4, patch=(14, 14))
+    grid = (1, 16, 16)
+    target = vit_flops(size, grid, keep_ratio_schedule(grid, 0.3, sm.MergeConfig(sigma=1.0), [0, 1]))["total"]
+    own = constant_r_schedule(size, grid, target, sm.tome_config())
+    rs = {s.r for s in own.steps}
+    assert [s.layer for s in own.steps] == list(range(6)) and len(rs) == 1  # the same r in every layer
+    r = rs.pop()
+    gaps = {}
+    for q in range(r - 1, r + 2):
+        try:
+            gaps[q] = abs(vit_flops(size, grid, sm.MergeSchedule.uniform(sm.tome_config(), range(6), q))["total"]
+                          - target)
+        except ValueError:  # above a layer's cap
+            pass
+    assert r - 1 in gaps and gaps[r] == min(gaps.values())
+    with pytest.raises(ValueError, match="target_flops must be a number > 0"):
+        constant_r_schedule(size, grid, 0.0, sm.tome_config())

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 import stmerge_jax as sm
 from stmerge_jax.merge import dense_match, window_match
-from tests.reference import ceil_div, reference_step, tome_step
+from tests.reference import ceil_div, reference_step, tome_reference
 
 
 @st.composite
@@ -120,24 +120,80 @@ def test_matches_reference_at_scale():
         _assert_invariants(x0, y, state)
 
 
-@given(st.integers(0, 2**31 - 1), st.integers(1, 20), st.data())
-def test_tome_split_is_tomes_bipartite_matching(seed, half, data):
-    """stride (1, 1, 2) on a 1-D raster of even length is ToMe's alternating split and soft matching.
+def _tome_chain(grid, batch, rs, seed, dim=6, key_dim=64):
+    """ToMe steps of `rs` through `merge` and `tome_reference`; yields (ours, state, references) per step.
 
-    (For odd N our partial last cell makes the last token an anchor; ToMe makes it a source.)
+    Each step's keys are random +-1 vectors: their norms are exact, so every cosine is a multiple of
+    1/key_dim in float32 and float64 alike. The two implementations then see the same scores and the
+    same exact ties (many, which the lowest-index rule settles), so the test asks for the same token
+    order, not only the same groups; continuous keys would let rounding reorder near-ties.
     """
     rng = np.random.default_rng(seed)
-    n = 2 * half
-    r = data.draw(st.integers(0, n // 2))
-    x, keys = _inputs(rng, 1, n, 4, 3)
-    y, state = sm.merge(jnp.asarray(x), jnp.asarray(keys), sm.init_state(1, (1, 1, n)), r, sm.tome_config())
-    got = {}
-    for j in range(y.shape[1]):
-        got[frozenset(np.flatnonzero(np.asarray(state.source[0]) == j).tolist())] = np.asarray(y[0, j])
-    want = dict(tome_step(x[0], keys[0], r))
-    assert set(got) == set(want)
-    for group, feature in want.items():
-        np.testing.assert_allclose(got[group], feature, rtol=1e-5, atol=1e-6)
+    n0 = math.prod(grid)
+    x = rng.standard_normal((batch, n0, dim)).astype(np.float32)
+    state, y = sm.init_state(batch, grid), jnp.asarray(x)
+    refs = [(x[b].astype(np.float64), np.ones(n0), np.eye(n0)) for b in range(batch)]
+    for r in rs:
+        keys = rng.choice([-1.0, 1.0], (batch, y.shape[1], key_dim)).astype(np.float32)
+        y, state = sm.merge(y, jnp.asarray(keys), state, r, sm.tome_config())
+        refs = [tome_reference(rx, keys[b], r, rsize, src) for b, (rx, rsize, src) in enumerate(refs)]
+        yield y, state, refs
+
+
+@pytest.mark.parametrize("grid, rs", [
+    ((1, 14, 14), [98]), ((1, 14, 14), [40, 40, 30, 20]), ((1, 15, 15), [17]), ((1, 15, 15), [112, 56, 28]),
+    ((1, 27, 27), [200, 150, 100]), ((1, 73, 73), [2664, 1332]), ((2, 16, 16), [256, 100, 60]),
+])
+def test_tome_is_tomes_algorithm(grid, rs):
+    """ToMe as published, on odd and even grids over several layers: the same tokens in the same order,
+    the same partition of the original patches and sizes, features to 1e-5."""
+    for y, state, refs in _tome_chain(grid, 2, rs, seed=sum(grid) + len(rs)):
+        assert state.spacing is None and state.lattice is None
+        for b, (rx, rsize, rsource) in enumerate(refs):
+            np.testing.assert_allclose(np.asarray(y[b]), rx, rtol=1e-5, atol=1e-5)
+            np.testing.assert_array_equal(np.asarray(state.size[b]), rsize)
+            np.testing.assert_array_equal(np.asarray(state.source[b]), rsource.argmax(0))
+            assert (rsource.sum(0) == 1).all()  # every patch in exactly one token
+            root = np.asarray(state.root[b])  # each token's root is one of its own patches
+            assert (rsource[np.arange(len(root)), root] == 1).all()
+
+
+def test_tome_ties_take_the_lowest_index():
+    """Identical keys: every score ties, so the first r sources merge, each into the first destination."""
+    x = jnp.arange(10.0).reshape(1, 10, 1)
+    y, state = sm.merge(x, jnp.ones((1, 10, 4)), sm.init_state(1, (1, 2, 5)), 3, sm.tome_config())
+    # sources 0 2 4 6 8, destinations 1 3 5 7 9: sources 0, 2, 4 merge into 1; 6 and 8 stay, in that order
+    np.testing.assert_array_equal(np.asarray(state.source[0]), [2, 2, 2, 3, 2, 4, 0, 5, 1, 6])
+    np.testing.assert_allclose(np.asarray(y[0, :, 0]), [6, 8, (0 + 1 + 2 + 4) / 4, 3, 5, 7, 9])
+
+
+def test_tome_caps_and_errors():
+    grid = (1, 15, 15)
+    x = jnp.ones((1, 225, 4))
+    with pytest.raises(ValueError, match=r"r=113 is outside \[0, 112\]: ToMe's split merges at most half of the 225"):
+        sm.merge(x, x, sm.init_state(1, grid), 113, sm.tome_config())
+    _, state = sm.merge(x, x, sm.init_state(1, grid), 112, sm.tome_config())
+    with pytest.raises(ValueError, match="cannot follow ToMe's bipartite split"):
+        sm.merge(x[:, :113], x[:, :113], state, 10, sm.MergeConfig())
+    with pytest.raises(ValueError, match="has no anchor lattice: window must be None"):
+        sm.MergeConfig(stride=None, window=1)
+    with pytest.raises(ValueError, match="has no anchor lattice"):
+        sm.MergeConfig(stride=None, random_anchor=True)
+    with pytest.raises(ValueError, match="layer 1: r=57 is above the cap 56 .*ToMe's split merges at most half"):
+        sm.MergeSchedule.uniform(sm.tome_config(), [0, 1], [112, 57]).plan(grid, 2)
+
+
+def test_tome_under_jit_vmap_and_grad():
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.standard_normal((3, 2, 35, 4)), jnp.float32)
+    config, state = sm.tome_config(), sm.init_state(2, (1, 5, 7))
+    step = jax.jit(lambda x: sm.merge(x, x, state, 12, config)[0])
+    np.testing.assert_allclose(jax.vmap(step)(x)[1], step(x[1]), rtol=1e-6)
+    grad = jax.grad(lambda x: step(x).sum())(x[0])
+    assert grad.shape == x[0].shape and np.isfinite(np.asarray(grad)).all()
+    np.testing.assert_allclose(np.asarray(grad).sum(), 2 * 23 * 4, rtol=1e-5)  # each output's mean: weights sum to 1
+    y16 = sm.merge(x[0].astype(jnp.bfloat16), x[0], state, 12, config)[0]
+    assert y16.dtype == jnp.bfloat16
 
 
 def test_r_zero_is_identity():

@@ -18,14 +18,34 @@ def test_config_normalises_and_counts_queues():
 
 def test_ablation_stages_add_one_thing_each():
     stages = sm.ablation_configs(stride=(2, 2, 2), sigma=1.5, sigma_t=1.0, window=2)
-    assert list(stages) == ["tome", "+queues", "+prior", "+poscorr"]
-    assert stages["tome"] == sm.tome_config()
+    assert list(stages) == ["tome", "tome-lattice", "+queues", "+prior", "+poscorr"]
+    assert stages["tome"] == sm.tome_config() and stages["tome"].bipartite and stages["tome"].stride is None
+    assert stages["tome-lattice"] == sm.lattice_tome_config() and stages["tome-lattice"].stride == (1, 1, 2)
     changed = []
     names = list(stages)
     for before, after in zip(names, names[1:]):
         a, b = dataclasses.asdict(stages[before]), dataclasses.asdict(stages[after])
         changed.append(sorted(k for k in a if a[k] != b[k]))
-    assert changed == [["stride"], ["sigma", "sigma_t", "window"], ["positional_correction"]]
+    assert changed == [["stride"], ["stride"], ["sigma", "sigma_t", "window"], ["positional_correction"]]
+
+
+def test_tome_schedules_respect_its_cap_of_half_a_layer():
+    grid = (1, 16, 16)
+    with pytest.raises(ValueError, match="out of reach for ToMe's split on grid .* in 2 layers: .* needs 4 layers"):
+        sm.keep_ratio_schedule(grid, 0.1, sm.tome_config(), [0, 1])
+    schedule = sm.keep_ratio_schedule(grid, 0.1, sm.tome_config(), [0, 1, 2, 3])
+    assert [s.r for s in schedule.steps] == [76, 76, 52, 26] and schedule.plan(grid, 4)[-1][1] == 26
+    assert [s.r for s in sm.keep_ratio_schedule(grid, 0.5, sm.tome_config(), [0, 1]).steps] == [64, 64]
+    # at equal tokens in shallow layers: ToMe goes on in the next layers as it needs, ST-Merge stays in [0, 1]
+    tome = sm.method_schedule("tome", grid, 0.1, [0, 1], depth=12)
+    assert [s.layer for s in tome.steps] == [0, 1, 2, 3] and tome.plan(grid, 12)[-1][1] == 26
+    assert [s.layer for s in sm.method_schedule("st-merge", grid, 0.1, [0, 1], depth=12).steps] == [0, 1]
+    with pytest.raises(ValueError, match="needs 4 layers"):
+        sm.method_schedule("tome", grid, 0.1, [0, 1], depth=3)
+    with pytest.raises(ValueError, match="above ToMe's cap of half the tokens, 64"):
+        sm.removal_schedule(grid, [128, 65], sm.tome_config(), [0, 1])
+    with pytest.raises(ValueError, match="has no anchor cells"):
+        sm.covering_window(sm.tome_config(), grid)
 
 
 def test_bool_is_not_an_int():

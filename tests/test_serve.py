@@ -187,7 +187,7 @@ def test_wire_format_is_openpis():
 def test_command_line_builds_the_checkpoint_policy(tmp_path):
     model = pi05.Pi05(CONFIG)
     path = checkpoints.save_policy(tmp_path / "policy", CONFIG, model.init(jax.random.key(0)))
-    args = serve.parse_args(["--checkpoint", str(path), "--method", "tome", "--keep", "0.25", "--layers", "0",
+    args = serve.parse_args(["--checkpoint", str(path), "--method", "tome", "--keep", "0.25", "--layers", "0", "1",
                              "--resolution", "224", "--port", "0"])
     served = serve.build_policy(args)
     assert served.metadata["resolution"] == [224, 224] and served.metadata["tokens_per_camera"] == 64

@@ -63,7 +63,7 @@ def test_bench_siglip_smoke(tmp_path):
     for res, per_view in ((112, 64), (224, 256)):
         assert rows[(res, "baseline")]["tokens_per_view"] == per_view and rows[(res, "baseline")]["cosine"] > 0.999
         for method in ("tome", "st-merge"):
-            assert rows[(res, f"{method} 20%")]["tokens_per_view"] == round(0.2 * per_view)
+            assert rows[(res, f"{method} 75%")]["tokens_per_view"] == round(0.75 * per_view)
             assert rows[(res, f"{method} 50%")]["predicted_speedup"] > 1.0
             assert 0.0 < rows[(res, f"{method} 50%")]["cosine"] <= 1.0 + 1e-6
 
