@@ -25,7 +25,6 @@ import eval  # noqa: F401  (XLA flags before jax)
 import os
 import pathlib
 
-import flax
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -36,22 +35,26 @@ from eval.cli import check_schedule_arguments, schedule_parser
 from eval.demo import tabletop
 from eval.report import write_results
 from eval.timing import machine_info, time_call
-from stmerge_jax.flops import vit_flops
+from stmerge_jax.flops import ViTSize, constant_r_schedule, vit_flops
 from stmerge_jax.models import siglip
-from stmerge_jax.schedule import METHODS, MergeSchedule, method_schedule
+from stmerge_jax.schedule import METHODS, MergeSchedule, method_schedule, tome_config
 from stmerge_jax.tuner import fidelity as fidelity_score
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 FIDELITY_AGENT = ROOT / "agents" / "ft128"
 
 
-def methods(grid, keeps, layers, depth: int) -> dict[str, MergeSchedule]:
-    """name -> schedule: the baseline, then ToMe and ST-Merge at each keep ratio after `layers` of an encoder of
-    `depth` layers (ToMe, which removes at most half a layer, in the layers after them as it needs)."""
+def methods(size: ViTSize, grid, keeps, layers) -> dict[str, MergeSchedule]:
+    """name -> schedule: the baseline, then at each keep ratio ToMe and ST-Merge keeping it after `layers` (ToMe,
+    which removes at most half a layer, in the layers after them as it needs), and ToMe with its own schedule (the
+    same r in every layer, ToMe's `model.r`) at the FLOPs of the ST-Merge row."""
     out = {"baseline": MergeSchedule()}
     for keep in keeps:
         for method in METHODS:
-            out[f"{method} {keep:.0%}"] = method_schedule(method, grid, keep, layers, depth=depth)
+            out[f"{method} {keep:.0%}"] = method_schedule(method, grid, keep, layers, depth=size.depth)
+        target = vit_flops(size, grid, out[f"st-merge {keep:.0%}"])["total"]
+        own = constant_r_schedule(size, grid, target, tome_config())
+        out[f"tome r={own.steps[0].r} x{size.depth} (FLOPs of st-merge {keep:.0%})"] = own
     return out
 
 
@@ -68,9 +71,10 @@ def random_params(model, shape, seed=0):
     return treedef.unflatten([0.02 * jax.random.normal(k, leaf.shape, leaf.dtype) for k, leaf in zip(keys, leaves)])
 
 
-def fidelity(agent, grid, schedules: dict, count: int) -> dict[str, float]:
+def fidelity(agent, grid, schedules: dict, count: int) -> dict[str, float | None]:
     """Mean cosine similarity of unmerged merged tokens with the baseline's, through `agent`'s trained
-    SigLIP on `count` tabletop images of the patch grid `grid` (1, h, w)."""
+    SigLIP on `count` tabletop images of the patch grid `grid` (1, h, w); None for a schedule that merges in
+    a layer the agent's SigLIP does not have."""
     patch = agent.policy.config.vision_size.patch
     if patch[0] != patch[1] or grid[1] != grid[2]:
         raise ValueError(f"fidelity needs square patches and a square grid, got patch {patch}, grid {grid}")
@@ -81,8 +85,9 @@ def fidelity(agent, grid, schedules: dict, count: int) -> dict[str, float]:
         tokens, aux = jax.jit(agent.with_config(schedule=schedule).policy.img.apply)({"params": vision}, images)
         return tokens, aux["merge_state"]
 
-    score = fidelity_score(encode)
-    return {name: score(schedule) for name, schedule in schedules.items()}
+    score, depth = fidelity_score(encode), agent.policy.config.vision_size.depth
+    return {name: score(schedule) if all(s.layer < depth for s in schedule.steps) else None
+            for name, schedule in schedules.items()}
 
 
 def run(variant: str, resolutions, keeps, layers, count: int, repeats: int, agent, agent_name: str) -> dict:
@@ -92,7 +97,7 @@ def run(variant: str, resolutions, keeps, layers, count: int, repeats: int, agen
         probe = siglip.Module(variant=variant, pool_type="none", scan=True)
         grid = probe.grid((1, count, resolution, resolution, 3))
         images = jnp.asarray(views(resolution, count))
-        schedules = methods(grid, keeps, layers, probe.depth)
+        schedules = methods(probe.size, grid, keeps, layers)
         params = random_params(probe, images.shape)
         scores = fidelity(agent, grid, schedules, count)
         base_ms = base_flops = None
@@ -120,13 +125,14 @@ def markdown(result: dict) -> str:
     for r in result["rows"]:
         lines.append(f"| {r['resolution']} | {r['method']} | {r['tokens_per_view']} | {r['ms']:.0f} | "
                      f"{r['speedup']:.2f}x | {r['predicted_speedup']:.2f}x | {r['measured_over_predicted']:.2f} | "
-                     f"{r['cosine']:.3f} |")
+                     f"{'-' if r['cosine'] is None else format(r['cosine'], '.3f')} |")
     m = result["machine"]
     lines += ["", f"{result['variant']}, {result['views']} views per batch, float32, merges in layers "
               f"{result['layers']}; median of {result['repeats']} calls after one compile call; jax {m['jax']} on "
               f"{m['backend']} ({m['cpu']}), {m['date']}. Cosine: the trained SigLIP of "
               f"`{result['fidelity_agent']}` (position embedding resampled) on tabletop images at the same patch grid, "
-              "merged tokens unmerged to the patch grid; the timed encoder has random weights."]
+              "merged tokens unmerged to the patch grid (-: the schedule merges in a layer that encoder lacks); the timed "
+              "encoder has random weights. ToMe's own schedule merges the same r in every layer."]
     return "\n".join(lines) + "\n"
 
 

@@ -59,9 +59,13 @@ def test_bench_siglip_smoke(tmp_path):
     bench_siglip.main(["--smoke", "--out", str(tmp_path)])
     result = json.loads((tmp_path / "bench_siglip_smoke.json").read_text())
     rows = {(r["resolution"], r["method"]): r for r in result["rows"]}
-    assert len(rows) == 2 * 5
+    assert len(rows) == 2 * 7
     for res, per_view in ((112, 64), (224, 256)):
         assert rows[(res, "baseline")]["tokens_per_view"] == per_view and rows[(res, "baseline")]["cosine"] > 0.999
+        for keep in ("75%", "50%"):  # ToMe's own schedule: one r in every layer, at ST-Merge's FLOPs
+            own = next(r for (res_, name), r in rows.items() if res_ == res and name.endswith(f"st-merge {keep})"))
+            assert len({r for _, r, _ in own["schedule"]}) == 1
+            assert own["gflops"] == pytest.approx(rows[(res, f"st-merge {keep}")]["gflops"], rel=0.05)
         for method in ("tome", "st-merge"):
             assert rows[(res, f"{method} 75%")]["tokens_per_view"] == round(0.75 * per_view)
             assert rows[(res, f"{method} 50%")]["predicted_speedup"] > 1.0
@@ -83,7 +87,7 @@ def test_bench_pi05_smoke(tmp_path):
     bench_pi05.main(["--smoke", "--out", str(tmp_path)])
     result = json.loads((tmp_path / "bench_pi05_smoke.json").read_text())
     rows = {(r["resolution"], r["method"]): r for r in result["rows"]}
-    assert len(rows) == 2 * 3
+    assert len(rows) == 2 * 4  # baseline, ToMe, ST-Merge, ToMe's own schedule
     for res, per_camera in ((112, 64), (224, 256)):
         base = rows[(res, "baseline")]
         assert base["tokens_per_camera"] == per_camera and base["prefix_tokens"] == 3 * per_camera + 8
