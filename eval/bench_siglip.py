@@ -78,11 +78,13 @@ def fidelity(agent, grid, schedules: dict, count: int) -> dict[str, float | None
     patch = agent.policy.config.vision_size.patch
     if patch[0] != patch[1] or grid[1] != grid[2]:
         raise ValueError(f"fidelity needs square patches and a square grid, got patch {patch}, grid {grid}")
-    images = views(grid[1] * patch[0], count)[0]
+    side = grid[1] * patch[0]
+    images = views(side, count)[0]
     vision = agent.params["PaliGemma"]["img"]
 
     def encode(schedule):
-        tokens, aux = jax.jit(agent.with_config(schedule=schedule).policy.img.apply)({"params": vision}, images)
+        module = agent.with_config(schedule=schedule, resolution=(side, side)).policy.img
+        tokens, aux = jax.jit(module.apply)({"params": vision}, images)
         return tokens, aux["merge_state"]
 
     score, depth = fidelity_score(encode), agent.policy.config.vision_size.depth

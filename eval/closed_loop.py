@@ -7,9 +7,11 @@ batched; the frames are drawn on the host between calls (`eval.render`). A batch
 episode in it has succeeded or reached its suite's step limit.
 
 Episodes are reproducible and independent of their batch companions: episode `seed` of a task is
-placed from the task's name and its seed (`experts.episode_keys`, the demonstrations' scheme; the
-evaluation's seeds start at `EVAL_SEED`, clear of the demonstrations'), and the policy's noise of
-each call comes from the episode's own key.
+placed from the task's name and its seed (`experts.episode_keys`, the demonstrations' scheme), and
+the policy's noise of each call comes from the episode's own key. The evaluation's seeds come in two
+disjoint ranges, both clear of the demonstrations' (0, 1, 2, ...): `SPLITS["validation"]`, to choose
+recipes, schedules and checkpoints on, and `SPLITS["test"]`, to measure a reported table once with
+what validation chose. Every row of one evaluation runs the same seeds, and so the same noise.
 """
 
 from __future__ import annotations
@@ -30,7 +32,18 @@ from eval.render import Renderer
 from eval.report import wilson
 from eval.timing import time_interleaved
 
-EVAL_SEED = 100_000  # first evaluation seed; the demonstrations use 0, 1, 2, ...
+# First seed of each evaluation range; a range holds at most SPLIT_SIZE episodes per task.
+SPLITS = {"validation": 100_000, "test": 200_000}
+SPLIT_SIZE = 100_000
+
+
+def split_seeds(split: str, episodes: int) -> list[int]:
+    """The first `episodes` seeds of an evaluation range ("validation" or "test")."""
+    if split not in SPLITS:
+        raise ValueError(f"unknown split {split!r}: use one of {sorted(SPLITS)}")
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or not 1 <= episodes <= SPLIT_SIZE:
+        raise ValueError(f"episodes must be an int in [1, {SPLIT_SIZE}], got {episodes!r}")
+    return list(range(SPLITS[split], SPLITS[split] + episodes))
 
 
 def policy_noise(agent: Agent, keys: jax.Array, call: int) -> jax.Array:
@@ -113,13 +126,15 @@ def latencies_ms(calls: list[tuple[Agent, object]], repeats: int) -> list[float]
 
 
 def evaluate(entries: list[Entry], tasks: list[Task], episodes: int, replan: int, repeats: int,
-             batch: int | None = None, max_steps: int | None = None, progress: bool = True) -> list[dict]:
-    """Every entry on `episodes` episodes of every task (seeds EVAL_SEED, EVAL_SEED + 1, ...), `batch` at a
-    time (default: all of a task's episodes at once); then each entry's latency at batch 1, all entries
-    timed in this run, interleaved. Returns one result dict per entry (see `eval.vla` for the tables)."""
+             batch: int | None = None, max_steps: int | None = None, progress: bool = True,
+             split: str = "validation") -> list[dict]:
+    """Every entry on `episodes` episodes of every task (the first seeds of `split`), `batch` at a time
+    (default: all of a task's episodes at once); then each entry's latency at batch 1, all entries timed in
+    this run, interleaved. Returns one result dict per entry (see `eval.vla` for the tables)."""
     if not entries or not tasks or episodes < 1 or repeats < 1:
         raise ValueError(f"need entries, tasks, episodes >= 1 and repeats >= 1; got {len(entries)}, {len(tasks)}, "
                          f"{episodes}, {repeats}")
+    seeds = split_seeds(split, episodes)
     names = [e.name for e in entries]
     if len(set(zip(names, (e.agent.resolution for e in entries)))) != len(entries):
         raise ValueError(f"entry names must be distinct per resolution, got {names}")
@@ -130,7 +145,6 @@ def evaluate(entries: list[Entry], tasks: list[Task], episodes: int, replan: int
             raise ValueError(f"entry {entry.name!r}: the agent's vocabulary lacks words of {len(unread)} of the "
                              f"{len(tasks)} tasks' instructions: {unread} (evaluate it on the suites it was trained on)")
     batch = batch or episodes
-    seeds = list(range(EVAL_SEED, EVAL_SEED + episodes))
     results = [{"tasks": {}, "seconds": 0.0, "calls": 0, "call_ms": [], "clipped": 0, "action_entries": 0,
                 "invalid_actions": 0} for _ in entries]
     samples = {}  # resolution -> one real observation (the first task's first frame), for the latency timing

@@ -96,6 +96,26 @@ def training_curve(rows: list[dict], path=None, title: str | None = None) -> Fig
     return _finish(fig, path, title, ax)
 
 
+def learning_curve(points: list[dict], path=None, title: str | None = None) -> Figure:
+    """Closed-loop success (95% interval) of a run's snapshots against the training step, and the training
+    loss logged at each of them (`eval.vla curve`'s points: step, rate, ci95, loss)."""
+    steps = [p["step"] for p in points]
+    rate = np.array([100 * p["rate"] for p in points])
+    lo, hi = (np.array([100 * p["ci95"][i] for p in points]) for i in (0, 1))
+    fig, ax = plt.subplots(figsize=(6.4, 3.8))
+    ax.errorbar(steps, rate, yerr=[rate - lo, hi - rate], fmt="o-", color="tab:green", capsize=3,
+                label="success (95% CI)")
+    ax.set_xlabel("training step")
+    ax.set_ylabel("closed-loop success (%)")
+    ax.set_ylim(0, 100)
+    loss = ax.twinx()
+    loss.plot(steps, [p["loss"] for p in points], "s--", color="tab:blue", ms=4, lw=1, label="training loss")
+    loss.set_yscale("log")
+    loss.set_ylabel("training loss")
+    fig.legend(loc="center right", fontsize=8)
+    return _finish(fig, path, title, ax)
+
+
 def success_latency(rows: list[dict], path=None, title: str | None = None) -> Figure:
     """Average closed-loop success (with its 95% interval) against batch-1 latency, one point per
     evaluated policy: colour by resolution, marker by method (evaluation rows of `eval.vla`)."""

@@ -13,6 +13,8 @@ A run lives in one directory:
   metrics.jsonl       step, loss, learning rate, gradient norm, samples/s, training time so far (s), every
                       `log_every` steps
   loss.png            the training curve
+  snapshots/<step>/   the agent (its weights' average) every `snapshot_every` steps, if asked: the points of
+                      a learning curve (`eval.vla curve`)
   agent/              the finished agent (`eval.agent`)
 A run that is killed continues from its last checkpoint when started again and ends with the same
 parameters as one that was never interrupted: batch i, its augmentation and its noise depend only
@@ -198,21 +200,34 @@ def _check_run(workdir: pathlib.Path, description: dict) -> None:
         atomic_write(path, json.dumps(description, indent=1).encode())
 
 
-def _metrics(path: pathlib.Path, upto: int) -> list[dict]:
+def read_metrics(workdir: str | pathlib.Path) -> list[dict]:
+    """The metrics a run has logged so far (metrics.jsonl's rows)."""
+    return _metrics(pathlib.Path(workdir) / "metrics.jsonl", upto=None)
+
+
+def _metrics(path: pathlib.Path, upto: int | None) -> list[dict]:
     """The logged metrics up to step `upto` (a resumed run drops what its lost steps logged)."""
     if not path.exists():
         return []
     rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-    return [r for r in rows if r["step"] <= upto]
+    return [r for r in rows if upto is None or r["step"] <= upto]
 
 
 def train(agent: Agent, data: Dataset, config: TrainConfig, workdir: str | pathlib.Path, *, init: str | None = None,
-          on_step: Callable[[int], None] | None = None, progress: bool = True) -> Agent:
+          on_step: Callable[[int], None] | None = None, progress: bool = True,
+          snapshot_every: int | None = None) -> Agent:
     """Train `agent` on `data` in `workdir` (resuming what is there) and return the finished agent.
 
     init: where the initial agent came from (recorded in run.json). on_step(step) is called after
-    each step (tests use it to interrupt a run).
+    each step (tests use it to interrupt a run). snapshot_every: also write the agent of every that
+    many steps to `snapshots/<step>` (it changes nothing in the training).
     """
+    if snapshot_every is not None and (isinstance(snapshot_every, bool) or not isinstance(snapshot_every, int)
+                                       or snapshot_every < 1):
+        raise ValueError(f"snapshot_every must be an int >= 1 or None, got {snapshot_every!r}")
+    if snapshot_every and snapshot_every % config.checkpoint_every:
+        raise ValueError(f"snapshot_every ({snapshot_every}) must be a multiple of checkpoint_every "
+                         f"({config.checkpoint_every}): snapshots are taken at checkpoints")
     workdir = pathlib.Path(workdir)
     if not isinstance(data, Dataset) or len(data) == 0:
         raise ValueError("data must be a non-empty Dataset")
@@ -223,13 +238,30 @@ def train(agent: Agent, data: Dataset, config: TrainConfig, workdir: str | pathl
     if (final / "agent.json").exists():
         return load_agent(final)
     loss = AgentLoss(agent, config)
+
+    def snapshot(step: int, params) -> None:
+        if snapshot_every and step % snapshot_every == 0 and not (path := snapshot_dir(workdir, step)).exists():
+            path.parent.mkdir(exist_ok=True)
+            publish(path, dataclasses.replace(agent, params=params).save)
+
     params = fit(workdir, Trainer(loss, config), agent.params, config,
                  lambda start: (loss.inputs(b) for b in data.batches(config.batch_size, agent.horizon, seed=config.seed,
                                                                      start=start)),
-                 on_step=on_step, progress=progress)
+                 on_step=on_step, progress=progress, on_checkpoint=snapshot)
     finished = dataclasses.replace(agent, params=params)
     publish(final, finished.save)
     return finished
+
+
+def snapshot_dir(workdir: str | pathlib.Path, step: int) -> pathlib.Path:
+    return pathlib.Path(workdir) / "snapshots" / f"{step:07d}"
+
+
+def snapshots(workdir: str | pathlib.Path) -> dict[int, pathlib.Path]:
+    """step -> agent directory of the snapshots a run has written so far."""
+    root = pathlib.Path(workdir) / "snapshots"
+    found = sorted(root.glob("[0-9]" * 7)) if root.is_dir() else []
+    return {int(p.name): p for p in found if (p / "agent.json").is_file()}
 
 
 def publish(final: pathlib.Path, save: Callable[[pathlib.Path], object]) -> None:
@@ -248,12 +280,13 @@ def start_run(workdir: pathlib.Path, description: dict) -> None:
 
 def fit(workdir: pathlib.Path, trainer: Trainer, params, config: TrainConfig,
         batches: Callable[[int], Iterator], *, on_step: Callable[[int], None] | None = None,
-        progress: bool = True):
+        progress: bool = True, on_checkpoint: Callable[[int, object], None] | None = None):
     """The resumable loop: steps from the last checkpoint in `workdir` to `config.steps`; returns the average.
 
     batches(start) yields the inputs of steps start + 1, start + 2, ... (each a function of its step
     alone, so that a resumed run sees what an uninterrupted one saw). Logs metrics.jsonl every
-    `log_every` steps, checkpoints every `checkpoint_every`, draws loss.png at the end.
+    `log_every` steps, checkpoints every `checkpoint_every` (then calls on_checkpoint(step, average
+    params)), draws loss.png at the end.
     """
     state = trainer.init_state(params)
     options = ocp.CheckpointManagerOptions(max_to_keep=config.keep_checkpoints, create=True,
@@ -289,6 +322,8 @@ def fit(workdir: pathlib.Path, trainer: Trainer, params, config: TrainConfig,
                 bar.update()
                 if step % config.checkpoint_every == 0 or step == config.steps:
                     manager.save(step, args=ocp.args.StandardSave(state))
+                    if on_checkpoint is not None:
+                        on_checkpoint(step, jax.device_get(state["ema"]))
                 if on_step is not None:
                     on_step(step)
     if rows:

@@ -23,6 +23,7 @@ import eval  # noqa: F401  (XLA flags and headless GL, before jax is imported)
 import argparse
 import collections
 import dataclasses
+import hashlib
 import json
 import os
 import pathlib
@@ -33,11 +34,12 @@ import time
 
 import jax.numpy as jnp
 import numpy as np
+from tqdm import tqdm
 
 from eval import agent as agent_lib
 from eval import closed_loop, plots, scenes
 from eval import train as train_lib
-from eval.dataset import Dataset, DatasetError
+from eval.dataset import Dataset, DatasetError, atomic_write
 from eval.env import Env, openpi_observation
 from eval.experts import episode_keys
 from eval.render import Renderer
@@ -103,7 +105,8 @@ def train_command(args: argparse.Namespace) -> int:
     print(f"training {args.out}: {len(data)} episodes at {res} px, {agent.policy.config.tokens_per_camera} tokens "
           "per camera, "
           f"{config.steps} steps of {config.batch_size}")
-    train_lib.train(agent, data, config, args.out, init=os.path.normpath(args.init) if args.init else None)
+    train_lib.train(agent, data, config, args.out, init=os.path.normpath(args.init) if args.init else None,
+                    snapshot_every=args.snapshot_every)
     print(f"agent: {pathlib.Path(args.out) / 'agent'}; curve: {pathlib.Path(args.out) / 'loss.png'}")
     return 0
 
@@ -183,8 +186,9 @@ def tables(result: dict) -> str:
     m = result["machine"]
     limit = f"at most {result['max_steps']} steps each" if result.get("max_steps") else "LIBERO's step limits"
     lines += ["", f"{result['episodes']} episodes per task ({limit}; {len(result['tasks'])} tasks: "
-              f"{', '.join(f'{n} {s}' for s, n in result['task_counts'].items())}), seeds from "
-              f"{closed_loop.EVAL_SEED} (the demonstrations use 0-{result['demo_seeds'] - 1}); {result['replan']} of "
+              f"{', '.join(f'{n} {s}' for s, n in result['task_counts'].items())}), {result.get('split', 'validation')} "
+              f"seeds from {result.get('first_seed', closed_loop.SPLITS['validation'])} (the demonstrations use "
+              f"0-{result['demo_seeds'] - 1}); {result['replan']} of "
               f"{result['horizon']} predicted actions executed per call; ms/call: median of {result['repeats']} "
               f"batch-1 calls ({result['num_steps']} flow steps) after compiling, the policies called in turn; "
               "FLOPs: the analytic model, relative to the baseline at the same resolution; merges in SigLIP layers "
@@ -257,12 +261,13 @@ def evaluate_command(args: argparse.Namespace) -> int:
     todo = entries(agents, keeps, args.methods, args.ablation, merge_trained)
     start = time.perf_counter()
     rows = closed_loop.evaluate(todo, tasks, args.episodes, args.replan, args.repeats, batch=args.batch,
-                                max_steps=args.max_steps)
+                                max_steps=args.max_steps, split=args.split)
     first = agents[0]
     suites = list(dict.fromkeys(t.suite for t in tasks))
     result = {"rows": rows, "suites": suites, "tasks": [t.name for t in tasks],
               "task_counts": {s: sum(t.suite == s for t in tasks) for s in suites},
-              "episodes": args.episodes, "max_steps": args.max_steps, "replan": args.replan, "horizon": first.horizon,
+              "episodes": args.episodes, "split": args.split, "first_seed": closed_loop.SPLITS[args.split],
+              "max_steps": args.max_steps, "replan": args.replan, "horizon": first.horizon,
               "repeats": args.repeats, "num_steps": first.num_steps, "demo_seeds": args.demo_seeds,
               "agents": [str(a) for a in args.agents],
               "merge_trained": [str(a) for a in args.merge_trained], "seconds": time.perf_counter() - start,
@@ -294,7 +299,7 @@ def combine(results: list[dict]) -> dict:
     timing its baseline and methods side by side): rows concatenated, seconds summed."""
     first = results[0]
     for i, other in enumerate(results[1:], 1):
-        differ = [k for k in SHARED_SETTINGS if other.get(k) != first.get(k)]
+        differ = [k for k in (*SHARED_SETTINGS, "split") if other.get(k) != first.get(k)]
         if differ:
             raise ValueError(f"results 0 and {i} were evaluated with different settings: {differ}")
     keys = [(r["name"], r["resolution"]) for result in results for r in result["rows"]]
@@ -313,6 +318,43 @@ def tables_command(args: argparse.Namespace) -> int:
     except ValueError as e:
         raise SystemExit(f"--results: {e}")
     write_outputs(result, pathlib.Path(args.out), args.stem, args.readme, args.plot)
+    return 0
+
+
+# -- learning curve ----------------------------------------------------------------------------------------------
+def curve_command(args: argparse.Namespace) -> int:
+    """Each snapshot of a run on the same validation episodes, unmerged; a snapshot's result is kept beside it
+    (`curve_<settings>.json`), so a rerun while training goes on evaluates only the new snapshots."""
+    found = train_lib.snapshots(args.run_dir)
+    if not found:
+        raise SystemExit(f"--run: {args.run_dir} has no snapshots (train it with --snapshot-every)")
+    tasks = [t for t in scenes.covered_tasks() if t.suite in args.suites][:args.tasks]
+    settings = {"suites": args.suites, "tasks": [t.name for t in tasks], "episodes": args.episodes,
+                "max_steps": args.max_steps, "replan": args.replan, "split": "validation"}
+    tag = "curve_" + hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:12] + ".json"
+    losses = {r["step"]: r["loss"] for r in train_lib.read_metrics(args.run_dir)}
+    points = []
+    for step, path in tqdm(found.items(), desc="curve", unit="snapshot"):
+        cache = path / tag
+        if not cache.is_file():
+            agent = agent_lib.load_agent(path)
+            (row,) = closed_loop.evaluate([closed_loop.Entry(f"step {step}", agent, "no merging")], tasks,
+                                          args.episodes, args.replan, repeats=1, max_steps=args.max_steps,
+                                          progress=False, split="validation")
+            atomic_write(cache, json.dumps(row, indent=1).encode())
+        row = json.loads(cache.read_text())
+        logged = [s for s in losses if s <= step]
+        points.append({"step": step, **row["suites"]["all"], "suites": row["suites"],
+                       "loss": losses[max(logged)] if logged else None})
+    result = {"run": os.path.normpath(args.run_dir), **settings, "first_seed": closed_loop.SPLITS["validation"],
+              "points": points, "machine": machine_info()}
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write(out / f"{args.stem}.json", json.dumps(result, indent=1).encode())
+    plots.learning_curve(points, args.plot or out / f"{args.stem}.png", title=f"learning curve of {args.run_dir.name}")
+    for p in points:
+        print(f"step {p['step']:6d}: success {p['rate']:.1%} ({p['ci95'][0]:.0%}-{p['ci95'][1]:.0%}) of "
+              f"{p['episodes']}, training loss {p['loss']}")
     return 0
 
 
@@ -355,16 +397,16 @@ def client_command(args: argparse.Namespace) -> int:
         raise SystemExit("the policy server did not start within 10 min")
     client = websocket_client_policy.WebsocketClientPolicy(host="127.0.0.1", port=server.port)
     tasks = [t for t in scenes.covered_tasks() if t.suite in args.suites][:args.tasks]
-    episodes, start = [], time.perf_counter()
+    episodes, start, seeds = [], time.perf_counter(), closed_loop.split_seeds("validation", args.episodes)
     for task in tasks:
         env = Env(task)
         with Renderer(env.mj_model, agent.resolution) as renderer:
             if not episodes:
-                inputs = closed_loop.first_inputs(env, renderer, closed_loop.EVAL_SEED)
-            for i in range(args.episodes):
-                out = client_episode(client, env, renderer, closed_loop.EVAL_SEED + i, args.replan, args.max_steps)
+                inputs = closed_loop.first_inputs(env, renderer, seeds[0])
+            for seed in seeds:
+                out = client_episode(client, env, renderer, seed, args.replan, args.max_steps)
                 episodes.append({"task": task.name, **out})
-                print(f"{task.name} seed {closed_loop.EVAL_SEED + i}: success {out['success']}, {out['length']} steps")
+                print(f"{task.name} seed {seed}: success {out['success']}, {out['length']} steps")
     (in_process,) = closed_loop.latencies_ms([(agent, agent.observation(*inputs))], args.repeats)
     trips = [ms for e in episodes for ms in e["round_trip_ms"][1:]]  # the first call of a connection warms up
     served = [ms for e in episodes for ms in e["server_infer_ms"][1:]]
@@ -434,6 +476,9 @@ def parser() -> argparse.ArgumentParser:
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--checkpoint-every", type=_positive("--checkpoint-every"), default=500)
     t.add_argument("--log-every", type=_positive("--log-every"), default=20)
+    t.add_argument("--snapshot-every", type=_positive("--snapshot-every"),
+                   help="also keep the agent every N steps (a multiple of --checkpoint-every) in snapshots/, for "
+                        "a learning curve (`curve`)")
     t.add_argument("--smoke", action="store_true", help="the smoke model for 12 steps (CI)")
     t.set_defaults(run=train_command)
 
@@ -448,6 +493,9 @@ def parser() -> argparse.ArgumentParser:
     e.add_argument("--suites", nargs="+", choices=scenes.COVERED_SUITES, default=["libero_spatial", "libero_object"])
     e.add_argument("--tasks", type=_positive("--tasks"), help="only the first N covered tasks of the suites")
     e.add_argument("--episodes", type=_positive("--episodes"), default=20, help="episodes per task")
+    e.add_argument("--split", choices=sorted(closed_loop.SPLITS), default="validation",
+                   help="seed range: validation (choose recipes and schedules on it) or test (measure a reported "
+                        "table once, with what validation chose); default validation")
     e.add_argument("--batch", type=_positive("--batch"), help="episodes simulated at once (default: all of a task's)")
     e.add_argument("--max-steps", type=_positive("--max-steps"),
                    help="end episodes after this many steps (default: the suite's limit, 220 / 280 / 300)")
@@ -476,6 +524,19 @@ def parser() -> argparse.ArgumentParser:
     c.add_argument("--stem", default="vla_client")
     c.add_argument("--readme", type=pathlib.Path, help="README whose vla_client block to refresh")
     c.set_defaults(run=client_command)
+
+    lc = sub.add_parser("curve", help="a training run's learning curve: closed-loop success of its snapshots")
+    lc.add_argument("--run", dest="run_dir", required=True, type=pathlib.Path,
+                    help="run directory trained with --snapshot-every")
+    lc.add_argument("--suites", nargs="+", choices=scenes.COVERED_SUITES, default=["libero_spatial", "libero_object"])
+    lc.add_argument("--tasks", type=_positive("--tasks"), help="only the first N covered tasks of the suites")
+    lc.add_argument("--episodes", type=_positive("--episodes"), default=5, help="episodes per task")
+    lc.add_argument("--max-steps", type=_positive("--max-steps"), help="end episodes after this many steps")
+    lc.add_argument("--replan", type=_positive("--replan"), default=REPLAN_STEPS)
+    lc.add_argument("--out", default="results")
+    lc.add_argument("--stem", default="curve")
+    lc.add_argument("--plot", type=pathlib.Path, help="where to save the picture")
+    lc.set_defaults(run=curve_command)
 
     r = sub.add_parser("tables", help="the tables and the plot again, from results files")
     r.add_argument("--results", required=True, nargs="+",
@@ -519,6 +580,8 @@ def main(argv=None) -> int:
         agent_dirs("--merge-trained", args.merge_trained)
     if args.command == "client":
         agent_dirs("--agent", [args.agent])
+    if args.command == "curve" and not args.run_dir.is_dir():
+        p.error(f"--run {args.run_dir} is not a directory")
     if args.command == "tables":
         for path in args.results:
             if not pathlib.Path(path).is_file():

@@ -141,6 +141,18 @@ def test_agent_transforms_and_errors(data):
         agent_lib.load_agent(data.root)
 
 
+def test_evaluation_seed_ranges_are_disjoint_and_clear_of_the_demonstrations():
+    validation, test = closed_loop.split_seeds("validation", 50), closed_loop.split_seeds("test", 50)
+    assert validation[0] == 100_000 and test[0] == 200_000 and not set(validation) & set(test)
+    assert min(validation + test) >= closed_loop.SPLIT_SIZE  # demonstrations use seeds 0, 1, 2, ...
+    last = closed_loop.split_seeds("validation", closed_loop.SPLIT_SIZE)[-1]
+    assert last < closed_loop.SPLITS["test"]
+    with pytest.raises(ValueError, match="unknown split 'train'"):
+        closed_loop.split_seeds("train", 5)
+    with pytest.raises(ValueError, match="episodes must be an int in \\[1, 100000\\]"):
+        closed_loop.split_seeds("test", 0)
+
+
 def test_quantiles_are_openpis_unless_a_dimension_is_sparse():
     rng = np.random.default_rng(0)
     x = np.stack([rng.uniform(-1, 1, 10000), np.zeros(10000), np.zeros(10000)], axis=1)
@@ -151,6 +163,32 @@ def test_quantiles_are_openpis_unless_a_dimension_is_sparse():
     assert (q.q01[2], q.q99[2]) == (x[:, 2].min(), x[:, 2].max())  # openpi's would map a turn of 1 to ~2e6
     assert np.abs(q.normalize(x)[:, 2]).max() <= 1 + 1e-6
     np.testing.assert_allclose(q.unnormalize(q.normalize(x)), x, atol=1e-9)
+
+
+def test_snapshots_make_a_learning_curve(data, tmp_path):
+    run = tmp_path / "run"
+    assert vla.main(["train", "--smoke", "--data", str(data.root), "--out", str(run), "--snapshot-every", "6"]) == 0
+    assert list(train.snapshots(run)) == [6, 12]
+    final = agent_lib.load_agent(run / "agent")
+    np.testing.assert_array_equal(jax.tree.leaves(agent_lib.load_agent(train.snapshots(run)[12]).params)[0],
+                                  jax.tree.leaves(final.params)[0])  # the last snapshot is the finished agent
+    args = ["curve", "--run", str(run), "--tasks", "1", "--episodes", "2", "--max-steps", "10",
+            "--out", str(tmp_path / "res"), "--stem", "c"]
+    assert vla.main(args) == 0
+    result = json.loads((tmp_path / "res" / "c.json").read_text())
+    assert [p["step"] for p in result["points"]] == [6, 12] and result["split"] == "validation"
+    for p in result["points"]:
+        assert p["episodes"] == 2 and 0 <= p["ci95"][0] <= p["rate"] <= p["ci95"][1] and p["loss"] > 0
+    assert (tmp_path / "res" / "c.png").stat().st_size > 5000
+    cached = sorted(run.glob("snapshots/*/curve_*.json"))
+    assert len(cached) == 2
+    stamps = [c.stat().st_mtime_ns for c in cached]
+    assert vla.main(args) == 0 and [c.stat().st_mtime_ns for c in cached] == stamps  # kept, not evaluated again
+    assert json.loads((tmp_path / "res" / "c.json").read_text())["points"] == result["points"]
+    with pytest.raises(SystemExit, match="has no snapshots"):
+        vla.main(["curve", "--run", str(tmp_path / "res")])
+    with pytest.raises(ValueError, match="must be a multiple of checkpoint_every"):
+        vla.main(["train", "--smoke", "--data", str(data.root), "--out", str(tmp_path / "x"), "--snapshot-every", "4"])
 
 
 def test_commands_train_evaluate_and_tables(data, tmp_path, capsys):
@@ -194,6 +232,9 @@ def test_commands_train_evaluate_and_tables(data, tmp_path, capsys):
     assert (tmp_path / "res" / "parts.md").read_text() == md
     with pytest.raises(ValueError, match="different settings: \\['episodes'\\]"):
         vla.combine([parts[0], {**parts[1], "episodes": 3}])
+    assert result["split"] == "validation" and result["first_seed"] == closed_loop.SPLITS["validation"]
+    with pytest.raises(ValueError, match="different settings: \\['split'\\]"):
+        vla.combine([parts[0], {**parts[1], "split": "test"}])
     (tmp_path / "other.json").write_text(json.dumps({**parts[1], "episodes": 3}))
     with pytest.raises(SystemExit, match="--results: results 0 and 1 were evaluated with different settings"):
         vla.main(["tables", "--results", str(tmp_path / "part0.json"), str(tmp_path / "other.json")])
@@ -226,7 +267,7 @@ def test_evaluation_is_independent_of_batch_companions(data, tmp_path):
     agent = _fresh(data)
     env = Env(TASK)
     with Renderer(env.mj_model, RES) as renderer:
-        seeds = [closed_loop.EVAL_SEED, closed_loop.EVAL_SEED + 1]
+        seeds = closed_loop.split_seeds("validation", 2)
         both = closed_loop.run_episodes(agent, env, renderer, seeds, replan=5, max_steps=23)
         alone = closed_loop.run_episodes(agent, env, renderer, seeds[1:], replan=5, max_steps=23)
         with pytest.raises(ValueError, match="replan must be in \\[1, 10\\]"):
