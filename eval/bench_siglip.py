@@ -46,15 +46,15 @@ FIDELITY_AGENT = ROOT / "agents" / "ft128"
 
 def methods(size: ViTSize, grid, keeps, layers) -> dict[str, MergeSchedule]:
     """name -> schedule: the baseline, then at each keep ratio ToMe and ST-Merge keeping it after `layers` (ToMe,
-    which removes at most half a layer, in the layers after them as it needs), and ToMe with its own schedule (the
-    same r in every layer, ToMe's `model.r`) at the FLOPs of the ST-Merge row."""
+    which removes at most half a layer, in the layers after them as it needs), and ToMe with its own schedule (r in
+    every layer, ToMe's `model.r`, cut to half a layer's tokens as ToMe cuts it) at the FLOPs of the ST-Merge row."""
     out = {"baseline": MergeSchedule()}
     for keep in keeps:
         for method in METHODS:
             out[f"{method} {keep:.0%}"] = method_schedule(method, grid, keep, layers, depth=size.depth)
         target = vit_flops(size, grid, out[f"st-merge {keep:.0%}"])["total"]
-        own = constant_r_schedule(size, grid, target, tome_config())
-        out[f"tome r={own.steps[0].r} x{size.depth} (FLOPs of st-merge {keep:.0%})"] = own
+        r, own = constant_r_schedule(size, grid, target, tome_config())
+        out[f"tome, own schedule r={r} (FLOPs of st-merge {keep:.0%})"] = own
     return out
 
 
@@ -134,7 +134,8 @@ def markdown(result: dict) -> str:
               f"{m['backend']} ({m['cpu']}), {m['date']}. Cosine: the trained SigLIP of "
               f"`{result['fidelity_agent']}` (position embedding resampled) on tabletop images at the same patch grid, "
               "merged tokens unmerged to the patch grid (-: the schedule merges in a layer that encoder lacks); the timed "
-              "encoder has random weights. ToMe's own schedule merges the same r in every layer."]
+              "encoder has random weights. ToMe's own schedule: r in every layer, cut to half a layer's tokens where it has "
+              "fewer than 2r, as ToMe does."]
     return "\n".join(lines) + "\n"
 
 

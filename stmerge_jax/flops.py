@@ -147,21 +147,24 @@ def budget_schedule(size: ViTSize, grid: Triple, budget: float, config, layers) 
     return best
 
 
-def constant_r_schedule(size: ViTSize, grid: Triple, target_flops: float, config) -> MergeSchedule:
-    """ToMe's own schedule (its `model.r = r`): the same r in every layer, the r whose encoder FLOPs (one
-    example, as `vit_flops`) come closest to `target_flops`, among the r that every layer can take."""
+def constant_r_schedule(size: ViTSize, grid: Triple, target_flops: float, config) -> tuple[int, MergeSchedule]:
+    """ToMe's own schedule (its `model.r = r`): r in every layer, cut to half of a layer's tokens where it has
+    fewer than 2r (as ToMe's `bipartite_soft_matching` cuts it); the r whose encoder FLOPs (one example, as
+    `vit_flops`) come closest to `target_flops`. Returns (r, the schedule with each layer's actual r)."""
     if isinstance(target_flops, bool) or not isinstance(target_flops, (int, float)) or not target_flops > 0:
         raise ValueError(f"target_flops must be a number > 0, got {target_flops!r}")
+    n = math.prod(grid)
     best = None
-    for r in range(math.prod(grid) + 1):
-        schedule = MergeSchedule.uniform(config, range(size.depth), r)
-        try:
-            gap = abs(vit_flops(size, grid, schedule)["total"] - target_flops)
-        except ValueError:  # r is above some layer's cap, and so is every larger r
-            break
+    for r in range(n // 2 + 1):
+        removals, tokens = [], n
+        for _ in range(size.depth):
+            removals.append(min(r, tokens // 2))
+            tokens -= removals[-1]
+        schedule = MergeSchedule.uniform(config, range(size.depth), removals)
+        gap = abs(vit_flops(size, grid, schedule)["total"] - target_flops)
         if best is None or gap < best[0]:
-            best = (gap, schedule)
-    return best[1]
+            best = (gap, r, schedule)
+    return best[1], best[2]
 
 
 def decoder_layer_flops(experts, keys: int) -> float:

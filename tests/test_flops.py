@@ -78,21 +78,24 @@ def test_rope_vit_matches_xla_cost_analysis(unit, merging):
     assert abs(predicted / _xla_flops(model, shape) - 1) < 0.10
 
 
+def _cut(r, tokens=256, depth=6):
+    """ToMe's `model.r = r`: r in every layer, cut to half of a layer's tokens."""
+    out = []
+    for _ in range(depth):
+        out.append(min(r, tokens // 2))
+        tokens -= out[-1]
+    return out
+
+
 def test_tomes_own_schedule_matches_a_flops_target():
     size = ViTSize(width=64, depth=6, mlp_dim=128, num_heads=4, patch=(14, 14))
     grid = (1, 16, 16)
-    target = vit_flops(size, grid, keep_ratio_schedule(grid, 0.3, sm.MergeConfig(sigma=1.0), [0, 1]))["total"]
-    own = constant_r_schedule(size, grid, target, sm.tome_config())
-    rs = {s.r for s in own.steps}
-    assert [s.layer for s in own.steps] == list(range(6)) and len(rs) == 1  # the same r in every layer
-    r = rs.pop()
-    gaps = {}
-    for q in range(r - 1, r + 2):
-        try:
-            gaps[q] = abs(vit_flops(size, grid, sm.MergeSchedule.uniform(sm.tome_config(), range(6), q))["total"]
-                          - target)
-        except ValueError:  # above a layer's cap
-            pass
-    assert r - 1 in gaps and gaps[r] == min(gaps.values())
+    for keep in (0.5, 0.1):
+        target = vit_flops(size, grid, keep_ratio_schedule(grid, keep, sm.MergeConfig(sigma=1.0), [0, 1]))["total"]
+        r, own = constant_r_schedule(size, grid, target, sm.tome_config())
+        assert [(s.layer, s.r) for s in own.steps] == list(enumerate(_cut(r)))
+        flops = [vit_flops(size, grid, sm.MergeSchedule.uniform(sm.tome_config(), range(6), _cut(q)))["total"]
+                 for q in (r - 1, r, r + 1)]
+        assert abs(flops[1] - target) <= min(abs(flops[0] - target), abs(flops[2] - target))
     with pytest.raises(ValueError, match="target_flops must be a number > 0"):
         constant_r_schedule(size, grid, 0.0, sm.tome_config())

@@ -62,9 +62,9 @@ def test_bench_siglip_smoke(tmp_path):
     assert len(rows) == 2 * 7
     for res, per_view in ((112, 64), (224, 256)):
         assert rows[(res, "baseline")]["tokens_per_view"] == per_view and rows[(res, "baseline")]["cosine"] > 0.999
-        for keep in ("75%", "50%"):  # ToMe's own schedule: one r in every layer, at ST-Merge's FLOPs
+        for keep in ("75%", "50%"):  # ToMe's own schedule: r in every layer (cut to half), at ST-Merge's FLOPs
             own = next(r for (res_, name), r in rows.items() if res_ == res and name.endswith(f"st-merge {keep})"))
-            assert len({r for _, r, _ in own["schedule"]}) == 1
+            assert own["method"].startswith("tome, own schedule r=")
             assert own["gflops"] == pytest.approx(rows[(res, f"st-merge {keep}")]["gflops"], rel=0.05)
         for method in ("tome", "st-merge"):
             assert rows[(res, f"{method} 75%")]["tokens_per_view"] == round(0.75 * per_view)
