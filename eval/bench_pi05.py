@@ -88,7 +88,8 @@ def run(stack: str, resolutions, keeps, layers, repeats: int, num_steps: int) ->
         config = dataclasses.replace(base_config, resolution=(res, res))
         full = dataclasses.replace(FULL, resolution=(res, res))
         obs = observation(config)
-        schedules = methods(config.vision_size, config.grid, keeps, layers)
+        schedules = methods(config.vision_size, config.grid, keeps, layers,  # ToMe's own schedule at equal policy FLOPs
+                            lambda s, c=config: dataclasses.replace(c, schedule=s).flops(num_steps)["total"])
         base_policy = pi05.Pi05(config)
         stack_shares[res] = {"flops": shares(config.flops(num_steps)), "full_flops": shares(full.flops(num_steps)),
                              "measured": measured_shares(base_policy, params, obs, repeats)}

@@ -44,16 +44,18 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 FIDELITY_AGENT = ROOT / "agents" / "ft128"
 
 
-def methods(size: ViTSize, grid, keeps, layers) -> dict[str, MergeSchedule]:
+def methods(size: ViTSize, grid, keeps, layers, cost=None) -> dict[str, MergeSchedule]:
     """name -> schedule: the baseline, then at each keep ratio ToMe and ST-Merge keeping it after `layers` (ToMe,
     which removes at most half a layer, in the layers after them as it needs), and ToMe with its own schedule (r in
-    every layer, ToMe's `model.r`, cut to half a layer's tokens as ToMe cuts it) at the FLOPs of the ST-Merge row."""
+    every layer, ToMe's `model.r`, cut to half a layer's tokens as ToMe cuts it) at the FLOPs of the ST-Merge row:
+    the encoder's, or those of `cost(schedule)` (e.g. the whole policy's)."""
     out = {"baseline": MergeSchedule()}
     for keep in keeps:
         for method in METHODS:
             out[f"{method} {keep:.0%}"] = method_schedule(method, grid, keep, layers, depth=size.depth)
-        target = vit_flops(size, grid, out[f"st-merge {keep:.0%}"])["total"]
-        r, own = constant_r_schedule(size, grid, target, tome_config())
+        st_merge = out[f"st-merge {keep:.0%}"]
+        target = vit_flops(size, grid, st_merge)["total"] if cost is None else cost(st_merge)
+        r, own = constant_r_schedule(size, grid, target, tome_config(), cost)
         out[f"tome, own schedule r={r} (FLOPs of st-merge {keep:.0%})"] = own
     return out
 

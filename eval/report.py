@@ -7,6 +7,8 @@ import math
 import pathlib
 import re
 
+from eval.dataset import atomic_write
+
 
 def markers(name: str) -> tuple[str, str]:
     return f"<!-- {name}:start -->", f"<!-- {name}:end -->"
@@ -19,14 +21,14 @@ def replace_block(path: pathlib.Path, name: str, text: str) -> None:
     pattern = re.compile(re.escape(start) + ".*?" + re.escape(end), re.S)
     if not pattern.search(content):
         raise ValueError(f"{path} has no {start} ... {end} block to replace")
-    path.write_text(pattern.sub(lambda _: f"{start}\n{text}{end}", content))
+    atomic_write(path, pattern.sub(lambda _: f"{start}\n{text}{end}", content).encode())
 
 
 def write_results(out: pathlib.Path, stem: str, result: dict, table: str, readme: pathlib.Path | None, name: str):
     """results/<stem>.json and .md; the README block `name` too when a README is given."""
     out.mkdir(parents=True, exist_ok=True)
-    (out / f"{stem}.json").write_text(json.dumps(result, indent=1))
-    (out / f"{stem}.md").write_text(table)
+    atomic_write(out / f"{stem}.json", json.dumps(result, indent=1).encode())  # a killed run leaves the old file
+    atomic_write(out / f"{stem}.md", table.encode())
     if readme is not None:
         replace_block(readme, name, table)
     print(table)

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 
 from stmerge_jax.schedule import MergeSchedule, Triple, keep_ratio_schedule, step_matches
 
@@ -147,10 +148,12 @@ def budget_schedule(size: ViTSize, grid: Triple, budget: float, config, layers) 
     return best
 
 
-def constant_r_schedule(size: ViTSize, grid: Triple, target_flops: float, config) -> tuple[int, MergeSchedule]:
+def constant_r_schedule(size: ViTSize, grid: Triple, target_flops: float, config,
+                        cost: Callable[[MergeSchedule], float] | None = None) -> tuple[int, MergeSchedule]:
     """ToMe's own schedule (its `model.r = r`): r in every layer, cut to half of a layer's tokens where it has
-    fewer than 2r (as ToMe's `bipartite_soft_matching` cuts it); the r whose encoder FLOPs (one example, as
-    `vit_flops`) come closest to `target_flops`. Returns (r, the schedule with each layer's actual r)."""
+    fewer than 2r (as ToMe's `bipartite_soft_matching` cuts it); the r whose FLOPs come closest to
+    `target_flops`: the encoder's (one example, as `vit_flops`), or `cost(schedule)`'s (e.g. a whole policy's).
+    Returns (r, the schedule with each layer's actual r)."""
     if isinstance(target_flops, bool) or not isinstance(target_flops, (int, float)) or not target_flops > 0:
         raise ValueError(f"target_flops must be a number > 0, got {target_flops!r}")
     n = math.prod(grid)
@@ -161,7 +164,7 @@ def constant_r_schedule(size: ViTSize, grid: Triple, target_flops: float, config
             removals.append(min(r, tokens // 2))
             tokens -= removals[-1]
         schedule = MergeSchedule.uniform(config, range(size.depth), removals)
-        gap = abs(vit_flops(size, grid, schedule)["total"] - target_flops)
+        gap = abs((vit_flops(size, grid, schedule)["total"] if cost is None else cost(schedule)) - target_flops)
         if best is None or gap < best[0]:
             best = (gap, r, schedule)
     return best[1], best[2]
