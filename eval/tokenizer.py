@@ -41,6 +41,7 @@ import numpy as np
 SPECIAL = ("<pad>", "<bos>", "state", "action")
 STATE_BINS = 256
 FIXED = (*SPECIAL, *(f"s{i}" for i in range(STATE_BINS)))
+BOS, STATE, ACTION = (FIXED.index(t) for t in ("<bos>", "state", "action"))
 _WORD = re.compile(r"[a-z0-9]+")
 SENTENCEPIECE_MODEL = pathlib.Path(__file__).resolve().parent / "assets" / "libero_prompts.model"
 SENTENCEPIECE_VOCAB = 512  # pieces, of which 256 are the byte fallback's and 1 is <unk>
@@ -85,10 +86,9 @@ class _PromptFormat:
             raise ValueError(f"state must be a finite 1-D vector, got shape {state.shape}")
         text = self.text_ids(prompt)
         if not self.discrete_state:
-            return [FIXED.index("<bos>"), *text, FIXED.index("action")]
+            return [BOS, *text, ACTION]
         bins = np.digitize(state, np.linspace(-1, 1, STATE_BINS + 1)[:-1]) - 1  # openpi's binning
-        return [FIXED.index("<bos>"), *text, FIXED.index("state"),
-                *(len(SPECIAL) + int(b) for b in np.clip(bins, 0, STATE_BINS - 1)), FIXED.index("action")]
+        return [BOS, *text, STATE, *(len(SPECIAL) + int(b) for b in np.clip(bins, 0, STATE_BINS - 1)), ACTION]
 
     def encode(self, prompts: Sequence[str], states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Prompts (B strings) and normalised states [B, S] -> token ids int32 [B, max_len], mask bool [B, max_len]."""

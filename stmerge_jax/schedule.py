@@ -413,7 +413,8 @@ def method_schedule(method: str, grid: Triple, keep: float, layers: Sequence[int
     config = method_config(method, grid)
     layers = list(layers)
     if depth is not None and config.bipartite and layers:
-        while _halving_shares(math.prod(grid), math.prod(grid) - max(1, round(keep * math.prod(grid))),
-                              len(layers)) is None and layers[-1] + 1 < depth:
+        n = math.prod(grid)
+        remove = n - max(1, round(keep * n))
+        while _most_removed(n, len(layers)) < remove and layers[-1] + 1 < depth:
             layers.append(layers[-1] + 1)
     return keep_ratio_schedule(grid, keep, config, layers)
