@@ -8,11 +8,14 @@ holding the traceback, and the connection stays open. `GET /healthz` answers OK.
 Where it does better than openpi's server: the policy is compiled (one warm-up call)
 before the port opens; inference runs in a worker thread, so pings and other clients are
 served meanwhile (requests are queued and run one at a time, each answered on its own
-connection); `infer_ms` is measured with the result on the host; a bad request gets an
-error frame and serving goes on.
+connection); `infer_ms` is measured with the result on the host; a bad request (including one
+holding NaN or infinity anywhere) gets an error frame and serving goes on.
 
-  python -m openpi_patch.serve --checkpoint runs/pi05_cpu --method st-merge --keep 0.3 --port 8000
-  python -m openpi_patch.serve --openpi-config pi05_libero --openpi-checkpoint <dir> --method st-merge --keep 0.5
+  stmerge-serve --checkpoint agents/ft128/policy --method st-merge --keep 0.3 --layers 0 1   # a shipped agent's policy
+  stmerge-serve --openpi-config pi05_libero --openpi-checkpoint <dir> --method st-merge --keep 0.5
+
+(`python -m openpi_patch.serve` is the same command.) A stmerge_jax checkpoint takes openpi's model inputs
+(images, masks, state, tokenized prompt), as a policy after openpi's input transforms.
 """
 
 from __future__ import annotations
@@ -58,6 +61,22 @@ def packb(obj) -> bytes:
 
 def unpackb(data: bytes):
     return msgpack.unpackb(data, object_hook=_unpack_hook)
+
+
+def check_finite(obj, path: str = "request") -> None:
+    """Raise ValueError naming the first field of a request (nested dicts, lists, arrays, numbers) that holds
+    NaN or infinity: a policy would answer it with actions as if it were valid."""
+    if isinstance(obj, dict):
+        for key, value in obj.items():
+            check_finite(value, f"{path}[{key!r}]")
+    elif isinstance(obj, (list, tuple)):
+        for i, value in enumerate(obj):
+            check_finite(value, f"{path}[{i}]")
+    elif isinstance(obj, (float, np.floating, np.ndarray)) and np.asarray(obj).dtype.kind in "fc":
+        bad = ~np.isfinite(np.asarray(obj))
+        if bad.any():
+            raise ValueError(f"{path} holds {int(bad.sum())} non-finite value(s) (NaN or infinity) of "
+                             f"{np.asarray(obj).size}: every number in a request must be finite")
 
 
 class PolicyServer:
@@ -118,6 +137,7 @@ class PolicyServer:
                 if isinstance(message, str):
                     raise ValueError("expected a binary msgpack frame with an observation dict, got a text frame")
                 obs = unpackb(message)
+                check_finite(obs)
                 action, infer_ms = await loop.run_in_executor(self._worker, self._infer, obs)
             except Exception:  # the client gets the traceback; the connection and the server go on
                 try:
@@ -177,18 +197,19 @@ def build_policy(args):
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(prog="stmerge-serve", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     source = parser.add_mutually_exclusive_group(required=True)
     source.add_argument("--checkpoint", help="stmerge_jax policy checkpoint (checkpoints.save_policy)")
     source.add_argument("--openpi-config", help="openpi training config name (needs openpi installed)")
     parser.add_argument("--openpi-checkpoint", help="openpi checkpoint directory, with --openpi-config")
-    parser.add_argument("--method", choices=["none", "tome", "st-merge"], default="st-merge")
+    parser.add_argument("--method", choices=["none", "tome", "st-merge"], default="st-merge",
+                        help="merging in SigLIP: none, ToMe as published, or ST-Merge (default)")
     parser.add_argument("--keep", type=float, default=0.5, help="share of each camera's tokens kept")
     parser.add_argument("--layers", type=int, nargs="+", default=[0, 1, 2], help="SigLIP layers that merge")
     parser.add_argument("--resolution", type=int, help="image size in px (default: the checkpoint's)")
     parser.add_argument("--num-steps", type=int, default=10, help="flow-matching steps (stmerge_jax policies)")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--host", default="0.0.0.0")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the flow-matching noise (a fresh key per call)")
+    parser.add_argument("--host", default="0.0.0.0", help="address to listen on (0.0.0.0: every interface)")
     parser.add_argument("--port", type=int, default=8000, help="0: any free port")
     args = parser.parse_args(argv)
     if args.openpi_config and not args.openpi_checkpoint:

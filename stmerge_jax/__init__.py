@@ -6,9 +6,10 @@ from stmerge_jax.merge import (
     init_state,
     max_merge,
     merge,
+    merged_rope,
     unmerge,
 )
-from stmerge_jax.positions import grid_coords, merged_rope, rope_2d
+from stmerge_jax.positions import grid_coords, rope_2d
 from stmerge_jax.schedule import (
     MergeConfig,
     MergeSchedule,

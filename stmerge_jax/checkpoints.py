@@ -8,10 +8,9 @@ what `save_params` writes. A policy checkpoint (`save_policy`) is a directory wi
 
 from __future__ import annotations
 
-import pathlib
-
 import dataclasses
 import json
+import pathlib
 
 import flax.traverse_util
 import jax

@@ -377,3 +377,50 @@ def _check_merge_args(x, keys, state, r, config, rng) -> None:
         raise ValueError("config.random_anchor=True needs a PRNG key: merge(..., rng=key)")
     if not config.random_anchor and rng is not None:
         raise ValueError("rng was given but config.random_anchor is False; it would be ignored")
+
+
+def merged_rope(
+    cos0: jax.Array, sin0: jax.Array, state: MergeState, eps: float = 1e-3
+) -> tuple[jax.Array, jax.Array]:
+    """RoPE of merged tokens: the size-weighted mean of their sources' (cos, sin), renormalised.
+
+    Each original token is one unit vector (cos, sin) per frequency pair; a merged
+    token gets the mean of its sources' vectors scaled back to unit length, i.e. the
+    circular mean of their rotation angles. Where the mean is shorter than `eps`
+    (sources spread over about a full period at that frequency, so the mean has no
+    reliable direction) the token keeps its root (anchor) patch's own (cos, sin).
+
+    Args:
+      cos0, sin0: (N0, F) or (B, N0, F) tables of the original tokens.
+      state: the merge state after any number of merges.
+      eps: minimum length of the mean vector, in (0, 1).
+    Returns:
+      cos, sin: float32 (B, N, F), unit norm pair by pair.
+    """
+    b, n0 = state.source.shape
+    n = state.size.shape[1]
+    cos0, sin0 = jnp.asarray(cos0), jnp.asarray(sin0)
+    if cos0.shape != sin0.shape:
+        raise ValueError(f"cos0 and sin0 must have the same shape, got {cos0.shape} and {sin0.shape}")
+    if not (jnp.issubdtype(cos0.dtype, jnp.floating) and jnp.issubdtype(sin0.dtype, jnp.floating)):
+        raise ValueError(f"cos0 and sin0 must be floating, got {cos0.dtype} and {sin0.dtype}")
+    if cos0.ndim == 2:
+        cos0, sin0 = cos0[None], sin0[None]
+    if cos0.ndim != 3 or cos0.shape[1] != n0 or cos0.shape[0] not in (1, b):
+        raise ValueError(f"cos0 must be (N0, F) or (B, N0, F) with B={b}, N0={n0}, got {cos0.shape}")
+    if not 0.0 < eps < 1.0:
+        raise ValueError(f"eps must be in (0, 1), got {eps}")
+    shape = (b, n0, cos0.shape[-1])
+    cos0 = jnp.broadcast_to(cos0.astype(jnp.float32), shape)
+    sin0 = jnp.broadcast_to(sin0.astype(jnp.float32), shape)
+
+    def one(c0, s0, source, size, root):
+        # Every original token has size 1, so the size-weighted mean is a plain segment mean.
+        c = jnp.zeros((n, shape[-1]), jnp.float32).at[source].add(c0) / size[:, None]
+        s = jnp.zeros((n, shape[-1]), jnp.float32).at[source].add(s0) / size[:, None]
+        norm = jnp.sqrt(c * c + s * s)
+        ok = norm > eps
+        safe = jnp.where(ok, norm, 1.0)
+        return jnp.where(ok, c / safe, c0[root]), jnp.where(ok, s / safe, s0[root])
+
+    return jax.vmap(one)(cos0, sin0, state.source, state.size, state.root)

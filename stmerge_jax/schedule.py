@@ -70,7 +70,7 @@ class MergeConfig:
         radius on all three axes.
       proportional_attention: the model adds log(size) to attention logits (ToMe).
       positional_correction: RoPE models average merged tokens' cos/sin
-        (`positions.merged_rope`); models without RoPE ignore it.
+        (`merge.merged_rope`); models without RoPE ignore it.
     """
 
     stride: Triple | None = (1, 2, 2)

@@ -1,6 +1,11 @@
 """Test set-up: XLA flags before jax is imported, deterministic hypothesis, compiled programs dropped per module."""
 
-import eval  # noqa: F401  (sets XLA_FLAGS before jax is imported)
+# isort: off
+from stmerge_eval import runtime
+
+runtime.configure()  # XLA's flag for MJX and headless OpenGL, before jax starts and mujoco is imported
+# isort: on
+
 import gc
 
 import jax

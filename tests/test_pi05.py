@@ -12,8 +12,9 @@ import pytest
 
 import stmerge_jax as sm
 from stmerge_jax import checkpoints
-from stmerge_jax.flops import ViTSize, vit_flops
+from stmerge_jax.flops import vit_flops
 from stmerge_jax.models import gemma, pi05
+from tests.openpi_fixtures import pi05_small
 
 FIXTURES = pathlib.Path(__file__).resolve().parent / "fixtures"
 WRIST = "right_wrist_0_rgb"
@@ -21,22 +22,7 @@ WRIST = "right_wrist_0_rgb"
 
 @pytest.fixture(scope="module")
 def fixture():
-    data = np.load(FIXTURES / "openpi_pi05_small.npz")
-    meta = json.loads((FIXTURES / "openpi_pi05_small.json").read_text())["config"]
-    params = flax.traverse_util.unflatten_dict(
-        {tuple(k.split("/")[1:]): data[k] for k in data.files if k.startswith("params/")})
-    v = meta["siglip"]
-    config = pi05.Pi05Config(
-        vision=ViTSize(v["width"], v["depth"], v["mlp_dim"], v["num_heads"], tuple(v["patch_size"])),
-        paligemma_variant=meta["paligemma_variant"], action_expert_variant=meta["action_expert_variant"],
-        action_dim=meta["action_dim"], action_horizon=meta["action_horizon"], max_token_len=meta["max_token_len"],
-        dtype=meta["dtype"], vocab_size=meta["vocab_size"])
-    obs = pi05.Observation(
-        images={k: data[f"obs/images/{k}"] for k in pi05.IMAGE_KEYS},
-        image_masks={k: data[f"obs/image_masks/{k}"] for k in pi05.IMAGE_KEYS},
-        state=data["obs/state"], tokenized_prompt=data["obs/tokenized_prompt"],
-        tokenized_prompt_mask=data["obs/tokenized_prompt_mask"])
-    return data, config, params, obs
+    return pi05_small()
 
 
 @pytest.fixture(scope="module")

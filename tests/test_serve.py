@@ -12,8 +12,8 @@ import jax
 import numpy as np
 import pytest
 
-from openpi_patch.policy import Pi05Policy
 from openpi_patch import serve
+from openpi_patch.policy import Pi05Policy
 from openpi_patch.serve import PolicyServer, packb, unpackb
 from stmerge_jax import checkpoints
 from stmerge_jax.flops import ViTSize
@@ -122,8 +122,13 @@ def test_bad_requests_get_an_error_frame_and_serving_goes_on(server, client_pyth
         client = wcp.WebsocketClientPolicy("127.0.0.1", PORT)
         good = load()["requests"][0]
         errors = []
+        nan_state = np.array(good["state"], np.float32)
+        nan_state[2] = np.nan
+        inf_image = {**good["image"]}
+        first = sorted(inf_image)[0]
+        inf_image[first] = np.full(np.shape(inf_image[first]), np.inf, np.float32)
         for bad in [{**good, "state": np.zeros(3, np.float32)}, {k: v for k, v in good.items() if k != "image"},
-                    {**good, "colour": np.zeros(1)}]:
+                    {**good, "colour": np.zeros(1)}, {**good, "state": nan_state}, {**good, "image": inf_image}]:
             try:
                 client.infer(bad)
             except RuntimeError as e:
@@ -138,10 +143,12 @@ def test_bad_requests_get_an_error_frame_and_serving_goes_on(server, client_pyth
         print(json.dumps({"errors": errors, "after": list(after), "raw_is_text": isinstance(reply, str),
                           "again": list(again)}))
         """, requests, [])
-    assert len(out["errors"]) == 3
+    assert len(out["errors"]) == 5
     assert "state must be (B, 8)" in out["errors"][0]
     assert "images must have keys" in out["errors"][1]
     assert "unknown request keys ['colour']" in out["errors"][2]
+    assert "request['state'] holds 1 non-finite value(s)" in out["errors"][3]
+    assert "request['image'][" in out["errors"][4] and "non-finite" in out["errors"][4]
     assert out["after"] == [4, 8] and out["raw_is_text"] and out["again"] == [4, 8]
 
 
@@ -171,6 +178,14 @@ def test_load_from_four_clients_loses_and_crosses_nothing(policy, server, client
         """, requests, expected)
     print("load test:", json.dumps(out))  # pytest -s shows the figures
     assert out["answered"] == 200 and out["matching"] == 200
+
+
+def test_check_finite_names_the_field():
+    serve.check_finite({"state": np.ones(3), "image": {"a": np.zeros((2, 2), np.uint8)}, "prompt": "hi", "n": 3})
+    with pytest.raises(ValueError, match=r"request\['image'\]\['a'\] holds 2 non-finite value\(s\) .* of 4"):
+        serve.check_finite({"image": {"a": np.array([[np.nan, 0], [np.inf, 1]])}})
+    with pytest.raises(ValueError, match=r"request\['x'\]\[1\] holds 1 non-finite"):
+        serve.check_finite({"x": [1.0, float("-inf")]})
 
 
 def test_wire_format_is_openpis():

@@ -53,7 +53,7 @@ VARIANTS = {
     "dummy": GemmaConfig(width=64, depth=4, mlp_dim=128, num_heads=8, num_kv_heads=1, head_dim=16),
     "gemma_300m": GemmaConfig(width=1024, depth=18, mlp_dim=4096, num_heads=8, num_kv_heads=1, head_dim=256),
     "gemma_2b": GemmaConfig(width=2048, depth=18, mlp_dim=16_384, num_heads=8, num_kv_heads=1, head_dim=256),
-    # A CPU-sized pair (eval.bench_pi05's stack): MQA with heads x head_dim = the LM's width and mlp
+    # A CPU-sized pair (stmerge_eval.bench.pi05's stack): MQA with heads x head_dim = the LM's width and mlp
     # 8x it, as gemma_2b; the expert at half the LM's width with mlp 4x, as gemma_300m.
     "cpu_lm": GemmaConfig(width=256, depth=4, mlp_dim=2048, num_heads=2, num_kv_heads=1, head_dim=128),
     "cpu_expert": GemmaConfig(width=128, depth=4, mlp_dim=512, num_heads=2, num_kv_heads=1, head_dim=128),

@@ -32,7 +32,7 @@ rotation (their content, not their position). The unit a merge moves is set by `
   - "token": single patches. The merger needs whole groups, so the encoder's tokens are unmerged onto
     the patch grid before it: the encoder saves compute, the language model receives every group.
 After a merge a token's rotary (cos, sin) are its sources' size-weighted mean renormalised per
-frequency pair when the step's config has `positional_correction` (`positions.merged_rope`), and its
+frequency pair when the step's config has `positional_correction` (`merge.merged_rope`), and its
 root (anchor) patch's otherwise (what merging a RoPE model naively gives); every later layer uses them.
 
 Attention is computed blockwise while no token is merged (each slice or window one block, as a
@@ -54,8 +54,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from stmerge_jax.merge import MergeState, init_state, merge, unmerge
-from stmerge_jax.positions import merged_rope, rope_2d
+from stmerge_jax.merge import MergeState, init_state, merge, merged_rope, unmerge
+from stmerge_jax.positions import rope_2d
 from stmerge_jax.schedule import MergeSchedule, Triple
 
 MERGE_UNITS = ("group", "token")

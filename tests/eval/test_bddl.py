@@ -1,8 +1,8 @@
-"""eval.bddl: every shipped LIBERO task file parses; malformed ones raise clear errors."""
+"""stmerge_eval.sim.bddl: every shipped LIBERO task file parses; malformed ones raise clear errors."""
 
 import pytest
 
-from eval import bddl
+from stmerge_eval.sim import bddl
 
 COUNTS = {"libero_spatial": 10, "libero_object": 10, "libero_goal": 10, "libero_10": 10, "libero_90": 90}
 

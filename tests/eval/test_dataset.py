@@ -1,11 +1,12 @@
-"""eval.dataset: round trip, batching, atomic writes, clear errors on corrupt or truncated files."""
+"""stmerge_eval.data.dataset: round trip, batching, atomic writes, clear errors on corrupt or truncated files."""
 
 import json
 
 import numpy as np
 import pytest
 
-from eval import dataset
+from stmerge_eval import files
+from stmerge_eval.data import dataset
 
 
 def _episode(n, seed, res=8):
@@ -93,12 +94,12 @@ def test_corrupt_and_truncated_files(tmp_path):
 
 def test_a_failed_write_leaves_the_old_file(tmp_path, monkeypatch):
     target = tmp_path / "f.bin"
-    dataset.atomic_write(target, b"old")
+    files.atomic_write(target, b"old")
 
     def broken_replace(src, dst):
         raise OSError("disk full")
 
-    monkeypatch.setattr(dataset.os, "replace", broken_replace)
+    monkeypatch.setattr(files.os, "replace", broken_replace)
     with pytest.raises(OSError, match="disk full"):
-        dataset.atomic_write(target, b"new")
+        files.atomic_write(target, b"new")
     assert target.read_bytes() == b"old" and [p.name for p in tmp_path.iterdir()] == ["f.bin"]

@@ -1,13 +1,13 @@
-"""eval.experts: the scripted experts solve a few seeds of one task per suite (the full success
-table over every task comes from `python -m eval.expert_success`, see the README); seeds make
+"""stmerge_eval.sim.experts: the scripted experts solve a few seeds of one task per suite (the full success
+table over every task comes from `stmerge-bench-experts`, see docs/scenes.md); seeds make
 episodes reproducible, whatever their batch companions."""
 
 import jax
 import numpy as np
 import pytest
 
-from eval import experts, scenes
-from eval.env import ROT_SCALE, Env
+from stmerge_eval.sim import experts, scenes
+from stmerge_eval.sim.env import ROT_SCALE, Env
 
 CASES = [("libero_spatial", "pick_up_the_black_bowl_on_the_cookie_box_and_place_it_on_the_plate"),
          ("libero_object", "pick_up_the_bbq_sauce_and_place_it_in_the_basket"),
@@ -50,7 +50,7 @@ def test_expert_solves_its_task(suite, name):
 
 def test_expert_keeps_hold_of_the_tallest_object():
     """The wine bottle (26 cm, lifted the highest): at 0.4 kg it crept down through the fingers and the
-    expert dropped it in each of these episodes of `eval.expert_success`."""
+    expert dropped it in each of these episodes of `stmerge_eval.bench.experts`."""
     env = Env(scenes.get_task("libero_goal", "put_the_wine_bottle_on_the_rack"))
     (_, final, _), = experts.run_episodes(env, [0, 1, 3], batch=3)
     assert np.asarray(final.success).all(), np.asarray(final.t)

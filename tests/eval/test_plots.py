@@ -1,11 +1,12 @@
-"""eval.plots: each picture from given inputs, at its size, as a figure and as a file."""
+"""stmerge_eval.report.plots: each picture from given inputs, at its size, as a figure and as a file."""
 
 import matplotlib.image
 import numpy as np
 import pytest
 from matplotlib.figure import Figure
 
-from eval import plots
+from stmerge_eval.report import plots
+from stmerge_eval.report.results import Row, Summary
 
 
 def _png_shape(path):
@@ -43,10 +44,11 @@ def test_curves_return_figures_and_write_files(tmp_path):
     plots.training_curve(rows, tmp_path / "loss.png")
     assert _png_shape(tmp_path / "loss.png") == (round(3.4 * 110), 6 * 110)
 
-    evaluated = [{"name": name, "resolution": res, "latency_ms": ms,
-                  "suites": {"all": {"rate": rate, "ci95": [max(rate - 0.1, 0), min(rate + 0.1, 1)]}}}
-                 for name, res, ms, rate in [("baseline", 32, 12.0, 0.3), ("st-merge 50%", 32, 10.0, 0.2),
-                                             ("baseline", 64, 20.0, 0.4), ("tome 25%", 64, 14.0, 0.1)]]
+    evaluated = [Row(name=name, trained="no merging", resolution=res, tokens_per_camera=16, schedule={}, gflops=1.0,
+                     latency_ms=ms, loop_ms_per_call=ms, calls=1, seconds=1.0, clipped_share=0.0, invalid_actions=0,
+                     tasks={}, suites={"all": Summary.of(successes, 10)})
+                 for name, res, ms, successes in [("baseline", 32, 12.0, 3), ("st-merge 50%", 32, 10.0, 2),
+                                                  ("baseline", 64, 20.0, 4), ("tome 25%", 64, 14.0, 1)]]
     plots.success_latency(evaluated, tmp_path / "s.png", title="success")
     assert _png_shape(tmp_path / "s.png") == (4 * 110, round(6.4 * 110))
 

@@ -1,11 +1,11 @@
-"""eval.render: shapes, dtype, resolution checks, and pixels that change where an object moved."""
+"""stmerge_eval.sim.render: shapes, dtype, resolution checks, and pixels that change where an object moved."""
 
 import jax
 import numpy as np
 import pytest
 
-from eval import render, scenes
-from eval.env import Env
+from stmerge_eval.sim import render, scenes
+from stmerge_eval.sim.env import Env
 
 
 @pytest.fixture(scope="module")

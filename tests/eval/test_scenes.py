@@ -1,4 +1,4 @@
-"""eval.scenes / eval.env / eval.predicates: every covered task builds and steps; predicates on
+"""stmerge_eval.sim.scenes / stmerge_eval.sim.env / stmerge_eval.sim.predicates: every covered task builds and steps; predicates on
 hand-placed states; actions are checked; the openpi observation convention."""
 
 import functools
@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from eval import bddl, scenes
-from eval.env import Env, check_actions, openpi_observation
+from stmerge_eval.sim import bddl, scenes
+from stmerge_eval.sim.env import Env, check_actions, openpi_observation
 
 GOAL_COVERED = ["push_the_plate_to_the_front_of_the_stove", "put_the_bowl_on_the_plate", "put_the_bowl_on_the_stove",
                 "put_the_bowl_on_top_of_the_cabinet", "put_the_cream_cheese_in_the_bowl",
@@ -171,11 +171,11 @@ def test_openpi_observation_convention(bowl_env):
         openpi_observation({"agentview": frames["agentview"], "wrist": frames["wrist"][:1]}, np.zeros((2, 8)), "x")
 
 
-def test_readme_lists_the_catalogue():
+def test_docs_list_the_catalogue():
     import pathlib
 
-    from eval import report
+    from stmerge_eval.report import files as report
 
     start, end = report.markers("scene_catalogue")
-    readme = (pathlib.Path(__file__).parents[2] / "README.md").read_text()
-    assert readme.split(start)[1].split(end)[0].strip() == scenes.catalogue_markdown().strip()
+    page = (pathlib.Path(__file__).parents[2] / "docs" / "scenes.md").read_text()
+    assert page.split(start)[1].split(end)[0].strip() == scenes.catalogue_markdown().strip()

@@ -5,19 +5,16 @@ import json
 import numpy as np
 import pytest
 
-from eval import (
-    bench_env,
-    bench_merge,
-    bench_pi05,
-    bench_siglip,
-    dataset,
-    demo,
-    demos,
-    expert_success,
-    render,
-    report,
-    scenes,
-)
+from stmerge_eval.bench import experts as expert_success
+from stmerge_eval.bench import merge as bench_merge
+from stmerge_eval.bench import pi05 as bench_pi05
+from stmerge_eval.bench import scenes as bench_env
+from stmerge_eval.bench import siglip as bench_siglip
+from stmerge_eval.cli import demo, demos
+from stmerge_eval.data import dataset
+from stmerge_eval.report import files as report
+from stmerge_eval.report import stats
+from stmerge_eval.sim import render, scenes
 
 
 def test_bench_merge_smoke(tmp_path):
@@ -45,14 +42,18 @@ def test_readme_blocks_are_replaced(tmp_path):
 
 def test_demo_writes_the_merge_maps(tmp_path, capsys):
     out = tmp_path / "maps.png"
-    demo.main(["--out", str(out)])
+    demo.main(["--out", str(out), "--results", str(tmp_path)])
+    assert len(json.loads((tmp_path / "demo.json").read_text())["rows"]) == 5
     assert out.stat().st_size > 10_000
     lines = capsys.readouterr().out.splitlines()
     rows = {line[:30].strip(): line[30:].split() for line in lines if line.startswith(("ToMe", "ST-Merge"))}
-    assert [int(v[0]) for v in rows.values()] == [128, 128, 64, 64]
+    assert [int(v[0]) for v in rows.values()] == [128, 128, 64, 64, 64]
     # ST-Merge keeps every merge local: its spread is below ToMe's at both budgets.
     assert float(rows["ST-Merge, keep 50%"][2]) < float(rows["ToMe, keep 50%"][2])
     assert float(rows["ST-Merge, keep 25% (1 step)"][2]) < float(rows["ToMe, keep 25% (2 steps)"][2])
+    # ... and at keep 25% its prior is what costs colour fidelity: the same queues without it beat ToMe's PSNR.
+    psnr = {name: float(v[1]) for name, v in rows.items()}
+    assert psnr["ST-Merge, keep 25% (1 step)"] < psnr["ToMe, keep 25% (2 steps)"] < psnr["ST-Merge, no prior, keep 25%"]
 
 
 def test_bench_siglip_smoke(tmp_path):
@@ -72,11 +73,12 @@ def test_bench_siglip_smoke(tmp_path):
             assert 0.0 < rows[(res, f"{method} 50%")]["cosine"] <= 1.0 + 1e-6
 
 
-def test_bench_siglip_rejects_bad_arguments():
+def test_bench_siglip_rejects_bad_arguments(capsys):
     with pytest.raises(ValueError, match="unknown variant"):
         bench_siglip.main(["--variant", "Q/14"])
-    with pytest.raises(SystemExit, match="--keeps must be fractions"):
+    with pytest.raises(SystemExit):
         bench_siglip.main(["--keeps", "1.5"])
+    assert "argument --keeps: must be a share of tokens kept in (0, 1], got '1.5'" in capsys.readouterr().err
     with pytest.raises(SystemExit, match="--fidelity-agent: .* is not an agent directory"):
         bench_siglip.main(["--smoke", "--fidelity-agent", "docs"])
     with pytest.raises(SystemExit, match="--layers: the fidelity agent's SigLIP .* has 4 layers"):
@@ -102,11 +104,15 @@ def test_bench_pi05_smoke(tmp_path):
     assert "full pi0.5 predicted" in (tmp_path / "bench_pi05_smoke.md").read_text()
 
 
-def test_bench_pi05_rejects_bad_arguments():
+def test_bench_pi05_rejects_bad_arguments(capsys):
     with pytest.raises(SystemExit, match="--layers must be SigLIP layers"):
         bench_pi05.main(["--layers", "40"])
-    with pytest.raises(SystemExit, match="--keeps must be fractions"):
+    with pytest.raises(SystemExit):
         bench_pi05.main(["--keeps", "0"])
+    assert "argument --keeps: must be a share of tokens kept in (0, 1], got '0'" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        bench_pi05.main(["--num-steps", "ten"])
+    assert "argument --num-steps: must be an integer >= 1, got 'ten'" in capsys.readouterr().err
 
 
 def test_demos_smoke_writes_a_loadable_dataset(tmp_path, capsys):
@@ -143,7 +149,7 @@ def test_expert_success_smoke(tmp_path):
     (row,) = result["rows"]
     assert row["episodes"] == 2 and row["successes"] == 2 and row["ci95"][0] > 0.1
     assert "| **spatial** | all 1 tasks | **2/2 (100.0%)** |" in (tmp_path / "expert_success_smoke.md").read_text()
-    assert report.wilson(0, 10)[0] == 0.0 and report.wilson(10, 10)[1] == 1.0
+    assert stats.wilson(0, 10)[0] == 0.0 and stats.wilson(10, 10)[1] == 1.0
 
 
 def test_bench_env_smoke(tmp_path):

@@ -1,12 +1,21 @@
-"""eval.tokenizer: words and SentencePiece, pi0.5's state bins, padding, clear errors, round trip."""
+"""stmerge_eval.data.tokenizer: words and SentencePiece, pi0.5's state bins, padding, clear errors, round trip."""
 
 import json
 
 import numpy as np
 import pytest
 
-from eval.tokenizer import (SENTENCEPIECE_MODEL, SENTENCEPIECE_VOCAB, STATE_BINS, SentencePieceTokenizer, Tokenizer,
-                            instructions, tokenizer_from_dict, train_sentencepiece, words)
+from stmerge_eval.data.tokenizer import (
+    SENTENCEPIECE_MODEL,
+    SENTENCEPIECE_VOCAB,
+    STATE_BINS,
+    SentencePieceTokenizer,
+    Tokenizer,
+    instructions,
+    tokenizer_from_dict,
+    train_sentencepiece,
+    words,
+)
 
 
 def test_encode_decode_and_state_bins():

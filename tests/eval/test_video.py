@@ -1,4 +1,4 @@
-"""eval.video_data, eval.answer_model and the eval.video commands, on the smoke size and synthetic episodes."""
+"""stmerge_eval.data.video_clips, stmerge_eval.policy.answer_model and the stmerge_eval.cli.video commands, on the smoke size and synthetic episodes."""
 
 import json
 import re
@@ -8,8 +8,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from eval import answer_model, dataset, render, scenes, video, video_data
-from eval.report import markers
+from stmerge_eval.cli import video
+from stmerge_eval.data import dataset
+from stmerge_eval.data import video_clips as video_data
+from stmerge_eval.policy import answer_model
+from stmerge_eval.report.files import markers
+from stmerge_eval.sim import render, scenes
 
 TASK = scenes.covered_tasks()[0]
 
@@ -154,7 +158,8 @@ def test_bad_command_lines_exit_with_a_message(demos, tmp_path, capsys):
          "--warmup must be in"),
         (["evaluate", "--model", str(tmp_path / "none"), "--data", str(tmp_path)], "does not exist"),
         (["evaluate", "--model", str(tmp_path), "--data", str(tmp_path)], "--model: .* \\(no model.json\\)"),
-        (["evaluate", "--model", str(tmp_path), "--data", str(tmp_path), "--keep", "1.5"], "--keep must be in"),
+        (["evaluate", "--model", str(tmp_path), "--data", str(tmp_path), "--keep", "1.5"],
+         "argument --keep: must be a share of tokens kept in \\(0, 1\\), got '1.5'"),
         (["tables", "--results", str(tmp_path / "none.json")], "does not exist"),
     ]:
         with pytest.raises(SystemExit) as e:

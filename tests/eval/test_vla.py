@@ -1,4 +1,4 @@
-"""eval.agent, eval.train, eval.closed_loop and the eval.vla commands, on the smoke model and tiny data."""
+"""stmerge_eval.policy.agent, stmerge_eval.policy.train, stmerge_eval.loops.closed_loop and the stmerge_eval.cli.vla commands, on the smoke model and tiny data."""
 
 import json
 import pathlib
@@ -8,11 +8,17 @@ import jax
 import numpy as np
 import pytest
 
-from eval import agent as agent_lib
-from eval import closed_loop, dataset, report, scenes, train, vla
-from eval.env import Env
-from eval.render import Renderer
-from eval.report import markers
+from stmerge_eval import presets
+from stmerge_eval.cli import vla
+from stmerge_eval.data import dataset
+from stmerge_eval.loops import closed_loop
+from stmerge_eval.policy import agent as agent_lib
+from stmerge_eval.policy import train
+from stmerge_eval.report import results, stats, tables
+from stmerge_eval.report.files import markers
+from stmerge_eval.sim import scenes
+from stmerge_eval.sim.env import Env
+from stmerge_eval.sim.render import Renderer
 
 TASK = scenes.covered_tasks()[0]
 RES = 32
@@ -42,7 +48,7 @@ def data(tmp_path_factory):
 
 
 def _fresh(data):
-    return train.new_agent(vla.MODELS["smoke"], data, vla.PROMPT_TOKENS["smoke"], seed=0)
+    return train.new_agent(presets.MODELS["smoke"], data, presets.PROMPT_TOKENS["smoke"], seed=0)
 
 
 CONFIG = train.TrainConfig(steps=6, batch_size=4, peak_lr=1e-3, warmup_steps=1, checkpoint_every=2, log_every=1)
@@ -146,7 +152,7 @@ def test_evaluation_seed_ranges_are_disjoint_and_clear_of_the_demonstrations():
     assert validation[0] == 100_000 and test[0] == 200_000 and not set(validation) & set(test)
     assert min(validation + test) >= closed_loop.SPLIT_SIZE  # demonstrations use seeds 0, 1, 2, ...
     last = closed_loop.split_seeds("validation", closed_loop.SPLIT_SIZE)[-1]
-    assert last < closed_loop.SPLITS["test"]
+    assert last < presets.SPLITS["test"]
     with pytest.raises(ValueError, match="unknown split 'train'"):
         closed_loop.split_seeds("train", 5)
     with pytest.raises(ValueError, match="episodes must be an int in \\[1, 100000\\]"):
@@ -215,7 +221,9 @@ def test_commands_train_evaluate_and_tables(data, tmp_path, capsys):
     assert [r["tokens_per_camera"] for r in result["rows"]] == [16, 4, 4, 4, 4]
     assert result["rows"][-1]["trained"] == "st-merge 25%"
     md = (tmp_path / "res" / "vla_smoke.md").read_text()
-    assert vla.tables(result) in md and vla.tables(result) in readme.read_text()
+    record = results.ClosedLoopResults.from_dict(result)
+    assert tables.tables(record) in md and tables.tables(record) in readme.read_text()
+    assert results.ClosedLoopResults.read(tmp_path / "res" / "vla_smoke.json") == record  # the file is the record
     assert "| 32 | 4 | st-merge 25% | no merging |" in md and "+ queue partitioning" in md
     # the tables come from the results file: regenerated from it alone, they are the same
     assert vla.main(["tables", "--results", str(tmp_path / "res" / "vla_smoke.json"), "--stem", "again",
@@ -230,16 +238,17 @@ def test_commands_train_evaluate_and_tables(data, tmp_path, capsys):
     assert vla.main(["tables", "--results", str(tmp_path / "part0.json"), str(tmp_path / "part1.json"), "--stem",
                      "parts", "--out", str(tmp_path / "res")]) == 0
     assert (tmp_path / "res" / "parts.md").read_text() == md
+    parts_of = results.ClosedLoopResults.from_dict
     with pytest.raises(ValueError, match="different settings: \\['episodes'\\]"):
-        vla.combine([parts[0], {**parts[1], "episodes": 3}])
-    assert result["split"] == "validation" and result["first_seed"] == closed_loop.SPLITS["validation"]
+        results.combine([parts_of(parts[0]), parts_of({**parts[1], "episodes": 3})])
+    assert result["split"] == "validation" and result["first_seed"] == presets.SPLITS["validation"]
     with pytest.raises(ValueError, match="different settings: \\['split'\\]"):
-        vla.combine([parts[0], {**parts[1], "split": "test"}])
+        results.combine([parts_of(parts[0]), parts_of({**parts[1], "split": "test"})])
     (tmp_path / "other.json").write_text(json.dumps({**parts[1], "episodes": 3}))
     with pytest.raises(SystemExit, match="--results: results 0 and 1 were evaluated with different settings"):
         vla.main(["tables", "--results", str(tmp_path / "part0.json"), str(tmp_path / "other.json")])
     with pytest.raises(ValueError, match="more than one results file: \\[\\('baseline', 32\\)\\]"):
-        vla.combine([parts[0], result])
+        results.combine([parts_of(parts[0]), record])
     (tmp_path / "notes.json").write_text(json.dumps({"rows": []}))
     with pytest.raises(SystemExit, match="notes.json is not an evaluate results file: it lacks \\['suites'"):
         vla.main(["tables", "--results", str(tmp_path / "part0.json"), str(tmp_path / "notes.json")])
@@ -250,17 +259,19 @@ def test_commands_train_evaluate_and_tables(data, tmp_path, capsys):
 
 def test_tuner_table_gives_each_schedule_its_speed_up_over_the_baseline():
     def row(name, steps, tokens, ms, successes):
-        return {"name": name, "steps": steps, "tokens_per_camera": tokens, "encoder_flops": 1 - 0.1 * len(steps),
-                "fidelity": 1 - 0.01 * len(steps), "action_error": 0.1 * len(steps), "latency_ms": ms,
-                "suites": {"all": {"successes": successes, "episodes": 10, "rate": successes / 10,
-                                   "ci95": list(report.wilson(successes, 10))}}}
+        base = results.Row(name=name, trained="no merging", resolution=128, tokens_per_camera=tokens, schedule={},
+                           gflops=1.0, latency_ms=ms, loop_ms_per_call=ms, calls=1, seconds=1.0, clipped_share=0.0,
+                           invalid_actions=0, tasks={}, suites={"all": results.Summary.of(successes, 10)})
+        return results.TunerRow.extend(base, steps=steps, encoder_flops=1 - 0.1 * len(steps),
+                                       fidelity=1 - 0.01 * len(steps), action_error=0.1 * len(steps))
 
-    rows = [row("baseline", [], 256, 40.0, 5), row("tuned", [[0, 100], [2, 20]], 136, 20.0, 2)]
-    lines = vla.tuner_table({"rows": rows}).splitlines()
+    rows = [row("baseline", (), 256, 40.0, 5), row("tuned", ((0, 100), (2, 20)), 136, 20.0, 2)]
+    assert rows[1].success.ci95 == stats.wilson(2, 10)
+    lines = tables.tuner_table(rows).splitlines()
     assert len(lines) == 4 and lines[2].startswith("| baseline | - | 256 | 1.00 | 1.000 | 0.000 | 5/10, 50.0% (")
     assert lines[3] == "| tuned | 0: 100, 2: 20 | 136 | 0.80 | 0.980 | 0.200 | 2/10, 20.0% (6%-51%) | 20.0 | 2.00x |"
     with pytest.raises(ValueError, match="need a 'baseline' row"):
-        vla.tuner_table({"rows": rows[1:]})
+        tables.tuner_table(rows[1:])
 
 
 def test_evaluation_is_independent_of_batch_companions(data, tmp_path):
@@ -296,7 +307,7 @@ def test_bad_command_lines_exit_with_a_message(data, tmp_path, capsys):
         (["train", "--data", str(data.root), "--out", str(tmp_path / "r"), "--shift", "0.5"],
          "--shift must be in \\[0, 0.5\\), got 0.5"),
         (["train", "--data", str(data.root), "--out", str(tmp_path / "r"), "--noise-samples", "0"],
-         "--noise-samples must be >= 1, got 0"),
+         "argument --noise-samples: must be an integer >= 1, got '0'"),
         (["evaluate", "--agents", str(tmp_path)], "--agents .* is not an agent directory"),
         (["client", "--agent", str(tmp_path)], "--agent .* is not an agent directory"),
         (["client", "--agent", str(tmp_path), "--keep", "0.5"], "go together"),

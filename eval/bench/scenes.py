@@ -1,0 +1,101 @@
+"""Benchmark: simulation and rendering throughput of the MJX scenes on this machine.
+
+Environment steps per second (one step = one 20 Hz control step = 10 physics steps, the jitted,
+vmapped `Env.step` with the scripted expert's actions) at each batch size, and rendered frames
+per second (one frame = one camera image, `stmerge_eval.sim.render`, EGL) at each resolution, for a
+libero_spatial and a libero_object scene.
+
+  stmerge-bench-scenes                       # batch 1, 8, 64; 128, 224, 512 px (~5 min)
+  stmerge-bench-scenes --readme docs/scenes.md   # refresh the docs table
+  stmerge-bench-scenes --smoke               # tiny, for CI
+"""
+
+from __future__ import annotations
+
+# isort: off
+from stmerge_eval import runtime
+
+runtime.configure()  # an entry point: XLA's flag and headless OpenGL before jax starts or mujoco is imported
+# isort: on
+
+import argparse
+import pathlib
+import time
+
+import jax
+
+from stmerge_eval.arguments import positive_int
+from stmerge_eval.report.files import write_results
+from stmerge_eval.report.timing import machine_info
+from stmerge_eval.sim import experts, render, scenes
+from stmerge_eval.sim.env import Env
+
+TASKS = (("libero_spatial", "0"), ("libero_object", "0"))
+
+
+def step_rate(env: Env, batch: int, steps: int) -> float:
+    """Control steps per second summed over the batch, the expert acting (compile excluded)."""
+    expert = experts.Expert(env)
+    state = env.reset_seed(0, batch)
+    keys = jax.random.split(jax.random.key(0), batch)
+    carry = expert.init(state, keys)
+    act = jax.jit(expert.__call__)
+    carry, actions, _ = act(carry, state, keys)
+    jax.block_until_ready(env.step(state, actions))
+    start = time.perf_counter()
+    for i in range(steps):
+        carry, actions, _ = act(carry, state, jax.vmap(jax.random.fold_in, (0, None))(keys, i))
+        state = env.step(state, actions)
+    jax.block_until_ready(state)
+    return batch * steps / (time.perf_counter() - start)
+
+
+def frame_rate(env: Env, resolution: int, batch: int) -> float:
+    """Camera images per second for a batch of states (both cameras)."""
+    state = jax.device_get(env.reset_seed(0, batch))
+    with render.Renderer(env.mj_model, resolution) as renderer:
+        renderer.render_state(state)
+        start = time.perf_counter()
+        renderer.render_state(state)
+        return batch * len(render.CAMERAS) / (time.perf_counter() - start)
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(prog="stmerge-bench-scenes", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--batches", type=positive_int, nargs="+", default=[1, 8, 64])
+    p.add_argument("--resolutions", type=int, nargs="+", default=[128, 224, 512])
+    p.add_argument("--steps", type=positive_int, default=40, help="timed control steps per batch size")
+    p.add_argument("--out", default="results")
+    p.add_argument("--readme", default=None, help="markdown page whose bench_env block to refresh (docs/scenes.md)")
+    p.add_argument("--smoke", action="store_true", help="batch 2, 64 px, 3 steps, one scene")
+    args = p.parse_args(argv)
+    tasks = TASKS
+    if args.smoke:
+        args.batches, args.resolutions, args.steps, tasks = [2], [64], 3, TASKS[:1]
+    bad = [r for r in args.resolutions if not render.MIN_RESOLUTION <= r <= render.MAX_RESOLUTION]
+    if bad:
+        p.error(f"--resolutions must lie in [{render.MIN_RESOLUTION}, {render.MAX_RESOLUTION}], got {bad}")
+    rows = []
+    for suite, index in tasks:
+        env = Env(scenes.get_task(suite, index))
+        row = {"suite": suite, "task": env.task.name, "steps_per_s": {}, "frames_per_s": {}}
+        for batch in args.batches:
+            row["steps_per_s"][batch] = step_rate(env, batch, args.steps)
+        for res in args.resolutions:
+            row["frames_per_s"][res] = {b: frame_rate(env, res, b) for b in args.batches}
+        rows.append(row)
+    lines = ["| scene | batch | env-steps/s | " + " | ".join(f"frames/s at {r} px" for r in args.resolutions) + " |",
+             "|---" * (3 + len(args.resolutions)) + "|"]
+    for row in rows:
+        for b in args.batches:
+            lines.append(f"| {row['suite']} | {b} | {row['steps_per_s'][b]:.0f} | "
+                         + " | ".join(f"{row['frames_per_s'][r][b]:.0f}" for r in args.resolutions) + " |")
+    table = "\n".join(lines) + "\n"
+    result = {"rows": rows, "machine": machine_info(), "args": {k: v for k, v in vars(args).items()}}
+    write_results(pathlib.Path(args.out), "bench_env_smoke" if args.smoke else "bench_env", result, table,
+                  pathlib.Path(args.readme) if args.readme else None, "bench_env")
+    return result
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,177 @@
+"""Benchmark: SigLIP encoder latency and fidelity with ToMe and ST-Merge, 224 to 1024 px.
+
+In one process and one run, per resolution: the encoder on a batch of three camera
+views (as pi0.5 feeds it) without merging, and with ToMe and ST-Merge schedules that
+keep 50%, 30% and 10% of the tokens (removed in the first layers, as the paper merges
+in shallow layers). For each: latency per batch, speed-up over the baseline, the
+speed-up the FLOPs model predicts, and measured / predicted. Fidelity is measured
+apart, with a trained encoder: the SigLIP of the shipped 128-px agent (`agents/ft128`,
+8-px patches, its position embedding resampled) on structured tabletop images drawn at
+the same patch grid as the benchmark's resolution (the same schedules): the mean cosine
+similarity between the merged encoder's tokens, unmerged to the patch grid, and the
+baseline's tokens. The timed encoder has random weights: latency does not depend on them.
+
+  stmerge-bench-siglip                          # B/14 at 224, 512, 1024 px (~10 min)
+  stmerge-bench-siglip --variant So400m/14 --resolutions 224 512
+  stmerge-bench-siglip --smoke                  # tiny, for CI
+  stmerge-bench-siglip --readme docs/models.md   # refresh the docs table
+  stmerge-bench-siglip --variant So400m/14 --resolutions 224 512 --readme docs/models.md --block bench_siglip_so400m
+"""
+
+from __future__ import annotations
+
+# isort: off
+from stmerge_eval import runtime
+
+runtime.configure()  # an entry point: XLA's flag and headless OpenGL before jax starts or mujoco is imported
+# isort: on
+
+import os
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+from stmerge_eval.arguments import positive_int
+from stmerge_eval.bench.options import check_schedule_arguments, schedule_parser
+from stmerge_eval.data.tabletop import tabletop
+from stmerge_eval.policy.agent import load_agent
+from stmerge_eval.report.files import write_results
+from stmerge_eval.report.timing import machine_info, time_call
+from stmerge_jax.flops import ViTSize, constant_r_schedule, vit_flops
+from stmerge_jax.models import siglip
+from stmerge_jax.schedule import METHODS, MergeSchedule, method_schedule, tome_config
+from stmerge_jax.tuner import fidelity as fidelity_score
+
+ROOT = pathlib.Path(__file__).resolve().parents[2]  # the repository (an editable install)
+FIDELITY_AGENT = ROOT / "agents" / "ft128"
+
+
+def methods(size: ViTSize, grid, keeps, layers, cost=None) -> dict[str, MergeSchedule]:
+    """name -> schedule: the baseline, then at each keep ratio ToMe and ST-Merge keeping it after `layers` (ToMe,
+    which removes at most half a layer, in the layers after them as it needs), and ToMe with its own schedule (r in
+    every layer, ToMe's `model.r`, cut to half a layer's tokens as ToMe cuts it) at the FLOPs of the ST-Merge row:
+    the encoder's, or those of `cost(schedule)` (e.g. the whole policy's)."""
+    out = {"baseline": MergeSchedule()}
+    for keep in keeps:
+        for method in METHODS:
+            out[f"{method} {keep:.0%}"] = method_schedule(method, grid, keep, layers, depth=size.depth)
+        st_merge = out[f"st-merge {keep:.0%}"]
+        target = vit_flops(size, grid, st_merge)["total"] if cost is None else cost(st_merge)
+        r, own = constant_r_schedule(size, grid, target, tome_config(), cost)
+        out[f"tome, own schedule r={r} (FLOPs of st-merge {keep:.0%})"] = own
+    return out
+
+
+def views(resolution: int, count: int) -> np.ndarray:
+    """(1, count, res, res, 3) structured images in [-1, 1]: tabletops seen from different seeds."""
+    return np.stack([tabletop(resolution, seed=v) * 2 - 1 for v in range(count)])[None].astype(np.float32)
+
+
+def random_params(model, shape, seed=0):
+    """Parameters of the right tree without running `init` (a forward pass at full size)."""
+    tree = jax.eval_shape(model.init, jax.random.key(seed), jax.ShapeDtypeStruct(shape, jnp.float32))["params"]
+    leaves, treedef = jax.tree.flatten(tree)
+    keys = jax.random.split(jax.random.key(seed), len(leaves))
+    return treedef.unflatten([0.02 * jax.random.normal(k, leaf.shape, leaf.dtype) for k, leaf in zip(keys, leaves)])
+
+
+def fidelity(agent, grid, schedules: dict, count: int) -> dict[str, float | None]:
+    """Mean cosine similarity of unmerged merged tokens with the baseline's, through `agent`'s trained
+    SigLIP on `count` tabletop images of the patch grid `grid` (1, h, w); None for a schedule that merges in
+    a layer the agent's SigLIP does not have."""
+    patch = agent.policy.config.vision_size.patch
+    if patch[0] != patch[1] or grid[1] != grid[2]:
+        raise ValueError(f"fidelity needs square patches and a square grid, got patch {patch}, grid {grid}")
+    side = grid[1] * patch[0]
+    images = views(side, count)[0]
+    vision = agent.params["PaliGemma"]["img"]
+
+    def encode(schedule):
+        module = agent.with_config(schedule=schedule, resolution=(side, side)).policy.img
+        tokens, aux = jax.jit(module.apply)({"params": vision}, images)
+        return tokens, aux["merge_state"]
+
+    score, depth = fidelity_score(encode), agent.policy.config.vision_size.depth
+    return {name: score(schedule) if all(s.layer < depth for s in schedule.steps) else None
+            for name, schedule in schedules.items()}
+
+
+def run(variant: str, resolutions, keeps, layers, count: int, repeats: int, agent, agent_name: str) -> dict:
+    """Timing rows of `variant` (random weights) with fidelity scored through `agent`'s SigLIP."""
+    rows = []
+    for resolution in tqdm(resolutions, desc="bench_siglip", unit="res"):
+        probe = siglip.Module(variant=variant, pool_type="none", scan=True)
+        grid = probe.grid((1, count, resolution, resolution, 3))
+        images = jnp.asarray(views(resolution, count))
+        schedules = methods(probe.size, grid, keeps, layers)
+        params = random_params(probe, images.shape)
+        scores = fidelity(agent, grid, schedules, count)
+        base_ms = base_flops = None
+        for name, schedule in tqdm(schedules.items(), desc=f"{resolution}px", unit="method", leave=False):
+            model = siglip.Module(variant=variant, pool_type="none", scan=True, schedule=schedule)
+            ms = time_call(jax.jit(lambda p, x, model=model: model.apply({"params": p}, x)[0]), params, images,
+                           repeats=repeats)
+            flops = count * vit_flops(model.size, grid, schedule)["total"]
+            base_ms, base_flops = (ms, flops) if base_ms is None else (base_ms, base_flops)
+            tokens = schedule.plan(grid, model.depth)[-1][1]
+            rows.append({
+                "resolution": resolution, "method": name, "tokens_per_view": tokens, "ms": ms,
+                "speedup": base_ms / ms, "predicted_speedup": base_flops / flops,
+                "measured_over_predicted": (base_ms / ms) / (base_flops / flops), "gflops": flops / 1e9,
+                "cosine": scores[name], "schedule": [(s.layer, s.r, s.config.stride) for s in schedule.steps],
+            })
+    return {"variant": variant, "views": count, "layers": list(layers), "repeats": repeats,
+            "fidelity_agent": agent_name,
+            "machine": machine_info(), "rows": rows}
+
+
+def markdown(result: dict) -> str:
+    lines = ["| px | method | tokens/view | ms per 3 views | speed-up | predicted (FLOPs) | measured/predicted "
+             "| cosine to baseline |", "|---|---|---|---|---|---|---|---|"]
+    for r in result["rows"]:
+        lines.append(f"| {r['resolution']} | {r['method']} | {r['tokens_per_view']} | {r['ms']:.0f} | "
+                     f"{r['speedup']:.2f}x | {r['predicted_speedup']:.2f}x | {r['measured_over_predicted']:.2f} | "
+                     f"{'-' if r['cosine'] is None else format(r['cosine'], '.3f')} |")
+    m = result["machine"]
+    lines += ["", f"{result['variant']}, {result['views']} views per batch, float32, merges in layers "
+              f"{result['layers']}; median of {result['repeats']} calls after one compile call; jax {m['jax']} on "
+              f"{m['backend']} ({m['cpu']}), {m['date']}. Cosine: the trained SigLIP of "
+              f"`{result['fidelity_agent']}` (position embedding resampled) on tabletop images at the same patch grid, "
+              "merged tokens unmerged to the patch grid (-: the schedule merges in a layer that encoder lacks); the timed "
+              "encoder has random weights. ToMe's own schedule: r in every layer, cut to half a layer's tokens where it has "
+              "fewer than 2r, as ToMe does."]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> None:
+    parser = schedule_parser("stmerge-bench-siglip", __doc__, keeps=[0.5, 0.3, 0.1])
+    parser.add_argument("--variant", default="B/14", help="ViT variant, e.g. B/14, So400m/14 (default B/14)")
+    parser.add_argument("--views", type=positive_int, default=3)
+    parser.add_argument("--block", default="bench_siglip", help="name of the docs page's block (default bench_siglip)")
+    parser.add_argument("--fidelity-agent", default=FIDELITY_AGENT, type=pathlib.Path,
+                        help="agent directory whose trained SigLIP scores fidelity (default agents/ft128)")
+    args = parser.parse_args(argv)
+    if args.smoke:
+        # mu/14 has one layer, and ToMe's split removes at most half of a layer's tokens
+        args.variant, args.resolutions, args.keeps, args.layers, args.repeats = "mu/14", [112, 224], [0.75, 0.5], [0], 1
+    size = siglip.Module(variant=args.variant).size  # a clear error for an unknown variant before any compute
+    check_schedule_arguments(args, size.depth, size.patch[0])
+    try:
+        agent = load_agent(args.fidelity_agent)
+    except (ValueError, OSError) as e:
+        raise SystemExit(f"--fidelity-agent: {e}") from None
+    depth = agent.policy.config.vision_size.depth
+    if max(args.layers) >= depth:
+        raise SystemExit(f"--layers: the fidelity agent's SigLIP ({args.fidelity_agent}) has {depth} layers, "
+                         f"so merge layers must be < {depth}; got {args.layers}")
+    result = run(args.variant, args.resolutions, args.keeps, args.layers, args.views, args.repeats, agent,
+                 os.path.relpath(args.fidelity_agent, ROOT))
+    stem = "bench_siglip_smoke" if args.smoke else args.block
+    write_results(args.out, stem, result, markdown(result), args.readme, args.block)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,72 @@
+"""Expert demonstrations for the covered tasks, written as a dataset (`stmerge_eval.data.demos`).
+
+    stmerge-demos --suite libero_spatial --episodes 50 --resolution 128 --out data/demos
+
+Episodes run batched and jitted (`--batch` at a time), each from its own seed (the task's name
+and the episode number), and are rendered afterwards from their recorded positions. Running the
+command again on the same folder adds only the episodes that are missing. `--smoke`: one task,
+two episodes at 64 px.
+
+    stmerge-demos --rerender data/demos32 --resolution 128 --out data/demos128
+
+draws the same episodes again at another resolution from their recorded positions (no simulation).
+"""
+
+from __future__ import annotations
+
+# isort: off
+from stmerge_eval import runtime
+
+runtime.configure()  # an entry point: XLA's flag and headless OpenGL before jax starts or mujoco is imported
+# isort: on
+
+import argparse
+import sys
+
+from stmerge_eval.arguments import positive_int
+from stmerge_eval.data import dataset, demos
+from stmerge_eval.sim import render, scenes
+from stmerge_eval.sim.env import CONTROL_HZ
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="stmerge-demos", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--suite", choices=scenes.COVERED_SUITES, default="libero_spatial")
+    p.add_argument("--tasks", nargs="*", default=None, help="task names or indices in the suite (default: all covered)")
+    p.add_argument("--episodes", type=positive_int, default=50, help="episodes per task")
+    p.add_argument("--resolution", type=int, default=128, help="camera resolution in px")
+    p.add_argument("--batch", type=positive_int, default=16, help="episodes simulated at once")
+    p.add_argument("--noise", type=float, default=0.1, help="std of the expert's action noise")
+    p.add_argument("--out", default="data/demos", help="dataset folder (created, or extended)")
+    p.add_argument("--smoke", action="store_true", help="one task, two episodes at 64 px")
+    p.add_argument("--rerender", help="dataset folder whose episodes to draw again at --resolution")
+    args = p.parse_args(argv)
+    if args.smoke:
+        args.tasks, args.episodes, args.resolution, args.batch = ["0"], 2, 64, 2
+    if not render.MIN_RESOLUTION <= args.resolution <= render.MAX_RESOLUTION:
+        p.error(f"--resolution must be in [{render.MIN_RESOLUTION}, {render.MAX_RESOLUTION}], got {args.resolution}")
+    try:
+        args.task_list = [scenes.get_task(args.suite, t) for t in args.tasks] if args.tasks else \
+            [t for t in scenes.covered_tasks() if t.suite == args.suite]
+    except ValueError as e:
+        p.error(str(e))
+    return args
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    writer = dataset.DatasetWriter(args.out, args.resolution, render.CAMERAS, CONTROL_HZ)
+    if args.rerender:
+        added = demos.rerender(dataset.Dataset(args.rerender, successful_only=False), writer)
+        print(f"dataset: {args.out} ({added} episodes added, {len(writer.meta['episodes'])} in all)")
+        return 0
+    successes = demos.record(args.task_list, args.episodes, writer, args.batch, args.noise, desc=f"{args.suite} demos")
+    for name, s in successes.items():
+        print(f"{name}: {sum(s)}/{len(s)} successful")
+    print(f"dataset: {args.out} ({len(writer.meta['episodes'])} episodes)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,361 @@
+"""Train pi0.5-style agents on the scenes' demonstrations and evaluate them closed-loop, with and without merging.
+
+    stmerge-vla train --data data/demos32 --out runs/base32                      # from scratch
+    stmerge-vla train --data data/demos128 --init runs/base32/agent --out runs/ft128 --steps 600
+    stmerge-vla train ... --method st-merge --keep 0.1                            # fine-tune with merging on
+    stmerge-vla evaluate --agents runs/base32/agent runs/ft64/agent runs/ft128/agent --readme docs/closed_loop.md
+    stmerge-vla tables --results results/vla.json --readme docs/closed_loop.md           # tables from a results file
+    stmerge-vla tables --results results/vla32.json results/vla64.json ...       # runs split by resolution
+    stmerge-vla train --smoke ... ; stmerge-vla evaluate --smoke ...     # tiny, for CI
+
+Model sizes, ladders and merge layers: `stmerge_eval.presets`.
+"""
+
+from __future__ import annotations
+
+# isort: off
+from stmerge_eval import runtime
+
+runtime.configure()  # an entry point: XLA's flag and headless OpenGL before jax starts or mujoco is imported
+# isort: on
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import os
+import pathlib
+import sys
+import time
+
+from tqdm import tqdm
+
+from stmerge_eval.arguments import keep_ratio, nonnegative_int, positive_float, positive_int
+from stmerge_eval.data.dataset import Dataset, DatasetError
+from stmerge_eval.files import atomic_write
+from stmerge_eval.loops import closed_loop
+from stmerge_eval.loops.client import run_client
+from stmerge_eval.policy import agent as agent_lib
+from stmerge_eval.policy import train as train_lib
+from stmerge_eval.presets import DEFAULT_KEEP, MERGE_LAYERS, MODELS, PROMPT_TOKENS, REPLAN_STEPS, SPLITS, merge_schedule
+from stmerge_eval.report import plots
+from stmerge_eval.report.files import replace_block
+from stmerge_eval.report.results import ClosedLoopResults, combine
+from stmerge_eval.report.tables import client_table, describe_schedule, tables, task_table
+from stmerge_eval.report.timing import machine_info
+from stmerge_eval.sim import scenes
+from stmerge_jax.schedule import METHODS, MergeSchedule, keep_ratio_schedule, method_config
+
+
+# -- train -------------------------------------------------------------------------------------------------------
+def train_command(args: argparse.Namespace) -> int:
+    try:
+        data = Dataset(args.data)
+    except DatasetError as e:
+        raise SystemExit(f"--data: {e}")
+    config = train_lib.TrainConfig(steps=args.steps, batch_size=args.batch_size, peak_lr=args.lr,
+                                   warmup_steps=args.warmup, decay_lr=args.lr * 0.05,
+                                   noise_samples=args.noise_samples, shift=args.shift, seed=args.seed,
+                                   checkpoint_every=args.checkpoint_every, log_every=args.log_every)
+    res = data.resolution
+    if args.init:
+        agent = agent_lib.load_agent(args.init, resolution=(res, res))
+    else:
+        model = args.model or "cpu"
+        agent = train_lib.new_agent(MODELS[model], data, PROMPT_TOKENS[model], seed=args.seed,
+                                    discrete_state=args.state_tokens)
+    if args.method:
+        agent = agent.with_config(schedule=merge_schedule(args.method, args.keep, agent.policy.config))
+    print(f"training {args.out}: {len(data)} episodes at {res} px, {agent.policy.config.tokens_per_camera} tokens "
+          "per camera, "
+          f"{config.steps} steps of {config.batch_size}")
+    train_lib.train(agent, data, config, args.out, init=os.path.normpath(args.init) if args.init else None,
+                    snapshot_every=args.snapshot_every)
+    print(f"agent: {pathlib.Path(args.out) / 'agent'}; curve: {pathlib.Path(args.out) / 'loss.png'}")
+    return 0
+
+
+# -- evaluate ----------------------------------------------------------------------------------------------------
+def entries(agents: list[agent_lib.Agent], keeps: list[float], methods: list[str], ablation: bool,
+            merge_trained: list[agent_lib.Agent]) -> list[closed_loop.Entry]:
+    """What to evaluate: per agent (one per resolution) the baseline and each method keeping its `keep`;
+    the ablation's "+queues" stage (ST-Merge's config without its prior) at the highest resolution;
+    agents fine-tuned with merging under their own schedule."""
+    out = []
+    top = max(a.resolution for a in agents)
+    for agent, keep in zip(agents, keeps):
+        base = agent.with_config(schedule=MergeSchedule())
+        out.append(closed_loop.Entry("baseline", base, "no merging"))
+        for method in methods:
+            schedule = merge_schedule(method, keep, base.policy.config)
+            out.append(closed_loop.Entry(f"{method} {keep:.0%}", base.with_config(schedule=schedule), "no merging"))
+        if ablation and agent.resolution == top:
+            grid = base.policy.config.grid
+            queues = dataclasses.replace(method_config("st-merge", grid), sigma=None, window=None)
+            schedule = keep_ratio_schedule(grid, keep, queues, MERGE_LAYERS)
+            out.append(closed_loop.Entry(f"+queues {keep:.0%}", base.with_config(schedule=schedule), "no merging"))
+    for agent in merge_trained:
+        label = describe_schedule(agent.policy.config)
+        out.append(closed_loop.Entry(f"{label} (fine-tuned with it)", agent, label))
+    return out
+
+
+def write_outputs(result: ClosedLoopResults, out: pathlib.Path, stem: str, readme: pathlib.Path | None,
+                  plot: pathlib.Path | None):
+    """results JSON, markdown (tables and per-task success), the success-vs-latency plot, the docs page's block."""
+    table = tables(result)
+    result.write(out / f"{stem}.json")
+    atomic_write(out / f"{stem}.md", (table + "\n" + task_table(result)).encode())
+    plot = plot or out / f"{stem}.png"
+    plots.success_latency(result.rows, plot, title="closed-loop success against policy latency")
+    if readme is not None:
+        replace_block(readme, "vla_libero", table)
+    print(table)
+
+
+def evaluate_command(args: argparse.Namespace) -> int:
+    agents = [agent_lib.load_agent(a) for a in args.agents]
+    merge_trained = [agent_lib.load_agent(a) for a in args.merge_trained]
+    if args.keeps is None:
+        off = [a.resolution for a in agents if a.resolution not in DEFAULT_KEEP]
+        if off:
+            raise SystemExit(f"agents at {off} px are on no ladder ({sorted(DEFAULT_KEEP)} px): give --keeps")
+        keeps = [DEFAULT_KEEP[a.resolution] for a in agents]
+    else:
+        keeps = args.keeps if len(args.keeps) == len(agents) else args.keeps * len(agents)
+    if len(keeps) != len(agents):
+        raise SystemExit(f"--keeps needs one value, or one per agent ({len(agents)}), got {args.keeps}")
+    resolutions = [a.resolution for a in agents]
+    if len(set(resolutions)) != len(resolutions):
+        raise SystemExit(f"--agents must have distinct resolutions, got {resolutions}")
+    tasks = [t for t in scenes.covered_tasks() if t.suite in args.suites]
+    if args.tasks:
+        tasks = tasks[:args.tasks]
+    todo = entries(agents, keeps, args.methods, args.ablation, merge_trained)
+    start = time.perf_counter()
+    rows = closed_loop.evaluate(todo, tasks, args.episodes, args.replan, args.repeats, batch=args.batch,
+                                max_steps=args.max_steps, split=args.split)
+    first = agents[0]
+    suites = list(dict.fromkeys(t.suite for t in tasks))
+    result = ClosedLoopResults(
+        rows=tuple(rows), suites=tuple(suites), tasks=tuple(t.name for t in tasks),
+        task_counts={s: sum(t.suite == s for t in tasks) for s in suites}, episodes=args.episodes,
+        split=args.split, first_seed=SPLITS[args.split], max_steps=args.max_steps, replan=args.replan,
+        horizon=first.horizon, repeats=args.repeats, num_steps=first.num_steps, demo_seeds=args.demo_seeds,
+        agents=tuple(str(a) for a in args.agents), merge_trained=tuple(str(a) for a in args.merge_trained),
+        seconds=time.perf_counter() - start, machine=machine_info())
+    write_outputs(result, pathlib.Path(args.out), args.stem, args.readme, args.plot)
+    return 0
+
+
+def tables_command(args: argparse.Namespace) -> int:
+    try:
+        result = combine([ClosedLoopResults.read(path) for path in args.results])
+    except ValueError as e:
+        raise SystemExit(f"--results: {e}")
+    write_outputs(result, pathlib.Path(args.out), args.stem, args.readme, args.plot)
+    return 0
+
+
+# -- learning curve ----------------------------------------------------------------------------------------------
+def curve_command(args: argparse.Namespace) -> int:
+    """Each snapshot of a run on the same validation episodes, unmerged; a snapshot's result is kept beside it
+    (`curve_<settings>.json`), so a rerun while training goes on evaluates only the new snapshots."""
+    found = train_lib.snapshots(args.run_dir)
+    if not found:
+        raise SystemExit(f"--run: {args.run_dir} has no snapshots (train it with --snapshot-every)")
+    tasks = [t for t in scenes.covered_tasks() if t.suite in args.suites][:args.tasks]
+    settings = {"suites": args.suites, "tasks": [t.name for t in tasks], "episodes": args.episodes,
+                "max_steps": args.max_steps, "replan": args.replan, "split": "validation"}
+    tag = "curve_" + hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:12] + ".json"
+    losses = {r["step"]: r["loss"] for r in train_lib.read_metrics(args.run_dir)}
+    points = []
+    for step, path in tqdm(found.items(), desc="curve", unit="snapshot"):
+        cache = path / tag
+        if not cache.is_file():
+            agent = agent_lib.load_agent(path)
+            (row,) = closed_loop.evaluate([closed_loop.Entry(f"step {step}", agent, "no merging")], tasks,
+                                          args.episodes, args.replan, repeats=1, max_steps=args.max_steps,
+                                          progress=False, split="validation")
+            atomic_write(cache, json.dumps(dataclasses.asdict(row), indent=1).encode())
+        row = json.loads(cache.read_text())
+        logged = [s for s in losses if s <= step]
+        points.append({"step": step, **row["suites"]["all"], "suites": row["suites"],
+                       "loss": losses[max(logged)] if logged else None})
+    result = {"run": os.path.normpath(args.run_dir), **settings, "first_seed": SPLITS["validation"],
+              "points": points, "machine": machine_info()}
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write(out / f"{args.stem}.json", json.dumps(result, indent=1).encode())
+    plots.learning_curve(points, args.plot or out / f"{args.stem}.png", title=f"learning curve of {args.run_dir.name}")
+    for p in points:
+        print(f"step {p['step']:6d}: success {p['rate']:.1%} ({p['ci95'][0]:.0%}-{p['ci95'][1]:.0%}) of "
+              f"{p['episodes']}, training loss {p['loss']}")
+    return 0
+
+
+# -- through openpi's client ----------------------------------------------------------------------------------
+def client_command(args: argparse.Namespace) -> int:
+    try:
+        from openpi_client import websocket_client_policy  # noqa: F401  (checked here, used by run_client)
+    except ImportError:
+        raise SystemExit("the client run needs openpi's client: pip install --no-deps openpi-client") from None
+    agent = agent_lib.load_agent(args.agent)
+    if args.method:
+        agent = agent.with_config(schedule=merge_schedule(args.method, args.keep, agent.policy.config))
+    tasks = [t for t in scenes.covered_tasks() if t.suite in args.suites][:args.tasks]
+    result = run_client(agent, tasks, closed_loop.split_seeds("validation", args.episodes), args.replan,
+                        args.max_steps, args.repeats)
+    result = {"agent": str(args.agent), "schedule": describe_schedule(agent.policy.config), **result,
+              "machine": machine_info()}
+    table = client_table(result)
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write(out / f"{args.stem}.json", json.dumps(result, indent=1).encode())
+    atomic_write(out / f"{args.stem}.md", table.encode())
+    if args.readme:
+        replace_block(args.readme, "vla_client", table)
+    print(table)
+    return 0
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="stmerge-vla", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="command", required=True)
+    t = sub.add_parser("train", help="train an agent on a demonstration dataset (resumes a killed run)")
+    t.add_argument("--data", required=True, help="dataset folder (stmerge_eval.data.demos)")
+    t.add_argument("--out", required=True, help="run directory (created, or resumed)")
+    t.add_argument("--model", choices=sorted(MODELS), help="model size for a new agent (default cpu; not with --init)")
+    t.add_argument("--init", help="agent directory to start from (fine-tuning; its resolution is resampled)")
+    t.add_argument("--state-tokens", action="store_true",
+                   help="a new agent reads the state as 256 bins in its prompt (pi0.5's default; openpi's "
+                        "pi05_libero, and the default here, leave it out)")
+    t.add_argument("--method", choices=METHODS, help="train with this merge method on (needs --keep)")
+    t.add_argument("--keep", type=keep_ratio, help="share of each camera's tokens kept by --method")
+    t.add_argument("--steps", type=positive_int, default=5000)
+    t.add_argument("--batch-size", type=positive_int, default=32)
+    t.add_argument("--lr", type=positive_float, default=3e-4, help="peak learning rate")
+    t.add_argument("--warmup", type=nonnegative_int, default=300, help="warm-up steps")
+    t.add_argument("--noise-samples", type=positive_int, default=1,
+                   help="flow-matching (noise, time) pairs per example, sharing one prefix pass (1: openpi's)")
+    t.add_argument("--shift", type=float, default=train_lib.TrainConfig.shift,
+                   help="largest random shift of the non-wrist cameras, as a share of the resolution (0: none)")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--checkpoint-every", type=positive_int, default=500)
+    t.add_argument("--log-every", type=positive_int, default=20)
+    t.add_argument("--snapshot-every", type=positive_int,
+                   help="also keep the agent every N steps (a multiple of --checkpoint-every) in snapshots/, for "
+                        "a learning curve (`curve`)")
+    t.add_argument("--smoke", action="store_true", help="the smoke model for 12 steps (CI)")
+    t.set_defaults(run=train_command)
+
+    e = sub.add_parser("evaluate", help="closed-loop success and latency: baseline, ToMe, ST-Merge per resolution")
+    e.add_argument("--agents", nargs="+", default=[], help="agent directories, one per resolution")
+    e.add_argument("--keeps", type=keep_ratio, nargs="+",
+                   help="share of each camera's tokens the merge methods keep: one, or one per agent "
+                        "(default: the ladder's, LADDERS)")
+    e.add_argument("--methods", nargs="*", choices=METHODS, default=list(METHODS))
+    e.add_argument("--ablation", action="store_true", help="add the ablation's +queues stage at the top resolution")
+    e.add_argument("--merge-trained", nargs="*", default=[], help="agents fine-tuned with merging (own schedule)")
+    e.add_argument("--suites", nargs="+", choices=scenes.COVERED_SUITES, default=["libero_spatial", "libero_object"])
+    e.add_argument("--tasks", type=positive_int, help="only the first N covered tasks of the suites")
+    e.add_argument("--episodes", type=positive_int, default=20, help="episodes per task")
+    e.add_argument("--split", choices=sorted(SPLITS), default="validation",
+                   help="seed range: validation (choose recipes and schedules on it) or test (measure a reported "
+                        "table once, with what validation chose); default validation")
+    e.add_argument("--batch", type=positive_int, help="episodes simulated at once (default: all of a task's)")
+    e.add_argument("--max-steps", type=positive_int,
+                   help="end episodes after this many steps (default: the suite's limit, 220 / 280 / 300)")
+    e.add_argument("--replan", type=positive_int, default=REPLAN_STEPS, help="actions executed per call")
+    e.add_argument("--repeats", type=positive_int, default=20, help="timed batch-1 calls per policy")
+    e.add_argument("--demo-seeds", type=positive_int, default=50,
+                   help="episodes per task in the training data (for the table's note)")
+    e.add_argument("--out", default="results", help="folder for the results JSON, markdown and plot")
+    e.add_argument("--stem", default="vla", help="results file names")
+    e.add_argument("--plot", type=pathlib.Path, help="where to save the success-vs-latency plot")
+    e.add_argument("--readme", type=pathlib.Path, help="markdown page whose vla_libero block to refresh (docs/closed_loop.md)")
+    e.add_argument("--smoke", action="store_true", help="one task, two episodes, three timed calls (CI)")
+    e.set_defaults(run=evaluate_command)
+
+    c = sub.add_parser("client", help="episodes through the websocket server with openpi's real client")
+    c.add_argument("--agent", required=True, help="agent directory")
+    c.add_argument("--method", choices=METHODS, help="serve it with this merge method (needs --keep)")
+    c.add_argument("--keep", type=keep_ratio)
+    c.add_argument("--suites", nargs="+", choices=scenes.COVERED_SUITES, default=["libero_spatial"])
+    c.add_argument("--tasks", type=positive_int, default=1, help="the first N covered tasks")
+    c.add_argument("--episodes", type=positive_int, default=5, help="episodes per task")
+    c.add_argument("--replan", type=positive_int, default=REPLAN_STEPS)
+    c.add_argument("--max-steps", type=positive_int, help="end episodes after this many steps")
+    c.add_argument("--repeats", type=positive_int, default=20, help="timed in-process calls")
+    c.add_argument("--out", default="results")
+    c.add_argument("--stem", default="vla_client")
+    c.add_argument("--readme", type=pathlib.Path, help="markdown page whose vla_client block to refresh (docs/closed_loop.md)")
+    c.set_defaults(run=client_command)
+
+    lc = sub.add_parser("curve", help="a training run's learning curve: closed-loop success of its snapshots")
+    lc.add_argument("--run", dest="run_dir", required=True, type=pathlib.Path,
+                    help="run directory trained with --snapshot-every")
+    lc.add_argument("--suites", nargs="+", choices=scenes.COVERED_SUITES, default=["libero_spatial", "libero_object"])
+    lc.add_argument("--tasks", type=positive_int, help="only the first N covered tasks of the suites")
+    lc.add_argument("--episodes", type=positive_int, default=5, help="episodes per task")
+    lc.add_argument("--max-steps", type=positive_int, help="end episodes after this many steps")
+    lc.add_argument("--replan", type=positive_int, default=REPLAN_STEPS)
+    lc.add_argument("--out", default="results")
+    lc.add_argument("--stem", default="curve")
+    lc.add_argument("--plot", type=pathlib.Path, help="where to save the picture")
+    lc.set_defaults(run=curve_command)
+
+    r = sub.add_parser("tables", help="the tables and the plot again, from results files")
+    r.add_argument("--results", required=True, nargs="+",
+                   help="results JSON written by evaluate; several (e.g. one per resolution) make one table")
+    r.add_argument("--out", default="results")
+    r.add_argument("--stem", default="vla")
+    r.add_argument("--plot", type=pathlib.Path)
+    r.add_argument("--readme", type=pathlib.Path)
+    r.set_defaults(run=tables_command)
+    return p
+
+
+def main(argv=None) -> int:
+    p = parser()
+    args = p.parse_args(argv)
+
+    def agent_dirs(flag, paths):
+        for path in paths:
+            if not (pathlib.Path(path) / "agent.json").is_file():
+                p.error(f"{flag} {path} is not an agent directory (no agent.json)")
+
+    if args.command in ("train", "client") and (args.method is None) != (args.keep is None):
+        p.error("--method and --keep go together")
+    if args.command == "train":
+        if args.smoke:
+            args.model = args.model or (None if args.init else "smoke")
+            args.steps, args.batch_size, args.warmup, args.checkpoint_every, args.log_every = 12, 8, 2, 6, 3
+        if args.init and (args.model or args.state_tokens):
+            p.error("--model and --state-tokens set up a new agent; with --init they are the initial agent's")
+        agent_dirs("--init", [args.init] if args.init else [])
+        if not 0 <= args.warmup < args.steps or not args.lr > 0:
+            p.error(f"need 0 <= --warmup < --steps and --lr > 0, got {args.warmup}, {args.steps}, {args.lr}")
+        if not 0 <= args.shift < 0.5:
+            p.error(f"--shift must be in [0, 0.5), got {args.shift}")
+    if args.command == "evaluate":
+        if args.smoke:
+            args.tasks, args.episodes, args.repeats, args.max_steps, args.stem = 1, 2, 3, 20, "vla_smoke"
+        if not args.agents:
+            p.error("evaluate needs --agents")
+        agent_dirs("--agents", args.agents)
+        agent_dirs("--merge-trained", args.merge_trained)
+    if args.command == "client":
+        agent_dirs("--agent", [args.agent])
+    if args.command == "curve" and not args.run_dir.is_dir():
+        p.error(f"--run {args.run_dir} is not a directory")
+    if args.command == "tables":
+        for path in args.results:
+            if not pathlib.Path(path).is_file():
+                p.error(f"--results {path} does not exist")
+    return args.run(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Data: demonstration datasets, the prompt tokenizer, video QA clips."""

@@ -1,0 +1,185 @@
+"""Demonstration datasets on disk: one folder, one compressed .npz per episode, a JSON manifest.
+
+Layout (format 2):
+  <root>/dataset.json        {"format": 2, "resolution", "cameras", "control_hz", "tasks": [{suite, name,
+                             language}], "episodes": [{file, task, seed, length, success, sha256}]}
+  <root>/episodes/<task>_<seed>.npz
+      agentview, wrist   uint8 [T, R, R, 3]   the cameras before each step (upright, as openpi's
+                                              LIBERO client sends them after its 180-degree turn)
+      state              float32 [T, 8]       openpi's LIBERO state (eef pos, eef axis-angle, fingers)
+      actions            float32 [T, 7]       the action executed at each step (the expert's, with noise)
+      labels             float32 [T, 7]       the expert's action at each step before its noise: what
+                                              a policy learns (format 1 had no labels)
+      qpos, mocap_pos, mocap_quat             the simulated positions, to re-render at another size
+      success            bool []              whether the episode reached its goal (at its last step)
+
+Every file is written to a temporary name in the same folder and renamed into place, the
+manifest last, so a killed writer never leaves a half-written file under a final name and the
+manifest lists only complete episodes. Loading checks each episode's SHA-256 against the
+manifest and raises DatasetError naming the file if it is corrupt or truncated.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import pathlib
+import zipfile
+from collections.abc import Iterator
+
+import numpy as np
+
+from stmerge_eval.files import atomic_write
+
+FORMAT = 2
+ARRAYS = ("agentview", "wrist", "state", "actions", "labels", "qpos", "mocap_pos", "mocap_quat", "success")
+
+
+class DatasetError(ValueError):
+    """A dataset folder or file that is missing, corrupt, truncated or of another format."""
+
+
+class DatasetWriter:
+    """Adds episodes to a dataset folder (new, or one of the same resolution and cameras)."""
+
+    def __init__(self, root: str | os.PathLike, resolution: int, cameras: tuple[str, ...], control_hz: int):
+        self.root = pathlib.Path(root)
+        manifest = self.root / "dataset.json"
+        if manifest.exists():
+            self.meta = _read_manifest(self.root)
+            want = {"resolution": resolution, "cameras": list(cameras), "control_hz": control_hz}
+            have = {k: self.meta[k] for k in want}
+            if have != want:
+                raise DatasetError(f"{self.root} holds a dataset with {have}; cannot add episodes with {want}")
+        else:
+            self.meta = {"format": FORMAT, "resolution": resolution, "cameras": list(cameras),
+                         "control_hz": control_hz, "tasks": [], "episodes": []}
+
+    def has(self, task: str, seed: int) -> bool:
+        return any(e["task"] == task and e["seed"] == seed for e in self.meta["episodes"])
+
+    def add(self, suite: str, task: str, language: str, seed: int, episode: dict[str, np.ndarray]) -> None:
+        """Write one episode (arrays named as in the module docstring) and update the manifest."""
+        missing = [k for k in ARRAYS if k not in episode]
+        if missing:
+            raise ValueError(f"episode lacks arrays {missing}")
+        length = len(episode["actions"])
+        for k in ARRAYS[:-1]:
+            if len(episode[k]) != length:
+                raise ValueError(f"episode array {k} has {len(episode[k])} steps, actions have {length}")
+        if self.has(task, seed):
+            raise DatasetError(f"{self.root} already has episode {task} seed {seed}")
+        buffer = io.BytesIO()
+        np.savez_compressed(buffer, **{k: np.asarray(episode[k]) for k in ARRAYS})
+        payload = buffer.getvalue()
+        name = f"episodes/{task}_{seed}.npz"
+        atomic_write(self.root / name, payload)
+        if not any(t["name"] == task for t in self.meta["tasks"]):
+            self.meta["tasks"].append({"suite": suite, "name": task, "language": language})
+        self.meta["episodes"].append({"file": name, "task": task, "seed": int(seed), "length": int(length),
+                                      "success": bool(episode["success"]),
+                                      "sha256": hashlib.sha256(payload).hexdigest()})
+        atomic_write(self.root / "dataset.json", json.dumps(self.meta, indent=1).encode())
+
+
+def _read_manifest(root: pathlib.Path) -> dict:
+    path = root / "dataset.json"
+    if not path.is_file():
+        raise DatasetError(f"{root} is not a dataset: no dataset.json")
+    try:
+        meta = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise DatasetError(f"{path} is corrupt: {e}") from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        got = meta.get("format") if isinstance(meta, dict) else meta
+        hint = " (no labels: make it again with stmerge-demos)" if got == 1 else ""
+        raise DatasetError(f"{path}: expected format {FORMAT}, got {got!r}{hint}")
+    for key in ("resolution", "cameras", "control_hz", "tasks", "episodes"):
+        if key not in meta:
+            raise DatasetError(f"{path} lacks {key!r}")
+    return meta
+
+
+class Dataset:
+    """A demonstration dataset read back: episodes checked against the manifest, frames batched.
+
+    successful_only: keep only the episodes that reached their goal (what a policy should imitate).
+    """
+
+    def __init__(self, root: str | os.PathLike, successful_only: bool = True):
+        self.root = pathlib.Path(root)
+        self.meta = _read_manifest(self.root)
+        self.language = {t["name"]: t["language"] for t in self.meta["tasks"]}
+        self.episodes = [e for e in self.meta["episodes"] if e["success"] or not successful_only]
+        self._cache: dict[str, dict[str, np.ndarray]] = {}
+
+    @property
+    def resolution(self) -> int:
+        return self.meta["resolution"]
+
+    def __len__(self) -> int:
+        return len(self.episodes)
+
+    def episode(self, i: int) -> dict[str, np.ndarray]:
+        """Episode i's arrays, checked: checksum, names, shapes."""
+        entry = self.episodes[i]
+        if entry["file"] in self._cache:
+            return self._cache[entry["file"]]
+        path = self.root / entry["file"]
+        try:
+            payload = path.read_bytes()
+        except FileNotFoundError:
+            raise DatasetError(f"{path} is listed in the manifest but missing") from None
+        if hashlib.sha256(payload).hexdigest() != entry["sha256"]:
+            raise DatasetError(f"{path} is corrupt or truncated: its SHA-256 does not match the manifest")
+        try:
+            with np.load(io.BytesIO(payload), allow_pickle=False) as f:
+                arrays = {k: f[k] for k in f.files}
+        except (zipfile.BadZipFile, ValueError, OSError, EOFError) as e:
+            raise DatasetError(f"{path} cannot be read: {e}") from None
+        r, n = self.resolution, entry["length"]
+        expected = {"agentview": (n, r, r, 3), "wrist": (n, r, r, 3), "state": (n, 8), "actions": (n, 7),
+                    "labels": (n, 7)}
+        for k, shape in expected.items():
+            if k not in arrays or arrays[k].shape != shape:
+                raise DatasetError(f"{path}: {k} should have shape {shape}, got "
+                                   f"{arrays[k].shape if k in arrays else 'nothing'}")
+        arrays["prompt"] = self.language[entry["task"]]
+        self._cache[entry["file"]] = arrays
+        return arrays
+
+    def batches(self, batch_size: int, horizon: int, seed: int = 0, start: int = 0) -> Iterator[dict[str, np.ndarray]]:
+        """Endless random batches of training samples; batch i depends only on (seed, i), so a resumed
+        run that starts at batch `start` sees what an uninterrupted one would have seen:
+        agentview / wrist uint8 [B, R, R, 3], state [B, 8], prompt (list of B str),
+        actions [B, horizon, 7] (the chunk of labels starting at the frame; past an episode's end the
+        last one repeats) and action_is_pad bool [B, horizon]."""
+        if batch_size < 1 or horizon < 1 or start < 0:
+            raise ValueError(f"batch_size and horizon must be >= 1 and start >= 0, got {batch_size}, {horizon}, {start}")
+        if not self.episodes:
+            raise DatasetError(f"{self.root} has no episodes to sample (failed ones are left out unless successful_only=False)")
+        lengths = np.array([e["length"] for e in self.episodes])
+        starts = np.concatenate([[0], np.cumsum(lengths)])
+        index = start
+        while True:
+            flat = np.random.default_rng([seed, index]).integers(0, starts[-1], batch_size)
+            index += 1
+            eps = np.searchsorted(starts, flat, side="right") - 1
+            out = {"agentview": [], "wrist": [], "state": [], "prompt": [], "actions": [], "action_is_pad": []}
+            for e, t in zip(eps, flat - starts[eps]):
+                ep = self.episode(int(e))
+                idx = np.arange(t, t + horizon)
+                out["action_is_pad"].append(idx >= lengths[e])
+                idx = np.minimum(idx, lengths[e] - 1)
+                for k in ("agentview", "wrist", "state"):
+                    out[k].append(ep[k][t])
+                out["actions"].append(ep["labels"][idx])
+                out["prompt"].append(ep["prompt"])
+            yield {k: (v if k == "prompt" else np.stack(v)) for k, v in out.items()}
+
+    def all_states_and_labels(self) -> tuple[np.ndarray, np.ndarray]:
+        """Every frame's state [N, 8] and label [N, 7] (for normalisation statistics)."""
+        eps = [self.episode(i) for i in range(len(self))]
+        return np.concatenate([e["state"] for e in eps]), np.concatenate([e["labels"] for e in eps])

@@ -1,0 +1,66 @@
+"""Expert demonstrations for the covered tasks, written as a dataset (`stmerge_eval.data.dataset`).
+
+Episodes run batched and jitted, each from its own seed (the task's name and the episode number),
+and are rendered afterwards from their recorded positions; recording into an existing folder adds
+only the episodes it lacks. `rerender` draws a dataset's episodes again at another resolution from
+their recorded positions (no simulation). The command: `stmerge_eval.cli.demos`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from tqdm import tqdm
+
+from stmerge_eval.data import dataset
+from stmerge_eval.sim import experts, render, scenes
+from stmerge_eval.sim.env import Env
+
+
+def demonstrations(task, seeds: list[int], batch: int, resolution: int, noise: float):
+    """Yield (seed, episode arrays) for each seed: expert rollouts, then both cameras rendered
+    from the recorded positions up to the episode's end."""
+    env = Env(task)
+    with render.Renderer(env.mj_model, resolution) as renderer:
+        for chunk, final, traj in experts.run_episodes(env, seeds, batch, noise):
+            for i, seed in enumerate(chunk):
+                n = int(final.t[i])
+                positions = {k: traj[k][:n, i] for k in ("qpos", "mocap_pos", "mocap_quat")}
+                frames = renderer.render(positions["qpos"], positions["mocap_pos"], positions["mocap_quat"])
+                yield seed, {**frames, **positions, "state": traj["robot_state"][:n, i],
+                             "actions": traj["actions"][:n, i], "labels": traj["labels"][:n, i],
+                             "success": np.asarray(final.success[i])}
+
+
+def rerender(source: dataset.Dataset, writer: dataset.DatasetWriter) -> int:
+    """Add every episode of `source` that `writer` lacks, its frames drawn at the writer's resolution."""
+    tasks = {t["name"]: t for t in source.meta["tasks"]}
+    todo = [i for i, e in enumerate(source.episodes) if not writer.has(e["task"], e["seed"])]
+    renderers: dict[str, render.Renderer] = {}
+    try:
+        for i in tqdm(todo, desc=f"rerender at {writer.meta['resolution']} px", unit="ep"):
+            entry, episode = source.episodes[i], dict(source.episode(i))
+            task = tasks[entry["task"]]
+            if task["name"] not in renderers:
+                scene = scenes.build_scene(scenes.get_task(task["suite"], task["name"]))
+                renderers[task["name"]] = render.Renderer(scene.mj_model, writer.meta["resolution"])
+            episode.update(renderers[task["name"]].render(episode["qpos"], episode["mocap_pos"], episode["mocap_quat"]))
+            writer.add(task["suite"], task["name"], task["language"], entry["seed"], episode)
+    finally:
+        for r in renderers.values():
+            r.close()
+    return len(todo)
+
+
+def record(tasks, episodes: int, writer: dataset.DatasetWriter, batch: int, noise: float,
+           desc: str = "demos") -> dict[str, list[bool]]:
+    """Add seeds 0..episodes-1 of each task that `writer` lacks; returns each task's successes."""
+    wanted = [(t, [s for s in range(episodes) if not writer.has(t.name, s)]) for t in tasks]
+    successes: dict[str, list[bool]] = {}
+    with tqdm(total=sum(len(s) for _, s in wanted), desc=desc, unit="ep") as bar:
+        for task, seeds in wanted:
+            for seed, episode in demonstrations(task, seeds, batch, writer.meta["resolution"], noise):
+                writer.add(task.suite, task.name, task.language, seed, episode)
+                successes.setdefault(task.name, []).append(bool(episode["success"]))
+                bar.set_postfix(task=task.name[:30], success=f"{np.mean(successes[task.name]):.2f}")
+                bar.update()
+    return successes

@@ -1,0 +1,1 @@
+"""Evaluation loops: closed-loop episodes in the scenes."""

@@ -1,0 +1,1 @@
+"""Reporting: results files, markdown blocks, confidence intervals, timing, plots."""

@@ -1,0 +1,175 @@
+"""Closed-loop results (`stmerge-vla evaluate`) as typed records: rows, their success summaries, whole files.
+
+The JSON layout is the dataclasses' fields as they are (`to_dict`), so a results file reads back into the
+same objects (`ClosedLoopResults.read`); a file lacking a field, or holding one it should not, is refused
+naming the file and the fields. Files written before the evaluation had seed splits lack `split` and
+`first_seed`: they were scored on the validation seeds, which is what they read back as.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+from typing import Any
+
+from stmerge_eval.files import atomic_write
+from stmerge_eval.presets import SPLITS
+from stmerge_eval.report.stats import wilson
+
+
+@dataclasses.dataclass(frozen=True)
+class Summary:
+    """Successes out of episodes, the rate and its 95% Wilson interval."""
+
+    successes: int
+    episodes: int
+    rate: float
+    ci95: tuple[float, float]
+
+    @classmethod
+    def of(cls, successes: int, episodes: int) -> Summary:
+        if episodes < 1 or not 0 <= successes <= episodes:
+            raise ValueError(f"need 0 <= successes <= episodes and episodes >= 1, got {successes} of {episodes}")
+        return cls(successes, episodes, successes / episodes, wilson(successes, episodes))
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskResult:
+    suite: str
+    successes: int
+    episodes: int
+
+
+def summarise(tasks: dict[str, TaskResult]) -> dict[str, Summary]:
+    """Per suite and over all ("all") of a row's tasks."""
+    def of(results):
+        return Summary.of(sum(r.successes for r in results), sum(r.episodes for r in results))
+
+    suites = sorted({r.suite for r in tasks.values()})
+    return {**{s: of([r for r in tasks.values() if r.suite == s]) for s in suites}, "all": of(list(tasks.values()))}
+
+
+@dataclasses.dataclass(frozen=True)
+class Row:
+    """One evaluated policy: how it is named and was trained, what it costs, how often it succeeded."""
+
+    name: str  # e.g. "baseline", "st-merge 10%", "+queues 10%"
+    trained: str  # how its weights were trained, e.g. "no merging"
+    resolution: int
+    tokens_per_camera: int
+    schedule: dict  # `MergeSchedule.to_dict()`
+    gflops: float  # the analytic model, whole policy call
+    latency_ms: float  # batch-1 policy call, timed interleaved with the run's other rows
+    loop_ms_per_call: float  # median call inside the batched episode loop
+    calls: int
+    seconds: float
+    clipped_share: float  # share of action entries the environment clipped to [-1, 1]
+    invalid_actions: int
+    tasks: dict[str, TaskResult]
+    suites: dict[str, Summary]
+
+    @property
+    def success(self) -> Summary:
+        return self.suites["all"]
+
+
+@dataclasses.dataclass(frozen=True)
+class TunerRow(Row):
+    """A row of notebook 3's tuner comparison: a `Row` plus the schedule's merges and calibration scores."""
+
+    steps: tuple[tuple[int, int], ...] = ()  # (layer, tokens removed)
+    encoder_flops: float = 1.0  # share of the unmerged encoder's
+    fidelity: float = 1.0
+    action_error: float = 0.0
+
+    @classmethod
+    def extend(cls, row: Row, **extra) -> TunerRow:
+        return cls(**{f.name: getattr(row, f.name) for f in dataclasses.fields(Row)}, **extra)
+
+
+# what must agree between evaluate runs whose rows are shown in one table
+SHARED_SETTINGS = ("suites", "tasks", "episodes", "split", "max_steps", "replan", "horizon", "repeats", "num_steps",
+                   "demo_seeds")
+
+
+@dataclasses.dataclass(frozen=True)
+class ClosedLoopResults:
+    """A results file: every row evaluated on the same episodes (the first `episodes` seeds of `split` for each
+    task), and how they were evaluated."""
+
+    rows: tuple[Row, ...]
+    suites: tuple[str, ...]
+    tasks: tuple[str, ...]
+    task_counts: dict[str, int]
+    episodes: int
+    max_steps: int | None
+    replan: int
+    horizon: int
+    repeats: int
+    num_steps: int
+    demo_seeds: int
+    agents: tuple[str, ...]
+    merge_trained: tuple[str, ...]
+    seconds: float
+    machine: dict
+    split: str = "validation"
+    first_seed: int = SPLITS["validation"]
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: Any, source: str = "the results") -> ClosedLoopResults:
+        _check_keys(cls, data, source, "an evaluate results file")
+        rows = []
+        for i, r in enumerate(data["rows"]):
+            _check_keys(Row, r, f"{source}, row {i}", "a closed-loop row")
+            tasks = {k: TaskResult(**v) for k, v in r["tasks"].items()}
+            suites = {k: Summary(v["successes"], v["episodes"], v["rate"], tuple(v["ci95"])) for k, v in r["suites"].items()}
+            rows.append(Row(**{**r, "tasks": tasks, "suites": suites}))
+        return cls(**{**data, "rows": tuple(rows), **{k: tuple(data[k]) for k in ("suites", "tasks", "agents",
+                                                                                  "merge_trained")}})
+
+    @classmethod
+    def read(cls, path: str | pathlib.Path) -> ClosedLoopResults:
+        """A results file; ValueError naming the file if it is not JSON or not one."""
+        try:
+            data = json.loads(pathlib.Path(path).read_text())
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{path} is not JSON ({e})") from None
+        return cls.from_dict(data, str(path))
+
+    def write(self, path: str | pathlib.Path) -> None:
+        atomic_write(pathlib.Path(path), json.dumps(self.to_dict(), indent=1).encode())
+
+
+def _check_keys(cls, data: Any, source: str, what: str) -> None:
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    required = [n for n, f in fields.items()
+                if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]
+    if not isinstance(data, dict):
+        raise ValueError(f"{source} is not {what}: it is a {type(data).__name__}, not an object")
+    missing = [k for k in required if k not in data]
+    unknown = sorted(set(data) - set(fields))
+    if missing or unknown:
+        raise ValueError(f"{source} is not {what}: it lacks {missing}" + (f" and has unknown {unknown}" if unknown
+                                                                            else ""))
+
+
+def combine(results: list[ClosedLoopResults]) -> ClosedLoopResults:
+    """One results record from several evaluate runs of the same episodes (e.g. one run per resolution, each
+    timing its baseline and methods side by side): rows concatenated, seconds summed."""
+    first = results[0]
+    for i, other in enumerate(results[1:], 1):
+        differ = [k for k in SHARED_SETTINGS if getattr(other, k) != getattr(first, k)]
+        if differ:
+            raise ValueError(f"results 0 and {i} were evaluated with different settings: {differ}")
+    keys = [(r.name, r.resolution) for result in results for r in result.rows]
+    repeated = sorted({k for k in keys if keys.count(k) > 1})
+    if repeated:
+        raise ValueError(f"rows (name, px) found in more than one results file: {repeated}")
+    return dataclasses.replace(first, rows=tuple(r for result in results for r in result.rows),
+                               agents=tuple(a for result in results for a in result.agents),
+                               merge_trained=tuple(a for result in results for a in result.merge_trained),
+                               seconds=sum(result.seconds for result in results))

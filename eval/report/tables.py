@@ -1,0 +1,109 @@
+"""Markdown tables of closed-loop results: LIBERO-style success with latency, the ablation, per task, the tuner's."""
+
+from __future__ import annotations
+
+from stmerge_eval.presets import MERGE_LAYERS
+from stmerge_eval.report.results import ClosedLoopResults, Summary, TunerRow
+from stmerge_jax.models import pi05
+
+
+def describe_schedule(config: pi05.Pi05Config) -> str:
+    """"st-merge 10%"-style name of a config's schedule: ST-Merge has a prior, ToMe splits the sequence, its
+    lattice form alternates along rows only, the ablation's "+queues" partitions without a prior; the share is
+    of each camera's tokens."""
+    steps = config.schedule.steps
+    if not steps:
+        return "no merging"
+    first = steps[0].config
+    method = ("st-merge" if first.sigma is not None else "tome" if first.bipartite else
+              "tome-lattice" if first.stride[1] == 1 else "+queues")
+    return f"{method} {config.tokens_per_camera / (config.grid[1] * config.grid[2]):.0%}"
+
+
+STAGES = (("baseline", "baseline"), ("tome", "ToMe only"), ("+queues", "+ queue partitioning"),
+          ("st-merge", "+ spatio-temporal prior"))
+
+
+def _pct(summary: Summary) -> str:
+    lo, hi = summary.ci95
+    return f"{summary.rate:.1%} ({lo:.0%}-{hi:.0%})"
+
+
+def tables(result: ClosedLoopResults) -> str:
+    """The markdown tables of a results record: LIBERO-style success and latency, the ablation."""
+    rows, suites = result.rows, result.suites
+    base = {r.resolution: r for r in rows if r.name == "baseline"}
+    lines = ["| px | tokens/camera | method | weights | " + " | ".join(suites) + " | average (95% CI) | ms/call "
+             "| speed-up | FLOPs |", "|---|---|---|---|" + "---|" * len(suites) + "---|---|---|---|"]
+    for r in rows:
+        b = base.get(r.resolution, r)
+        cells = [f"{r.suites[s].rate:.1%}" if s in r.suites else "-" for s in suites]
+        lines.append(f"| {r.resolution} | {r.tokens_per_camera} | {r.name} | {r.trained} | " + " | ".join(cells)
+                     + f" | {_pct(r.success)} | {r.latency_ms:.1f} | {b.latency_ms / r.latency_ms:.2f}x | "
+                     f"{r.gflops / b.gflops:.2f} |")
+    top = max(base) if base else None
+    ablation = {r.name.split(" ")[0]: r for r in rows if r.resolution == top and "fine-tuned" not in r.name}
+    if top is not None and "+queues" in ablation:
+        b = base[top]
+        lines += ["", f"Ablation at {top} px (weights trained without merging):", "",
+                  "| stage | tokens/camera | average success (95% CI) | ms/call | speed-up |", "|---|---|---|---|---|"]
+        for key, label in STAGES:
+            if key in ablation:
+                r = ablation[key]
+                lines.append(f"| {label} | {r.tokens_per_camera} | {_pct(r.success)} | {r.latency_ms:.1f} | "
+                             f"{b.latency_ms / r.latency_ms:.2f}x |")
+        lines.append("| + positional correction | - | same as above: SigLIP has learned absolute position embeddings, "
+                     "no RoPE to correct | | |")
+    m = result.machine
+    limit = f"at most {result.max_steps} steps each" if result.max_steps else "LIBERO's step limits"
+    lines += ["", f"{result.episodes} episodes per task ({limit}; {len(result.tasks)} tasks: "
+              f"{', '.join(f'{n} {s}' for s, n in result.task_counts.items())}), {result.split} "
+              f"seeds from {result.first_seed} (the demonstrations use 0-{result.demo_seeds - 1}); {result.replan} of "
+              f"{result.horizon} predicted actions executed per call; ms/call: median of {result.repeats} "
+              f"batch-1 calls ({result.num_steps} flow steps) after compiling, the policies called in turn; "
+              "FLOPs: the analytic model, relative to the baseline at the same resolution; merges in SigLIP layers "
+              f"{list(MERGE_LAYERS)}. "
+              f"Evaluation took {result.seconds / 60:.0f} min; jax {m['jax']} on {m['backend']} ({m['cpu']}), "
+              f"{m['date']}."]
+    return "\n".join(lines) + "\n"
+
+
+def tuner_table(rows: list[TunerRow]) -> str:
+    """The tuner's closed-loop comparison (notebook 3's results file): each schedule's merges, cost, calibration
+    scores, success and latency, the speed-up over its "baseline" row."""
+    base = next((r for r in rows if r.name == "baseline"), None)
+    if base is None:
+        raise ValueError(f"the rows need a 'baseline' row to give speed-ups, got {[r.name for r in rows]}")
+    lines = ["| schedule | merges (layer: tokens removed) | tokens/camera | encoder FLOPs | fidelity | action change "
+             "| success (95% CI) | ms/call | speed-up |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        s = r.success
+        merges = ", ".join(f"{layer}: {removed}" for layer, removed in r.steps) or "-"
+        lines.append(f"| {r.name} | {merges} | {r.tokens_per_camera} | {r.encoder_flops:.2f} | "
+                     f"{r.fidelity:.3f} | {r.action_error:.3f} | {s.successes}/{s.episodes}, {_pct(s)} | "
+                     f"{r.latency_ms:.1f} | {base.latency_ms / r.latency_ms:.2f}x |")
+    return "\n".join(lines) + "\n"
+
+
+def task_table(result: ClosedLoopResults) -> str:
+    """Success per task and evaluated policy."""
+    rows = result.rows
+    lines = ["| task | " + " | ".join(f"{r.name} @{r.resolution}" for r in rows) + " |", "|---|" + "---|" * len(rows)]
+    for name in result.tasks:
+        lines.append(f"| {name} | " + " | ".join(f"{r.tasks[name].successes}/{r.tasks[name].episodes}" for r in rows)
+                     + " |")
+    return "\n".join(lines) + "\n"
+
+
+def client_table(result: dict) -> str:
+    """The served agent's success and latencies through openpi's client (`stmerge-vla client`)."""
+    cut = f"episodes cut at {result['max_steps']} steps, " if result["max_steps"] else ""
+    return ("| policy | px | episodes | success | in-process ms/call | server infer ms | client round trip ms |\n"
+            "|---|---|---|---|---|---|---|\n"
+            f"| {result['schedule']} | {result['resolution']} | {result['count']} | "
+            f"{result['successes']}/{result['count']} | {result['in_process_ms']:.1f} | {result['server_infer_ms']:.1f} | "
+            f"{result['round_trip_ms']:.1f} |\n\n"
+            f"openpi-client's `WebsocketClientPolicy` against `openpi_patch.serve` on localhost, batch 1, {cut}"
+            f"{result['replan']} actions executed per call; medians over {result['calls']} calls (each connection's "
+            f"first left out); in-process: median of {result['repeats']} calls of the same agent. Took "
+            f"{result['seconds']:.0f} s.\n")

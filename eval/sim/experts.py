@@ -1,0 +1,253 @@
+"""Scripted experts for the covered tasks: privileged state machines that emit LIBERO actions.
+
+Pick and place (every goal but pushing): approach above the object with the fingers turned across
+its narrower side (by the smallest turn that does so: none for a round object, at most an eighth of
+a turn for a square one, a quarter for an oblong one), descend, close, lift, carry the object (not
+the gripper) over the place point, lower it onto the target, release, retreat. If the object slips
+out on the way, start again.
+Pushing (an object too wide to grasp, the plate): go behind it on the line to the goal, lower the
+closed fingers, push while re-aiming at the goal every step, retreat.
+
+Diversity: each episode draws its own speed, carry height and grasp offset, and every executed
+action gets Gaussian noise on position (the expert's feedback corrects it). Besides the
+executed action the expert returns its intent, the same action before the noise: the label a
+learner imitates (DART, Laskey et al. 2017: states from the noisy execution, targets without the
+noise that a learner could not predict anyway). Both stay inside [-1, 1]. The hand turns only where
+the object's shape asks for it: roll and pitch stay 0 (the hand is level), yaw gets no noise, and
+the hand keeps its yaw from the grasp on. With noise on roll and pitch, their labels were the
+corrections of a tilt of a fraction of a degree, which no camera shows and which pi05_libero's
+policy (no state input) cannot know, yet the per-dimension normalisation stretched them to the
+full action range, where they dominated the training loss. Turning toward a yaw of the object
+itself (a can's, invisible) and following the held object's yaw while carrying (which turns with
+the hand, so the expert spun it: up to 22 rad per episode) made the wrist camera's view turn in
+ways the cameras could not predict either.
+"""
+
+from __future__ import annotations
+
+import math
+import zlib
+from collections.abc import Iterator
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from stmerge_eval.sim import scenes
+from stmerge_eval.sim.env import GRIP_RATE, POS_SCALE, ROT_SCALE, Env, EnvState, Policy
+from stmerge_eval.sim.rotations import yaw_of
+
+APPROACH, DESCEND, CLOSE, LIFT, CARRY, LOWER, RELEASE, RETREAT = range(8)
+PUSH_ABOVE, PUSH_DOWN, PUSH, PUSH_RETREAT = range(4)
+GRASPABLE_WIDTH = 2 * scenes.FINGER_OPEN - 0.015  # the widest side the open fingers straddle with margin
+PAD_BELOW = 0.025  # how far the finger pads reach below the grip point
+WAIT = round(2 / GRIP_RATE)  # control steps to let the fingers close or open: a full stroke
+
+
+@struct.dataclass
+class ExpertCarry:
+    phase: jax.Array  # [B]
+    timer: jax.Array  # [B] steps spent in the phase
+    speed: jax.Array  # [B] fraction of the full action per step
+    lift: jax.Array  # [B] carry height above the higher of grasp and place
+    offset: jax.Array  # [B, 2] grasp point offset in the object's frame
+    top: jax.Array  # [B] carry height of the grip point, fixed once the object leaves its support
+
+
+class Expert(Policy):
+    """The scripted expert of one scene. noise: std of the Gaussian noise added to each action."""
+
+    def __init__(self, env: Env, noise: float = 0.1):
+        if not 0 <= noise <= 1:
+            raise ValueError(f"noise must be in [0, 1], got {noise}")
+        self.env, self.noise = env, noise
+        pred = env.task.goal[0]
+        self.obj = pred[1]
+        hx, hy, hz = env.scene.half(self.obj)
+        self.push = 2 * min(hx, hy) > GRASPABLE_WIDTH
+        self.half = (hx, hy, hz)
+        # Turns of the object that look the same to the fingers (None: any, a round object).
+        round_ = scenes.OBJECTS[env.scene.entity_category(self.obj)].kind in ("can", "disc")
+        self.yaw_period = None if round_ else math.pi / 2 if hx == hy else math.pi
+        self.place = self._place_fn(pred)
+
+    def __eq__(self, other):
+        return isinstance(other, Expert) and (other.env, other.noise) == (self.env, self.noise)
+
+    def __hash__(self):
+        return hash((self.env, self.noise))
+
+    def _place_fn(self, pred):
+        """data -> (x-y of the place point [2], height of the surface to put the object on)."""
+        env, (_, _, where) = self.env, pred
+        kind, owner, part = env.task.resolve(where)
+        if kind == "region" and env.task.regions[part].ranges:
+            x0, y0, x1, y1 = env.task.regions[part].ranges[0]
+            return lambda data: (jnp.array([(x0 + x1) / 2, (y0 + y1) / 2]), jnp.asarray(env.scene.surface_z))
+        body = env.body[owner]
+        if kind in ("object", "fixture"):
+            category = env.scene.entity_category(owner)
+            shape = scenes.OBJECTS.get(category)
+            top = shape.wall if shape is not None and shape.kind == "container" else env.scene.height(owner)
+            return lambda data: (data.xpos[body, :2], data.xpos[body, 2] + top)
+        p = env.scene.part(owner, part)
+
+        def place(data):
+            yaw = yaw_of(data.xquat[body])
+            c, s = jnp.cos(yaw), jnp.sin(yaw)
+            xy = data.xpos[body, :2] + jnp.array([c * p.centre[0] - s * p.centre[1], s * p.centre[0] + c * p.centre[1]])
+            return xy, data.xpos[body, 2] + p.centre[2] - p.half[2]
+        return place
+
+    def init(self, state: EnvState, keys: jax.Array) -> ExpertCarry:
+        return jax.vmap(self._init_one)(keys)
+
+    @staticmethod
+    def _init_one(key: jax.Array) -> ExpertCarry:
+        k1, k2, k3 = jax.random.split(key, 3)
+        return ExpertCarry(phase=jnp.zeros((), jnp.int32), timer=jnp.zeros((), jnp.int32),
+                           speed=jax.random.uniform(k1, (), minval=0.45, maxval=0.8),
+                           lift=jax.random.uniform(k2, (), minval=0.08, maxval=0.14),
+                           offset=jax.random.uniform(k3, (2,), minval=-0.004, maxval=0.004),
+                           top=jnp.zeros(()))
+
+    def __call__(self, carry: ExpertCarry, state: EnvState, keys: jax.Array):
+        one = self._push_one if self.push else self._pick_one
+        carry, (actions, labels) = jax.vmap(one)(carry, state, keys)
+        return carry, actions, labels
+
+    # -- helpers -------------------------------------------------------------------------------
+    def _act(self, state, goal_pos, goal_yaw, grip, speed, key, fine):
+        """(executed, intended) actions that move the servo targets toward a goal: the intended one
+        plus noise on position (a third of it when `fine`: near contact), both inside [-1, 1]."""
+        target = state.target
+        move = jnp.clip((goal_pos - target[:3]) / POS_SCALE, -1, 1) * speed
+        turn = jnp.clip(_wrap(goal_yaw - target[3]) / ROT_SCALE, -1, 1)
+        level = jnp.zeros(2)  # roll, pitch: the hand starts level and nothing tilts it
+        action = jnp.clip(jnp.concatenate([move, level, turn[None], jnp.array([grip])]), -1, 1)
+        noise = self.noise * jnp.where(fine, 0.3, 1.0) * jax.random.normal(key, (7,)) * jnp.array([1, 1, 1, 0, 0, 0, 0])
+        return jnp.clip(action + noise, -1, 1), action
+
+    def _next(self, carry, advance, to=None):
+        phase = jnp.where(advance, carry.phase + 1 if to is None else to, carry.phase)
+        return carry.replace(phase=phase, timer=jnp.where(phase == carry.phase, carry.timer + 1, 0))
+
+    # -- pick and place ------------------------------------------------------------------------
+    def _pick_one(self, carry: ExpertCarry, state: EnvState, key: jax.Array):
+        data, env = state.data, self.env
+        hx, hy, hz = self.half
+        grip_pos = data.site_xpos[env.grip_site]
+        obj = data.xpos[env.body[self.obj]]
+        yaw = yaw_of(data.xquat[env.body[self.obj]])
+        hand_yaw = state.target[3]
+        # Close across the narrower side (the gripper's finger axis, its y, along that side's normal), by the
+        # smallest turn of the hand; a round object needs none.
+        grasp_yaw = hand_yaw if self.yaw_period is None else (
+            hand_yaw + _wrap_period((yaw - math.pi / 2 if hx <= hy else yaw) - hand_yaw, self.yaw_period))
+        c, s = jnp.cos(yaw), jnp.sin(yaw)
+        grasp_xy = obj[:2] + jnp.array([c * carry.offset[0] - s * carry.offset[1],
+                                        s * carry.offset[0] + c * carry.offset[1]])
+        grasp_z = obj[2] + jnp.clip(hz, PAD_BELOW + 0.003, 0.06)
+        place_xy, place_floor = self.place(data)
+        resting = carry.phase <= CLOSE
+        # High enough that the open pads clear the object's top and the held object clears the target.
+        clear = jnp.maximum(obj[2] + 2 * hz + PAD_BELOW, place_floor + (grasp_z - obj[2]) + 0.02)
+        top = jnp.where(resting, clear + carry.lift, carry.top)
+        carry = carry.replace(top=top)
+        held_offset = obj - grip_pos  # where the object hangs relative to the grip point
+        holding = (jnp.linalg.norm(held_offset[:2]) < 0.03) & (jnp.abs(held_offset[2] + (grasp_z - obj[2])) < 0.03)
+        xy_err = jnp.linalg.norm(grip_pos[:2] - grasp_xy)
+        yaw_err = jnp.abs(grasp_yaw - hand_yaw)
+        p = carry.phase
+        goal = jnp.select(
+            [p == APPROACH, p == DESCEND, p == CLOSE, p == LIFT, p == CARRY, p == LOWER, p == RELEASE],
+            [jnp.array([grasp_xy[0], grasp_xy[1], top]), jnp.array([grasp_xy[0], grasp_xy[1], grasp_z]),
+             grip_pos, jnp.array([grip_pos[0], grip_pos[1], top]),
+             jnp.concatenate([place_xy - held_offset[:2], top[None]]),
+             jnp.concatenate([place_xy - held_offset[:2], (grip_pos[2] + place_floor + 0.008 - obj[2])[None]]),
+             grip_pos],
+            jnp.array([grip_pos[0], grip_pos[1], top + 0.05]))
+        close = (p >= CLOSE) & (p <= LOWER)
+        # From the grasp on the hand keeps its yaw (the held object turns with it).
+        goal_yaw = jnp.where(p <= DESCEND, grasp_yaw, hand_yaw)
+        executed_and_intended = self._act(state, goal, goal_yaw, jnp.where(close, 1.0, -1.0),
+                                          jnp.where(p == LOWER, 0.35, carry.speed), key,
+                                          fine=(p == DESCEND) | (p == CLOSE) | (p == LOWER) | (p == RELEASE))
+        dropped = (p >= LIFT) & (p <= LOWER) & ~holding & (carry.timer > 2)
+        advance = jnp.select(
+            [p == APPROACH, p == DESCEND, p == CLOSE, p == LIFT, p == CARRY, p == LOWER, p == RELEASE],
+            [(xy_err < 0.008) & (yaw_err < 0.08) & (jnp.abs(grip_pos[2] - top) < 0.03),
+             (jnp.abs(grip_pos[2] - grasp_z) < 0.006) & (xy_err < 0.01),
+             carry.timer >= WAIT, jnp.abs(grip_pos[2] - top) < 0.02,
+             jnp.linalg.norm(obj[:2] - place_xy) < 0.006,
+             (obj[2] - place_floor < 0.012) | (carry.timer > 40), carry.timer >= WAIT], False)
+        carry = self._next(carry, advance)
+        carry = self._next(carry, dropped, to=APPROACH)
+        return carry, executed_and_intended
+
+    # -- push ----------------------------------------------------------------------------------
+    def _push_one(self, carry: ExpertCarry, state: EnvState, key: jax.Array):
+        data, env = state.data, self.env
+        grip_pos = data.site_xpos[env.grip_site]
+        obj = data.xpos[env.body[self.obj]]
+        goal_xy, floor = self.place(data)
+        to_goal = goal_xy - obj[:2]
+        dist = jnp.linalg.norm(to_goal)
+        direction = to_goal / jnp.maximum(dist, 1e-6)
+        reach = max(self.half[:2]) + 0.02
+        behind = obj[:2] - direction * (reach + 0.02)
+        push_z = floor + PAD_BELOW + 0.004
+        pusher_yaw = _wrap_half(jnp.arctan2(direction[1], direction[0]))  # pads side by side across the push
+        p = carry.phase
+        goal = jnp.select(
+            [p == PUSH_ABOVE, p == PUSH_DOWN, p == PUSH],
+            [jnp.concatenate([behind, (push_z + carry.lift)[None]]), jnp.concatenate([behind, push_z[None]]),
+             jnp.concatenate([obj[:2] - direction * reach + direction * 0.03, push_z[None]])],
+            jnp.concatenate([grip_pos[:2], (push_z + 0.15)[None]]))
+        executed_and_intended = self._act(state, goal, pusher_yaw, 1.0, jnp.where(p == PUSH, 0.3, carry.speed),
+                                          key, fine=p != PUSH_ABOVE)
+        xy_err = jnp.linalg.norm(grip_pos[:2] - behind)
+        advance = jnp.select(
+            [p == PUSH_ABOVE, p == PUSH_DOWN, p == PUSH],
+            [(xy_err < 0.01) & (jnp.abs(grip_pos[2] - push_z - carry.lift) < 0.03),
+             jnp.abs(grip_pos[2] - push_z) < 0.006, dist < 0.012], False)
+        carry = self._next(carry, advance)
+        # Lost contact (the object turned away from the pads): go behind it again.
+        astray = (p == PUSH) & (jnp.linalg.norm(grip_pos[:2] - (obj[:2] - direction * reach)) > 0.04)
+        carry = self._next(carry, astray, to=PUSH_ABOVE)
+        return carry, executed_and_intended
+
+
+def episode_keys(task_name: str, seeds) -> tuple[jax.Array, jax.Array]:
+    """(reset keys, rollout keys) [B] of a task's episodes: each from the task's name and its seed alone."""
+    base = jax.random.fold_in(jax.random.key(20261214), zlib.crc32(task_name.encode()))
+    keys = jax.vmap(lambda s: jax.random.fold_in(base, s))(jnp.asarray(seeds))
+    return tuple(jax.vmap(jax.random.split, out_axes=1)(keys))
+
+
+def run_episodes(env: Env, seeds: list[int], batch: int, noise: float = 0.1) -> Iterator[tuple[list[int], EnvState, dict]]:
+    """Expert episodes of the given seeds, `batch` at a time: (seeds, final EnvState, trajectory) per
+    batch, the trajectory as host numpy arrays [steps, b, ...] (see `Env.rollout`)."""
+    if batch < 1:
+        raise ValueError(f"batch must be >= 1, got {batch}")
+    expert = Expert(env, noise=noise)
+    for start in range(0, len(seeds), batch):
+        chunk = list(seeds[start:start + batch])
+        reset_keys, run_keys = episode_keys(env.task.name, chunk)
+        final, traj = env.rollout(expert, env.reset(reset_keys), run_keys)
+        yield chunk, jax.device_get(final), jax.device_get(traj)
+
+
+def _wrap(angle):
+    """Angle in (-pi, pi]."""
+    return jnp.arctan2(jnp.sin(angle), jnp.cos(angle))
+
+
+def _wrap_half(angle):
+    """Angle modulo pi in (-pi/2, pi/2]: the two finger orientations that grasp the same way."""
+    return _wrap(2 * angle) / 2
+
+
+def _wrap_period(angle, period: float):
+    """Angle modulo `period`, in [-period/2, period/2]: the smallest turn to an equivalent yaw."""
+    return angle - period * jnp.round(angle / period)

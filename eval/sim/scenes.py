@@ -1,0 +1,452 @@
+"""MuJoCo scenes for LIBERO tasks, built from their BDDL definitions (`stmerge_eval.sim.bddl`).
+
+Every object and fixture is approximated by primitive geoms (the catalogue below says how);
+collisions are boxes against boxes or a plane, the pairs that MJX on CPU does quickly. The robot
+is a floating parallel-jaw gripper on a 6-DoF gantry (3 slide + 3 hinge joints servoed by
+position actuators, LIBERO's robot base drawn as a pedestal): a Panda arm needs robosuite's
+meshes and an operational-space controller, and the gantry gives the same end-effector action
+space at a fraction of the cost (see the speed table in docs/scenes.md).
+
+Which objects are simulated: the objects a task's goal moves get free joints and collide with the
+gripper's finger pads, the surface (table or floor), the geoms they start on and the goal's target.
+Every other object and every fixture is a static prop placed at reset (a mocap body): it is drawn
+and supports what starts on it or is put on it, but the gripper passes through it. Objects that
+the task never brings together do not collide with each other; contact pairs are listed explicitly
+because MJX's cost grows with every candidate pair.
+
+Frames follow LIBERO: the table's centre is the world origin in x-y, its top at z = 0.90 (the floor
+scenes of libero_object at z = 0), regions' ranges are x-y boxes in the table frame, the robot
+stands at x = -0.66 and the agent-view camera looks back at it from x = +0.66.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+from stmerge_eval.sim import bddl
+
+SURFACE_Z = {"table": 0.90, "floor": 0.0}
+ROBOT_BASE_X = -0.66
+# LIBERO's agentview poses (pos, quat wxyz) of its tabletop and floor problems.
+AGENTVIEW = {
+    "table": ((0.6586131746834771, 0.0, 1.6103500240372423), (0.6380177736282349, 0.3048497438430786,
+                                                              0.30484986305236816, 0.6380177736282349)),
+    "floor": ((0.8965773716836134, 5.216182733499864e-07, 0.65), (0.6182166934013367, 0.3432307541370392,
+                                                                  0.3432314395904541, 0.6182177066802979)),
+}
+# Covered: LIBERO's goals that need no articulated fixture (drawers, stove knobs stay as they start).
+COVERED_SUITES = ("libero_spatial", "libero_object", "libero_goal")
+FINGER_OPEN = 0.055  # each finger's travel: a 0.11 m opening, closed faces touch
+TIMESTEP = 0.005  # physics step; LIBERO's 20 Hz control is 10 of them
+OBJECT_YAW_JITTER = math.pi / 8  # objects without a yaw range start turned by up to this much
+
+
+@dataclasses.dataclass(frozen=True)
+class Shape:
+    """A primitive approximation of a LIBERO object. The body origin is the bottom centre.
+
+    kind: "box" (a box), "can" (a cylinder drawn, its bounding box colliding), "disc" (a thin
+    cylinder drawn, an inscribed square plate colliding) or "container" (an open box: floor and
+    four walls of thickness `wall`). half: half extents (x, y, z) of the bounding box.
+    """
+
+    kind: str
+    half: tuple[float, float, float]
+    rgba: tuple[float, float, float, float]
+    mass: float
+    approximates: str
+    wall: float = 0.0
+
+
+@dataclasses.dataclass(frozen=True)
+class Part:
+    """A named region of an object or fixture (`basket_1_contain_region`, `wooden_cabinet_1_top_side`):
+    an axis-aligned box in the owner's frame, centre and half extents, its floor at centre z - half z."""
+
+    centre: tuple[float, float, float]
+    half: tuple[float, float, float]
+
+
+@dataclasses.dataclass(frozen=True)
+class FixtureShape:
+    """A fixture: static boxes (centre, half extents) in its frame, origin at its bottom centre."""
+
+    boxes: tuple[tuple[tuple[float, float, float], tuple[float, float, float]], ...]
+    rgba: tuple[float, float, float, float]
+    parts: dict[str, Part]
+    approximates: str
+    accents: tuple = ()  # drawn-only boxes (centre, half, rgba): burners, handles
+
+
+_WOOD = (0.55, 0.38, 0.22, 1.0)
+OBJECTS: dict[str, Shape] = {
+    "akita_black_bowl": Shape("container", (0.04, 0.04, 0.022), (0.08, 0.08, 0.09, 1), 0.15,
+                              "square open bowl, 8 cm wide, 4.4 cm tall", wall=0.006),
+    "glazed_rim_porcelain_ramekin": Shape("box", (0.035, 0.035, 0.02), (0.93, 0.9, 0.8, 1), 0.12,
+                                          "solid square dish, 7 cm wide, 4 cm tall"),
+    "plate": Shape("disc", (0.075, 0.075, 0.006), (0.85, 0.85, 0.92, 1), 0.2, "disc 15 cm across, 1.2 cm thick"),
+    "cookies": Shape("box", (0.04, 0.07, 0.025), (0.8, 0.15, 0.12, 1), 0.1, "box 8 x 14 x 5 cm"),
+    "basket": Shape("container", (0.09, 0.12, 0.04), (0.62, 0.45, 0.25, 1), 0.5,
+                    "open box 18 x 24 x 8 cm", wall=0.008),
+    # As light as the other cans: at 0.4 kg it crept about 3 cm down through the fingers (soft contacts) in a
+    # second's carry and the expert dropped it in 32 of the 100 episodes of its two tasks.
+    "wine_bottle": Shape("can", (0.032, 0.032, 0.13), (0.1, 0.35, 0.15, 1), 0.2, "cylinder r 3.2 cm, 26 cm tall"),
+    "cream_cheese": Shape("box", (0.02, 0.03, 0.018), (0.75, 0.85, 0.95, 1), 0.08, "box 4 x 6 x 3.6 cm"),
+    "tomato_sauce": Shape("can", (0.03, 0.03, 0.06), (0.85, 0.1, 0.05, 1), 0.2, "cylinder r 3 cm, 12 cm tall"),
+    "milk": Shape("box", (0.03, 0.03, 0.075), (0.95, 0.95, 0.98, 1), 0.2, "carton 6 x 6 x 15 cm"),
+    "butter": Shape("box", (0.025, 0.045, 0.018), (0.98, 0.9, 0.35, 1), 0.1, "box 5 x 9 x 3.6 cm"),
+    "salad_dressing": Shape("can", (0.028, 0.028, 0.07), (0.55, 0.8, 0.3, 1), 0.2, "cylinder r 2.8 cm, 14 cm tall"),
+    "alphabet_soup": Shape("can", (0.033, 0.033, 0.05), (0.95, 0.5, 0.1, 1), 0.2, "cylinder r 3.3 cm, 10 cm tall"),
+    "bbq_sauce": Shape("can", (0.028, 0.028, 0.07), (0.35, 0.18, 0.08, 1), 0.2, "cylinder r 2.8 cm, 14 cm tall"),
+    "chocolate_pudding": Shape("box", (0.03, 0.04, 0.022), (0.45, 0.25, 0.15, 1), 0.1, "box 6 x 8 x 4.4 cm"),
+    "ketchup": Shape("can", (0.026, 0.026, 0.075), (1.0, 0.0, 0.2, 1), 0.2, "cylinder r 2.6 cm, 15 cm tall"),
+    "orange_juice": Shape("box", (0.03, 0.03, 0.075), (1.0, 0.65, 0.0, 1), 0.2, "carton 6 x 6 x 15 cm"),
+}
+OBJECT_PARTS = {"basket": {"contain_region": Part((0.0, 0.0, 0.045), (0.082, 0.112, 0.045))}}
+
+FIXTURES: dict[str, FixtureShape] = {
+    # The drawers are not articulated: a drawer that a task opens at the start is an open tray in front.
+    "wooden_cabinet": FixtureShape(
+        boxes=(((0.0, 0.0, 0.11), (0.09, 0.13, 0.11)),), rgba=_WOOD,
+        parts={"top_side": Part((0.0, 0.0, 0.24), (0.08, 0.12, 0.02)),
+               "top_region": Part((0.17, 0.0, 0.17), (0.075, 0.1, 0.035)),
+               "middle_region": Part((0.0, 0.0, 0.1), (0.07, 0.11, 0.03)),
+               "bottom_region": Part((0.0, 0.0, 0.035), (0.07, 0.11, 0.03))},
+        approximates="box 18 x 26 x 22 cm; drawer fronts drawn; an open top drawer is a tray 12 cm out",
+        accents=(((0.091, 0.0, 0.185), (0.002, 0.11, 0.028), (0.45, 0.3, 0.17, 1)),
+                 ((0.091, 0.0, 0.11), (0.002, 0.11, 0.028), (0.45, 0.3, 0.17, 1)),
+                 ((0.091, 0.0, 0.035), (0.002, 0.11, 0.028), (0.45, 0.3, 0.17, 1)))),
+    "flat_stove": FixtureShape(
+        boxes=(((0.0, 0.0, 0.015), (0.1, 0.1, 0.015)),), rgba=(0.25, 0.25, 0.27, 1),
+        parts={"cook_region": Part((0.0, 0.0, 0.06), (0.06, 0.06, 0.03))},
+        approximates="slab 20 x 20 x 3 cm with a burner drawn",
+        accents=(((0.0, 0.0, 0.031), (0.05, 0.05, 0.001), (0.7, 0.15, 0.1, 1)),)),
+    "wine_rack": FixtureShape(
+        boxes=(((0.0, 0.0, 0.06), (0.07, 0.1, 0.06)),), rgba=(0.4, 0.26, 0.14, 1),
+        parts={"top_region": Part((0.0, 0.0, 0.15), (0.05, 0.08, 0.03))},
+        approximates="block 14 x 20 x 12 cm; the bottle stands on its top"),
+}
+_DRAWER_TRAY = (((0.17, 0.0, 0.13), (0.08, 0.11, 0.005)), ((0.25, 0.0, 0.15), (0.005, 0.11, 0.02)),
+                ((0.17, 0.105, 0.15), (0.08, 0.005, 0.02)), ((0.17, -0.105, 0.15), (0.08, 0.005, 0.02)))
+
+
+DRAWERS = ("top_region", "middle_region", "bottom_region")  # a cabinet's drawers, closed unless Open at init
+
+
+class SceneError(ValueError):
+    """A task this scene builder does not cover, with the reason."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Placement:
+    """How one body is placed at reset: on a table region (x-y box and yaw range), on top of another
+    entity, or in/on a part of one. Resolved in order, so supports are placed before what they hold."""
+
+    entity: str
+    kind: str  # "region" | "on_entity" | "in_part"
+    box: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    yaw: tuple[float, float] = (0.0, 0.0)
+    support: str = ""
+    part: str = ""
+
+
+def _shape_geoms(shape: Shape) -> list[tuple[str, tuple, tuple, bool]]:
+    """(type, size, pos, collides) of the geoms of an object, in its bottom-centre frame."""
+    hx, hy, hz = shape.half
+    if shape.kind == "box":
+        return [("box", (hx, hy, hz), (0, 0, hz), True)]
+    if shape.kind == "can":
+        return [("box", (hx, hy, hz), (0, 0, hz), True), ("cylinder", (hx, hz), (0, 0, hz), False)]
+    if shape.kind == "disc":
+        side = hx / math.sqrt(2) * 1.2
+        return [("box", (side, side, hz), (0, 0, hz), True), ("cylinder", (hx, hz), (0, 0, hz), False)]
+    w = shape.wall / 2
+    return [("box", (hx, hy, w), (0, 0, w), True),
+            ("box", (w, hy, hz), (hx - w, 0, hz), True), ("box", (w, hy, hz), (-hx + w, 0, hz), True),
+            ("box", (hx - 2 * w, w, hz), (0, hy - w, hz), True), ("box", (hx - 2 * w, w, hz), (0, -hy + w, hz), True)]
+
+
+def _fmt(values) -> str:
+    return " ".join(f"{v:.6g}" for v in values)
+
+
+@dataclasses.dataclass(frozen=True)
+class Scene:
+    """A task's scene: the MJCF text and what the simulation, predicates and experts need from it."""
+
+    task: bddl.Task
+    surface: str  # "table" | "floor"
+    xml: str
+    placements: tuple[Placement, ...]
+    dynamic: tuple[str, ...]  # objects with free joints, in qpos order after the gripper's 8
+    props: tuple[str, ...]  # mocap bodies (static objects and fixtures), in mocap order
+    open_drawer: bool
+
+    @property
+    def surface_z(self) -> float:
+        return SURFACE_Z[self.surface]
+
+    @functools.cached_property
+    def mj_model(self):
+        import mujoco
+
+        return mujoco.MjModel.from_xml_string(self.xml)
+
+    def entity_category(self, name: str) -> str:
+        return self.task.objects.get(name) or self.task.fixtures[name]
+
+    def half(self, name: str) -> tuple[float, float, float]:
+        """Half extents of an object's bounding box."""
+        return OBJECTS[self.task.objects[name]].half
+
+    def height(self, name: str) -> float:
+        """Height of an entity's top above its origin (for placing things on it)."""
+        category = self.entity_category(name)
+        if category in OBJECTS:
+            return 2 * OBJECTS[category].half[2]
+        return max(c[2] + h[2] for c, h in FIXTURES[category].boxes)
+
+    def part(self, owner: str, part: str) -> Part:
+        category = self.entity_category(owner)
+        parts = FIXTURES[category].parts if category in FIXTURES else OBJECT_PARTS.get(category, {})
+        if part not in parts:
+            raise SceneError(f"{self.task.name}: {category} has no part {part!r} (known: {sorted(parts)})")
+        return parts[part]
+
+
+def _check_covered(task: bddl.Task) -> None:
+    if task.suite not in COVERED_SUITES:
+        raise SceneError(f"{task.name}: suite {task.suite!r} is not covered; covered: {COVERED_SUITES}")
+    opened = {p[1] for p in task.init if p[0] == "Open"}
+    for pred in task.goal:
+        closed_drawer = (pred[0] in ("On", "In") and pred[2] not in opened
+                         and task.resolve(pred[2])[1:] in {(f, d) for f, c in task.fixtures.items()
+                                                           if c == "wooden_cabinet" for d in DRAWERS})
+        if pred[0] not in ("On", "In") or closed_drawer:
+            raise SceneError(f"{task.name}: goal {pred} needs an articulated fixture, which the scenes do not model")
+    for category in (*task.objects.values(), *task.fixtures.values()):
+        if category not in OBJECTS and category not in FIXTURES and category not in SURFACE_Z:
+            raise SceneError(f"{task.name}: no approximation for {category!r}")
+
+
+def _placements(task: bddl.Task, surface: str) -> tuple[Placement, ...]:
+    pending = {}
+    for pred in task.init:
+        if pred[0] not in ("On", "In"):
+            continue
+        _, name, where = pred
+        kind, owner, part = task.resolve(where)
+        if kind == "region" and owner == next(iter(task.fixtures)) and task.fixtures[owner] == surface:
+            region = task.regions[part]
+            yaw = region.yaw_rotation[0] if region.yaw_rotation else (
+                (-OBJECT_YAW_JITTER, OBJECT_YAW_JITTER) if name in task.objects else (0.0, 0.0))
+            pending[name] = Placement(name, "region", box=region.ranges[0], yaw=yaw)
+        elif kind in ("object", "fixture"):
+            pending[name] = Placement(name, "on_entity", support=owner)
+        else:  # a part of a fixture or object: a declared region without ranges, or a model part
+            pending[name] = Placement(name, "in_part", support=owner, part=part)
+    missing = [n for n in (*task.objects, *(f for f, c in task.fixtures.items() if c not in SURFACE_Z))
+               if n not in pending]
+    if missing:
+        raise SceneError(f"{task.name}: no initial placement for {missing}")
+    ordered, placed = [], {n for n, c in task.fixtures.items() if c in SURFACE_Z}
+    while pending:
+        ready = [p for p in pending.values() if p.kind == "region" or p.support in placed]
+        if not ready:
+            raise SceneError(f"{task.name}: circular placement among {sorted(pending)}")
+        for p in ready:
+            ordered.append(p)
+            placed.add(p.entity)
+            del pending[p.entity]
+    return tuple(ordered)
+
+
+def build_scene(task: bddl.Task) -> Scene:
+    """The scene of a covered task; raises SceneError for one that is not covered."""
+    _check_covered(task)
+    surfaces = [c for c in task.fixtures.values() if c in SURFACE_Z]
+    if len(surfaces) != 1 or task.fixtures[next(iter(task.fixtures))] not in SURFACE_Z:
+        raise SceneError(f"{task.name}: expected the table or the floor as first fixture, got {task.fixtures}")
+    surface = surfaces[0]
+    placements = _placements(task, surface)
+    dynamic = tuple(dict.fromkeys(p[1] for p in task.goal))
+    props = tuple(p.entity for p in placements if p.entity not in dynamic)
+    open_drawer = any(p[0] == "Open" and p[1].endswith("_top_region") for p in task.init)
+    scene = Scene(task, surface, "", placements, dynamic, props, open_drawer)
+    return dataclasses.replace(scene, xml=_mjcf(scene))
+
+
+def _mjcf(scene: Scene) -> str:
+    task, z0 = scene.task, scene.surface_z
+    geoms_of: dict[str, list[str]] = {}  # entity -> names of its colliding geoms
+    bottoms: dict[str, str] = {}  # dynamic object -> its bottom geom
+
+    def body_geoms(entity: str, lines: list[str]) -> None:
+        category = scene.entity_category(entity)
+        names = geoms_of.setdefault(entity, [])
+        if category in OBJECTS:
+            shape = OBJECTS[category]
+            drawn_apart = shape.kind in ("can", "disc")  # a cylinder is drawn, its box collides unseen
+            for i, (gtype, size, pos, collides) in enumerate(_shape_geoms(shape)):
+                name = f"{entity}/g{i}"
+                role = f'name="{name}"' if collides else 'contype="0" conaffinity="0" group="1"'
+                rgba = shape.rgba[:3] + (0.0,) if collides and drawn_apart else shape.rgba
+                mass = shape.mass / 5 if shape.kind == "container" else (0 if not collides else shape.mass)
+                lines.append(f'<geom {role} type="{gtype}" size="{_fmt(size)}" pos="{_fmt(pos)}" '
+                             f'rgba="{_fmt(rgba)}" mass="{mass:.4g}"/>')
+                if collides:
+                    names.append(name)
+            bottoms[entity] = names[0]
+            return
+        fixture = FIXTURES[category]
+        boxes = fixture.boxes + (_DRAWER_TRAY if category == "wooden_cabinet" and scene.open_drawer else ())
+        for i, (pos, size) in enumerate(boxes):
+            name = f"{entity}/g{i}"
+            lines.append(f'<geom name="{name}" type="box" size="{_fmt(size)}" pos="{_fmt(pos)}" '
+                         f'rgba="{_fmt(fixture.rgba)}"/>')
+            names.append(name)
+        for pos, size, rgba in fixture.accents:
+            lines.append(f'<geom type="box" size="{_fmt(size)}" pos="{_fmt(pos)}" rgba="{_fmt(rgba)}" '
+                         f'contype="0" conaffinity="0" group="1"/>')
+
+    world: list[str] = []
+    for entity in scene.props:
+        world.append(f'<body name="{entity}" mocap="true" pos="0 0 -1">')
+        body_geoms(entity, world)
+        world.append("</body>")
+    for entity in scene.dynamic:
+        world.append(f'<body name="{entity}" pos="0 0 -1"><freejoint name="{entity}/free"/>')
+        body_geoms(entity, world)
+        world.append("</body>")
+
+    pairs = []
+    pads = ("finger_l/pad", "finger_r/pad")
+    for entity in scene.dynamic:
+        for g in geoms_of[entity]:
+            pairs.append(("surface", g))
+            pairs += [(pad, g) for pad in pads]
+    pairs += [("surface", pad) for pad in pads]
+    touching = {(p.entity, p.support) for p in scene.placements if p.support} | {
+        (pred[1], task.resolve(pred[2])[1]) for pred in task.goal}
+    for a, b in sorted(touching):
+        if a in scene.dynamic and b in geoms_of:
+            # The bottom of a moved object rests on its support or target; a container's walls hold it.
+            targets = geoms_of[b]
+            pairs += [(bottoms[a], g) for g in targets]
+            support = OBJECTS.get(scene.entity_category(b))
+            if support is not None and support.kind == "container":
+                pairs += [(g, t) for g in geoms_of[a][1:] for t in targets]
+    pair_xml = "\n".join(f'<pair geom1="{a}" geom2="{b}"/>' for a, b in dict.fromkeys(pairs))
+
+    cam_pos, cam_quat = AGENTVIEW[scene.surface]
+    table = ""
+    if scene.surface == "table":
+        table = (f'<geom type="box" size="0.5 0.6 0.025" pos="0 0 {z0 - 0.026}" rgba="0.72 0.6 0.45 1" '
+                 f'contype="0" conaffinity="0"/>'
+                 + "".join(f'<geom type="box" size="0.025 0.025 {(z0 - 0.05) / 2:.4f}" '
+                           f'pos="{sx * 0.45} {sy * 0.55} {(z0 - 0.05) / 2:.4f}" rgba="0.45 0.35 0.25 1" '
+                           f'contype="0" conaffinity="0"/>' for sx in (-1, 1) for sy in (-1, 1)))
+    home_z = z0 + 0.35  # above the tallest object (the wine bottle, 26 cm)
+    return f"""<mujoco model="{task.name}">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{TIMESTEP}" iterations="6" ls_iterations="8" integrator="implicitfast" cone="pyramidal">
+    <flag warmstart="enable"/>
+  </option>
+  <visual><global offwidth="1024" offheight="1024"/><quality shadowsize="0"/>
+    <headlight ambient="0.45 0.45 0.45" diffuse="0.5 0.5 0.5" specular="0.05 0.05 0.05"/></visual>
+  <default><geom contype="0" conaffinity="0" friction="1.2 0.01 0.001" solref="0.01 1"/>
+    <pair friction="1.2 1.2 0.01 0.001 0.001" solref="0.01 1"/></default>
+  <worldbody>
+    <light pos="0 0 3" dir="0 0 -1" castshadow="false" diffuse="0.4 0.4 0.4"/>
+    <geom name="{'surface' if scene.surface == 'floor' else 'floor'}" type="plane" size="3 3 0.1" rgba="0.55 0.55 0.58 1"/>
+    {f'<geom name="surface" type="plane" size="0.5 0.6 0.01" pos="0 0 {z0:g}" rgba="0.72 0.6 0.45 1"/>'
+     if scene.surface == "table" else ''}
+    {table}
+    <geom type="cylinder" size="0.09 {(z0 + 0.35) / 2:.4f}" pos="{ROBOT_BASE_X} 0 {(z0 + 0.35) / 2:.4f}"
+          rgba="0.9 0.9 0.92 1" contype="0" conaffinity="0"/>
+    <camera name="agentview" pos="{_fmt(cam_pos)}" quat="{_fmt(cam_quat)}" fovy="45"/>
+    <body name="gripper" pos="0 0 0" gravcomp="1">
+      <joint name="x" type="slide" axis="1 0 0" range="-0.45 0.45" damping="90" armature="0.5"/>
+      <joint name="y" type="slide" axis="0 1 0" range="-0.5 0.5" damping="90" armature="0.5"/>
+      <joint name="z" type="slide" axis="0 0 1" range="{z0 - 0.02:.3f} {z0 + 0.6:.3f}" damping="90" armature="0.5"/>
+      <joint name="yaw" type="hinge" axis="0 0 1" range="-3.2 3.2" damping="3" armature="0.02"/>
+      <joint name="pitch" type="hinge" axis="0 1 0" range="-0.8 0.8" damping="3" armature="0.02"/>
+      <joint name="roll" type="hinge" axis="1 0 0" range="-0.8 0.8" damping="3" armature="0.02"/>
+      <site name="grip" pos="0 0 0" size="0.004" rgba="1 0 0 0"/>
+      <geom type="box" size="0.02 0.07 0.012" pos="0 0 0.042" rgba="0.2 0.2 0.22 1" mass="0.3"/>
+      <geom type="cylinder" size="0.03 0.2" pos="0 0 0.25" rgba="0.9 0.9 0.92 1" mass="0.2"/>
+      <camera name="wrist" pos="0.04 0 0.065" xyaxes="0 -1 0 1 0 0.3" fovy="75"/>
+      <body name="finger_l" gravcomp="1">
+        <joint name="finger_l" type="slide" axis="0 1 0" range="0 {FINGER_OPEN}" damping="4" armature="0.01"/>
+        <geom name="finger_l/pad" type="box" size="0.012 0.006 0.03" pos="0 0.006 0.005" rgba="0.3 0.3 0.32 1"
+              mass="0.05"/>
+      </body>
+      <body name="finger_r" gravcomp="1">
+        <joint name="finger_r" type="slide" axis="0 -1 0" range="0 {FINGER_OPEN}" damping="4" armature="0.01"/>
+        <geom name="finger_r/pad" type="box" size="0.012 0.006 0.03" pos="0 -0.006 0.005" rgba="0.3 0.3 0.32 1"
+              mass="0.05"/>
+      </body>
+    </body>
+    {chr(10).join(world)}
+  </worldbody>
+  <contact>
+{pair_xml}
+  </contact>
+  <actuator>
+    <position joint="x" kp="3000" forcerange="-60 60"/>
+    <position joint="y" kp="3000" forcerange="-60 60"/>
+    <position joint="z" kp="3000" forcerange="-60 60"/>
+    <position joint="yaw" kp="40" forcerange="-8 8"/>
+    <position joint="pitch" kp="40" forcerange="-8 8"/>
+    <position joint="roll" kp="40" forcerange="-8 8"/>
+    <position joint="finger_l" kp="150" forcerange="-12 12"/>
+    <position joint="finger_r" kp="150" forcerange="-12 12"/>
+  </actuator>
+  <keyframe><key name="home" qpos="{_fmt((-0.2, 0.0, home_z, 0, 0, 0, FINGER_OPEN, FINGER_OPEN)
+                                            + (0, 0, -1, 1, 0, 0, 0) * len(scene.dynamic))}"
+    ctrl="{_fmt((-0.2, 0.0, home_z, 0, 0, 0, FINGER_OPEN, FINGER_OPEN))}"/></keyframe>
+</mujoco>
+"""
+
+
+
+@functools.cache
+def covered_tasks() -> tuple[bddl.Task, ...]:
+    """Every task of the covered suites that the scenes model, in suite and file order."""
+    out = []
+    for suite in COVERED_SUITES:
+        for task in bddl.load_suite(suite):
+            try:
+                _check_covered(task)
+            except SceneError:
+                continue
+            out.append(task)
+    return tuple(out)
+
+
+def get_task(suite: str, name: str) -> bddl.Task:
+    """A covered task by suite and file name (or its index in the suite's covered list)."""
+    if suite not in COVERED_SUITES:
+        raise ValueError(f"unknown or uncovered suite {suite!r}: covered suites are {COVERED_SUITES}")
+    tasks = [t for t in covered_tasks() if t.suite == suite]
+    for i, task in enumerate(tasks):
+        if name in (task.name, str(i)):
+            return task
+    raise ValueError(f"{suite} has no covered task {name!r}; covered: {[t.name for t in tasks]}")
+
+
+
+def catalogue_markdown() -> str:
+    """The docs' table of how each LIBERO object and fixture of the covered tasks is drawn."""
+    kinds = {"box": "box", "can": "cylinder (box collision)", "disc": "disc (square collision)",
+             "container": "open box (floor + 4 walls)"}
+    lines = ["| LIBERO category | approximation | colour (RGB) | mass |", "|---|---|---|---|"]
+    for name, shape in OBJECTS.items():
+        rgb = ", ".join(f"{c:.2f}" for c in shape.rgba[:3])
+        lines.append(f"| {name} | {kinds[shape.kind]}: {shape.approximates} | {rgb} | {shape.mass:g} kg |")
+    for name, fixture in FIXTURES.items():
+        rgb = ", ".join(f"{c:.2f}" for c in fixture.rgba[:3])
+        lines.append(f"| {name} (fixture) | static: {fixture.approximates} | {rgb} | - |")
+    return "\n".join(lines) + "\n"
