@@ -51,6 +51,23 @@ def merge_schedule(method: str | None, keep: float | None, config: pi05.Pi05Conf
     return method_schedule(method, config.grid, keep, layers, depth=config.vision_size.depth)
 
 
+# The sizes `--smoke` runs a long command at (what CI runs), by command; `apply_smoke` sets them on its arguments.
+SMOKE = {
+    "vla train": {"steps": 12, "batch_size": 8, "warmup": 2, "checkpoint_every": 6, "log_every": 3},
+    "vla evaluate": {"tasks": 1, "episodes": 2, "repeats": 3, "max_steps": 20, "stem": "vla_smoke"},
+    "video make": {"size": "smoke", "test_seeds": 1, "clips_per_episode": 2},
+    "video train": {"size": "smoke", "steps": 12, "batch_size": 4, "warmup": 2, "checkpoint_every": 6, "log_every": 2},
+    "video evaluate": {"repeats": 3, "batch": 4},
+    "demos": {"tasks": ["0"], "episodes": 2, "resolution": 64, "batch": 2},
+}
+
+
+def apply_smoke(args, command: str) -> None:
+    """Set the smoke sizes of `command` (a key of SMOKE) on parsed arguments."""
+    for name, value in SMOKE[command].items():
+        setattr(args, name, value)
+
+
 VIDEO_SIZES = {  # encoder variant, decoder, resolution (px), frames
     "cpu": ("cpu", DecoderConfig(), 112, 16),
     "smoke": ("smoke", DecoderConfig(width=32, depth=2, num_heads=2, mlp_dim=64, fourier=4), 32, 8),

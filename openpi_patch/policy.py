@@ -13,6 +13,7 @@ import threading
 from collections.abc import Mapping
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from stmerge_jax.models.pi05 import Observation, Pi05
@@ -29,6 +30,11 @@ class Pi05Policy:
         self._policy, self._params, self._num_steps = policy, params, num_steps
         self._rng, self._fresh = jax.random.key(seed), fresh_noise
         self._lock = threading.Lock()  # the rng advances once per call, whichever thread calls
+
+    @property
+    def config(self):
+        """The served model's `Pi05Config`."""
+        return self._policy.config
 
     @property
     def metadata(self) -> dict:
@@ -49,6 +55,10 @@ class Pi05Policy:
 
     def infer(self, obs: Mapping) -> dict:
         """Actions for one example; results are on the host when this returns."""
+        return self.infer_prepared([self.prepare(obs)])[0]
+
+    def prepare(self, obs: Mapping) -> dict:
+        """One request checked and turned into model inputs with a batch axis of 1 (ValueError naming the fault)."""
         if not isinstance(obs, Mapping):
             raise ValueError(f"a request must be a dict with keys {_FIELDS}, got {type(obs).__name__}")
         unknown = sorted(set(obs) - set(_FIELDS))
@@ -66,14 +76,29 @@ class Pi05Policy:
                 batched[key] = _batch(key, obs[key])
         if "state" not in batched:
             raise ValueError("the request has no 'state'")
+        self._policy.check_observation(batched)  # shapes and dtypes, before it is batched with others
+        return batched
+
+    def infer_prepared(self, prepared: list[dict]) -> list[dict]:
+        """Actions for several prepared requests in one call, each with its own noise (the same answer it would
+        get alone); results are on the host when this returns."""
+        structure = jax.tree.structure(prepared[0])
+        if any(jax.tree.structure(p) != structure for p in prepared[1:]):
+            raise ValueError("requests batched together must have the same cameras and fields")
+        batched = jax.tree.map(lambda *xs: np.concatenate(xs), *prepared)
+        c = self._policy.config
+        keys = []
         with self._lock:
-            if self._fresh:
-                self._rng, rng = jax.random.split(self._rng)
-            else:
-                rng = self._rng
-        actions = self._policy.sample_actions(self._params, rng, Observation.from_dict(batched),
-                                              num_steps=self._num_steps)
-        return {"actions": np.asarray(actions[0])}
+            for _ in prepared:
+                if self._fresh:
+                    self._rng, key = jax.random.split(self._rng)
+                else:
+                    key = self._rng
+                keys.append(key)
+        noise = jax.vmap(lambda k: jax.random.normal(k, (c.action_horizon, c.action_dim)))(jnp.stack(keys))
+        actions = self._policy.sample_actions(self._params, keys[0], Observation.from_dict(batched),
+                                              num_steps=self._num_steps, noise=noise)
+        return [{"actions": a} for a in np.asarray(actions)]
 
 
 def _batch(name, value):

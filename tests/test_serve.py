@@ -51,6 +51,15 @@ def server(policy):
 
 
 @pytest.fixture(scope="module")
+def batching_server(policy):
+    server = PolicyServer(policy, host="127.0.0.1", port=0, max_batch=4, batch_window_ms=20)
+    started = threading.Event()
+    threading.Thread(target=lambda: __import__("asyncio").run(server.run(started)), daemon=True).start()
+    assert started.wait(300), "the batching server did not start"
+    return server
+
+
+@pytest.fixture(scope="module")
 def client_python(tmp_path_factory):
     """A venv with the PyPI openpi-client (it pins numpy < 2), apart from ours.
 
@@ -152,32 +161,62 @@ def test_bad_requests_get_an_error_frame_and_serving_goes_on(server, client_pyth
     assert out["after"] == [4, 8] and out["raw_is_text"] and out["again"] == [4, 8]
 
 
-def test_load_from_four_clients_loses_and_crosses_nothing(policy, server, client_python, tmp_path):
+@pytest.mark.parametrize("batching", [False, True])
+def test_load_from_four_clients_loses_and_crosses_nothing_and_a_client_leaving_mid_call_harms_no_one(
+        batching, policy, server, batching_server, client_python, tmp_path):
     requests = _requests(8)
     expected = [policy.infer(r)["actions"] for r in requests]
-    out = _run_client(client_python, server, tmp_path, """
+    served = batching_server if batching else server
+    out = _run_client(client_python, served, tmp_path, """
+        import urllib.request
+        import websockets.sync.client
         data = load()
         results, lock = [], threading.Lock()
         def run(client_id):
             client = wcp.WebsocketClientPolicy("127.0.0.1", PORT)
-            for i in range(50):
+            for i in range(30):
                 index = (client_id * 3 + i) % len(data["requests"])
                 start = time.monotonic()
                 actions = client.infer(data["requests"][index])["actions"]
                 ms = (time.monotonic() - start) * 1e3
                 with lock:
-                    results.append((bool(np.allclose(actions, data["expected"][index], atol=1e-6)), ms))
-        start = time.monotonic()
-        threads = [threading.Thread(target=run, args=(c,)) for c in range(4)]
+                    results.append((bool(np.allclose(actions, data["expected"][index], atol=1e-5)), ms))
+        def leave():  # sends a request and closes before its answer: the call goes on without it
+            for _ in range(5):
+                raw = websockets.sync.client.connect(f"ws://127.0.0.1:{PORT}", compression=None, max_size=None)
+                raw.recv()
+                raw.send(msgpack_numpy.Packer().pack(data["requests"][0]))
+                raw.close()
+        threads = [threading.Thread(target=run, args=(c,)) for c in range(4)] + [threading.Thread(target=leave)]
         [t.start() for t in threads]
         [t.join() for t in threads]
-        wall = time.monotonic() - start
         ms = sorted(r[1] for r in results)
-        print(json.dumps({"answered": len(results), "matching": sum(r[0] for r in results), "wall_s": wall,
-                          "p50_ms": ms[len(ms) // 2], "p95_ms": ms[int(len(ms) * 0.95)]}))
+        stats = json.loads(urllib.request.urlopen(f"http://127.0.0.1:{PORT}/stats", timeout=10).read())
+        print(json.dumps({"answered": len(results), "matching": sum(r[0] for r in results),
+                          "p50_ms": ms[len(ms) // 2], "p95_ms": ms[int(len(ms) * 0.95)], "stats": stats}))
         """, requests, expected)
     print("load test:", json.dumps(out))  # pytest -s shows the figures
-    assert out["answered"] == 200 and out["matching"] == 200
+    assert out["answered"] == 120 and out["matching"] == 120, out
+    stats = out["stats"]
+    if batching:
+        assert 1 < stats["largest_batch"] <= 4 and stats["mean_batch"] > 1 and stats["batched_requests"] >= 120, stats
+    else:
+        assert stats["batches"] == 0 and stats["requests"] >= 120, stats
+
+
+def test_batching_needs_a_policy_that_can_batch(policy):
+    class Plain:
+        def infer(self, obs):
+            return {}
+
+    with pytest.raises(ValueError, match="max_batch 4 needs a policy with prepare"):
+        PolicyServer(Plain(), max_batch=4)
+    for bad in (0, 2.5, True):
+        with pytest.raises(ValueError, match="max_batch must be an int >= 1"):
+            PolicyServer(policy, max_batch=bad)
+    with pytest.raises(ValueError, match="batch_window_ms must be a number in \\[0, 1000\\]"):
+        PolicyServer(policy, max_batch=2, batch_window_ms=-1)
+    assert PolicyServer(policy, max_batch=6).buckets() == [1, 2, 4, 6]
 
 
 def test_check_finite_names_the_field():

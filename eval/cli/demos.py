@@ -25,6 +25,7 @@ import sys
 
 from stmerge_eval.arguments import positive_int
 from stmerge_eval.data import dataset, demos
+from stmerge_eval.presets import apply_smoke
 from stmerge_eval.sim import render, scenes
 from stmerge_eval.sim.env import CONTROL_HZ
 
@@ -43,7 +44,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--rerender", help="dataset folder whose episodes to draw again at --resolution")
     args = p.parse_args(argv)
     if args.smoke:
-        args.tasks, args.episodes, args.resolution, args.batch = ["0"], 2, 64, 2
+        apply_smoke(args, "demos")
     if not render.MIN_RESOLUTION <= args.resolution <= render.MAX_RESOLUTION:
         p.error(f"--resolution must be in [{render.MIN_RESOLUTION}, {render.MAX_RESOLUTION}], got {args.resolution}")
     try:

@@ -37,7 +37,16 @@ from stmerge_eval.loops import closed_loop
 from stmerge_eval.loops.client import run_client
 from stmerge_eval.policy import agent as agent_lib
 from stmerge_eval.policy import train as train_lib
-from stmerge_eval.presets import DEFAULT_KEEP, MERGE_LAYERS, MODELS, PROMPT_TOKENS, REPLAN_STEPS, SPLITS, merge_schedule
+from stmerge_eval.presets import (
+    DEFAULT_KEEP,
+    MERGE_LAYERS,
+    MODELS,
+    PROMPT_TOKENS,
+    REPLAN_STEPS,
+    SPLITS,
+    apply_smoke,
+    merge_schedule,
+)
 from stmerge_eval.report import plots
 from stmerge_eval.report.files import replace_block
 from stmerge_eval.report.results import ClosedLoopResults, combine
@@ -331,7 +340,7 @@ def main(argv=None) -> int:
     if args.command == "train":
         if args.smoke:
             args.model = args.model or (None if args.init else "smoke")
-            args.steps, args.batch_size, args.warmup, args.checkpoint_every, args.log_every = 12, 8, 2, 6, 3
+            apply_smoke(args, "vla train")
         if args.init and (args.model or args.state_tokens):
             p.error("--model and --state-tokens set up a new agent; with --init they are the initial agent's")
         agent_dirs("--init", [args.init] if args.init else [])
@@ -341,7 +350,7 @@ def main(argv=None) -> int:
             p.error(f"--shift must be in [0, 0.5), got {args.shift}")
     if args.command == "evaluate":
         if args.smoke:
-            args.tasks, args.episodes, args.repeats, args.max_steps, args.stem = 1, 2, 3, 20, "vla_smoke"
+            apply_smoke(args, "vla evaluate")
         if not args.agents:
             p.error("evaluate needs --agents")
         agent_dirs("--agents", args.agents)

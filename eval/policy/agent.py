@@ -208,6 +208,10 @@ class AgentPolicy:
                 "prompt": "put the bowl on the plate"}
 
     def infer(self, request: Mapping) -> dict:
+        return self.infer_prepared([self.prepare(request)])[0]
+
+    def prepare(self, request: Mapping) -> tuple[dict, np.ndarray, str]:
+        """One request checked (ValueError naming the fault): frames [1, R, R, 3], state [1, 8], prompt."""
         if not isinstance(request, Mapping) or set(request) != set(self.KEYS):
             got = sorted(request) if isinstance(request, Mapping) else type(request).__name__
             raise ValueError(f"a request must have exactly the keys {list(self.KEYS)}, got {got}")
@@ -216,8 +220,17 @@ class AgentPolicy:
             raise ValueError(f"'prompt' must be a str, got {type(prompt).__name__}")
         frames = {"agentview": np.asarray(request["observation/image"])[None],
                   "wrist": np.asarray(request["observation/wrist_image"])[None]}
-        obs = self.agent.observation(frames, np.asarray(request["observation/state"])[None], [prompt])
-        rng = jax.random.fold_in(self._rng, self._calls)
-        self._calls += 1
-        actions, _ = self.agent.actions(self.agent.sample(rng, obs))
-        return {"actions": actions[0]}
+        state = np.asarray(request["observation/state"])[None]
+        self.agent.observation(frames, state, [prompt])  # checks shapes, dtypes and the prompt before batching
+        return frames, state, prompt
+
+    def infer_prepared(self, prepared: list[tuple[dict, np.ndarray, str]]) -> list[dict]:
+        """Several prepared requests in one call, each with the noise of its own call number."""
+        frames = {k: np.concatenate([f[k] for f, _, _ in prepared]) for k in prepared[0][0]}
+        obs = self.agent.observation(frames, np.concatenate([s for _, s, _ in prepared]), [p for _, _, p in prepared])
+        c = self.agent.policy.config
+        keys = jnp.stack([jax.random.fold_in(self._rng, self._calls + i) for i in range(len(prepared))])
+        self._calls += len(prepared)
+        noise = jax.vmap(lambda k: jax.random.normal(k, (c.action_horizon, c.action_dim)))(keys)
+        actions, _ = self.agent.actions(self.agent.sample(keys[0], obs, noise))
+        return [{"actions": a} for a in actions]

@@ -14,7 +14,7 @@ A run lives in one directory:
                       `log_every` steps
   loss.png            the training curve
   snapshots/<step>/   the agent (its weights' average) every `snapshot_every` steps, if asked: the points of
-                      a learning curve (`stmerge_eval.cli.vla curve`)
+                      a learning curve (`stmerge-vla curve`)
   agent/              the finished agent (`stmerge_eval.policy.agent`)
 A run that is killed continues from its last checkpoint when started again and ends with the same
 parameters as one that was never interrupted: batch i, its augmentation and its noise depend only

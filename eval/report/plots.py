@@ -94,7 +94,7 @@ def training_curve(rows: list[dict], path=None, title: str | None = None) -> Fig
 
 def learning_curve(points: list[dict], path=None, title: str | None = None) -> Figure:
     """Closed-loop success (95% interval) of a run's snapshots against the training step, and the training
-    loss logged at each of them (`stmerge_eval.cli.vla curve`'s points: step, rate, ci95, loss)."""
+    loss logged at each of them (`stmerge-vla curve`'s points: step, rate, ci95, loss)."""
     steps = [p["step"] for p in points]
     rate = np.array([100 * p["rate"] for p in points])
     lo, hi = (np.array([100 * p["ci95"][i] for p in points]) for i in (0, 1))
@@ -114,7 +114,7 @@ def learning_curve(points: list[dict], path=None, title: str | None = None) -> F
 
 def success_latency(rows: list[Row], path=None, title: str | None = None) -> Figure:
     """Average closed-loop success (with its 95% interval) against batch-1 latency, one point per
-    evaluated policy: colour by resolution, marker by method (evaluation rows of `stmerge_eval.cli.vla`)."""
+    evaluated policy: colour by resolution, marker by method (rows of `stmerge-vla evaluate`)."""
     resolutions = sorted({r.resolution for r in rows})
     colours = dict(zip(resolutions, plt.cm.viridis(np.linspace(0.1, 0.8, len(resolutions)))))
     markers = {"baseline": "o", "tome": "s", "st-merge": "*", "+queues": "D"}

@@ -9,12 +9,24 @@ from stmerge_eval.bench import experts as expert_success
 from stmerge_eval.bench import merge as bench_merge
 from stmerge_eval.bench import pi05 as bench_pi05
 from stmerge_eval.bench import scenes as bench_env
+from stmerge_eval.bench import serve as bench_serve
 from stmerge_eval.bench import siglip as bench_siglip
 from stmerge_eval.cli import demo, demos
 from stmerge_eval.data import dataset
 from stmerge_eval.report import files as report
 from stmerge_eval.report import stats
 from stmerge_eval.sim import render, scenes
+
+
+def test_bench_serve_smoke(tmp_path):
+    pytest.importorskip("openpi_client")
+    bench_serve.main(["--smoke", "--out", str(tmp_path)])
+    result = json.loads((tmp_path / "bench_serve_smoke.json").read_text())
+    assert [(r["max_batch"], r["clients"]) for r in result["rows"]] == [(1, 1), (1, 2), (2, 1), (2, 2)]
+    for r in result["rows"]:
+        assert r["matching"] == r["requests"] == 3 * r["clients"] and r["requests_per_s"] > 0
+        assert r["policy_calls"] >= r["requests"] / r["max_batch"]
+    assert "| on (max 2) | 2 |" in (tmp_path / "bench_serve_smoke.md").read_text()
 
 
 def test_bench_merge_smoke(tmp_path):

@@ -14,6 +14,7 @@ from stmerge_eval.data import video_clips as video_data
 from stmerge_eval.policy import answer_model
 from stmerge_eval.report.files import markers
 from stmerge_eval.sim import render, scenes
+from stmerge_jax.models import qwen_vit
 
 TASK = scenes.covered_tasks()[0]
 
@@ -127,7 +128,7 @@ def test_commands_make_train_evaluate_and_tables(demos, tmp_path):
 
 
 def test_pruning_keeps_each_questions_most_attended_tokens():
-    enc = video.qwen_vit.VARIANTS["smoke"]
+    enc = qwen_vit.VARIANTS["smoke"]
     dec = answer_model.DecoderConfig(width=32, depth=2, num_heads=2, mlp_dim=64, fourier=4)
     video_in = jax.random.uniform(jax.random.key(0), (2, 4, 32, 32, 3), minval=-1, maxval=1)
     questions = jnp.array([[0, 1, 2], [3, 2, 1]])

@@ -1,0 +1,102 @@
+"""Video QA evaluation: the paper's ablation and the baselines, switched on at inference of one trained model."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+from stmerge_eval.data import video_clips as video_data
+from stmerge_eval.policy.video_model import VideoModel, predict_fn
+from stmerge_eval.report.stats import paired_difference, wilson
+from stmerge_eval.report.timing import machine_info, time_interleaved
+from stmerge_jax.models import qwen_vit
+from stmerge_jax.schedule import MergeConfig, MergeSchedule, ablation_configs, keep_ratio_schedule
+from stmerge_jax.tuner import mean_cosine
+
+
+def variants(model: VideoModel, keep: float, layers: list[int], sigma: float, sigma_t: float) -> dict[str, dict]:
+    """The rows of the ablation and comparison: name -> schedule, merge unit, pruning, what it is."""
+    shape = (1, model.frames, model.resolution, model.resolution, 3)
+    groups, _ = qwen_vit.unit_grid(model.encoder, shape, "group")
+    tokens, _ = qwen_vit.unit_grid(model.encoder, shape, "token")
+    stages = ablation_configs(stride=(2, 2, 2), sigma=sigma, sigma_t=sigma_t)
+
+    def on(config, grid=groups):
+        return keep_ratio_schedule(grid, keep, config, layers)
+
+    visual = math.prod(groups)
+    rows = {"baseline": {"schedule": MergeSchedule(), "what": "Qwen2.5-VL-style encoder, no merging"}}
+    rows.update({
+        "ToMe's split on a fixed lattice": {"schedule": on(stages["tome-lattice"]),
+                                            "what": "ToMe's alternation frozen into a (1, 1, 2) lattice, no prior"},
+        "+ queue partitioning": {"schedule": on(stages["+queues"]), "what": "1 anchor + 7 candidate queues (2x2x2 cells)"},
+        "+ spatio-temporal prior": {"schedule": on(stages["+prior"]),
+                                    "what": f"Gaussian prior, sigma {sigma} groups, sigma_t {sigma_t} slices"},
+        "+ positional correction (ST-Merge)": {"schedule": on(stages["+poscorr"]),
+                                               "what": "merged tokens' RoPE: renormalised mean of their sources'"},
+        "ST-Merge, single-token units": {"schedule": on(stages["+poscorr"], tokens), "merge_unit": "token",
+                                         "what": "patches merged one by one, unmerged before the 2x2 merger"},
+        "FastV-style pruning": {"schedule": MergeSchedule(), "prune": (1, max(1, round(keep * visual))),
+                                "what": "decoder layer 1 on: each question's most attended visual tokens"},
+        "temporal-only merge (TempMe-style)": {"schedule": on(MergeConfig(stride=(2, 1, 1), positional_correction=False)),
+                                               "what": "neighbouring slices' groups at one place, no prior"},
+    })
+    return rows
+
+
+def accuracy(correct: np.ndarray) -> dict:
+    """correct bool (N, Q) -> overall and per-question accuracy with 95% Wilson intervals."""
+    n = correct.size
+    out = {"accuracy": float(correct.mean()), "ci": list(wilson(int(correct.sum()), n))}
+    out["per_question"] = {q.key: float(correct[:, i].mean()) for i, q in enumerate(video_data.QUESTIONS)}
+    return out
+
+
+def majority(truth: np.ndarray) -> dict:
+    """Accuracy of always giving each question's most common test answer (what chance looks like here)."""
+    per = {q.key: float(np.bincount(truth[:, i]).max() / len(truth)) for i, q in enumerate(video_data.QUESTIONS)}
+    return {"accuracy": float(np.mean(list(per.values()))), "per_question": per}
+
+
+def evaluate(model: VideoModel, clips: np.ndarray, truth: np.ndarray, keep: float, layers: list[int], sigma: float,
+             sigma_t: float, batch: int, repeats: int) -> dict:
+    """Every row of `variants` on the clips (uint8 (N, T, R, R, 3)) against the answers `truth` (N, Q): accuracy,
+    the paired difference to the baseline, XLA's FLOPs count, batch-1 latency (all rows timed in turn, after
+    all are compiled), the encoder's per-layer fidelity to the baseline's. Returns the results dict."""
+    start = time.perf_counter()
+    rows = variants(model, keep, layers, sigma, sigma_t)
+    fns, results = {}, []
+    base_blocks = None
+    sample = jnp.asarray(clips[:1])
+    for name, row in tqdm(rows.items(), desc="evaluate", unit="row"):
+        module = model.module(row["schedule"], row.get("merge_unit", "group"), row.get("prune"))
+        predict = predict_fn(module)
+        answers = np.concatenate([np.asarray(predict(model.params, jnp.asarray(clips[i:i + batch])))
+                                  for i in range(0, len(clips), batch)])
+        correct = answers == truth
+        _, extras = predict_fn(module, extras=True)(model.params, jnp.asarray(clips[:batch]))
+        blocks = {k: np.asarray(v) for k, v in extras["blocks"].items()}
+        if base_blocks is None:
+            base_blocks, base_correct = blocks, correct
+        analysis = predict.lower(model.params, sample).compile().cost_analysis()
+        flops = (analysis[0] if isinstance(analysis, list) else analysis)["flops"]
+        fns[name] = lambda predict=predict: predict(model.params, sample)
+        tokens = row["schedule"].plan(extras["merge_state"].grid, model.encoder.depth)
+        results.append({"name": name, "what": row["what"], "schedule": row["schedule"].to_dict(),
+                        "merge_unit": row.get("merge_unit", "group"), "prune": row.get("prune"),
+                        "visual_tokens": int(extras["tokens"].shape[1]) if not row.get("prune") else row["prune"][1],
+                        "encoder_units": [n for n, _ in tokens] + [tokens[-1][1]],
+                        "gflops": flops / 1e9, **accuracy(correct),
+                        "difference": paired_difference(correct, base_correct),
+                        "fidelity": {k: mean_cosine(v, base_blocks[k]) for k, v in blocks.items()}})
+    times = time_interleaved(list(fns.values()), repeats=repeats)
+    for r, ms in zip(results, times):
+        r["ms"], r["speedup"] = ms, times[0] / ms
+    return {"rows": results, "clips": len(clips), "questions": [q.key for q in video_data.QUESTIONS],
+            "keep": keep, "layers": list(layers), "sigma": sigma, "sigma_t": sigma_t, "repeats": repeats,
+            "model": model.meta(), "majority": majority(truth), "seconds": time.perf_counter() - start,
+            "machine": machine_info()}

@@ -1,0 +1,122 @@
+"""The trained video answer model as a whole: its sizes, input format, parameters, predictions and training.
+
+`answer_model.AnswerModel` is the Flax module (the RoPE ViT and the answer decoder); a `VideoModel` is what a
+model directory holds (`model.json`, `params/`), and `train` fits one on video QA clips, resumably
+(`policy.train.fit`), without merging.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from stmerge_eval.data import video_clips as video_data
+from stmerge_eval.files import atomic_write, publish
+from stmerge_eval.policy import answer_model
+from stmerge_eval.policy import train as train_lib
+from stmerge_jax import checkpoints
+from stmerge_jax.models import qwen_vit
+from stmerge_jax.schedule import MergeSchedule
+
+QUESTION_IDS = np.arange(len(video_data.QUESTIONS), dtype=np.int32)
+VALID = np.array([[a < len(q.answers) for a in range(video_data.NUM_ANSWERS)] for q in video_data.QUESTIONS])
+
+
+@dataclasses.dataclass(frozen=True)
+class VideoModel:
+    """A trained answer model: its sizes, its input format and its parameters."""
+
+    encoder: qwen_vit.Config
+    decoder: answer_model.DecoderConfig
+    resolution: int
+    frames: int
+    params: dict | None = None
+
+    def module(self, schedule: MergeSchedule = MergeSchedule(), merge_unit: str = "group",
+               prune: tuple[int, int] | None = None) -> answer_model.AnswerModel:
+        return answer_model.AnswerModel(self.encoder, self.decoder, len(video_data.QUESTIONS), video_data.NUM_ANSWERS,
+                                        schedule, merge_unit, prune)
+
+    def meta(self) -> dict:
+        return {"encoder": dataclasses.asdict(self.encoder), "decoder": dataclasses.asdict(self.decoder),
+                "resolution": self.resolution, "frames": self.frames,
+                "questions": video_data.questions_json()}
+
+    def save(self, path: pathlib.Path) -> None:
+        path.mkdir(parents=True)
+        checkpoints.save_params(path / "params", self.params)
+        atomic_write(path / "model.json", json.dumps(self.meta(), indent=1).encode())
+
+
+def load_model(path: str | pathlib.Path) -> VideoModel:
+    path = pathlib.Path(path)
+    if not (path / "model.json").is_file():
+        raise ValueError(f"{path} is not a video model directory (no model.json)")
+    meta = json.loads((path / "model.json").read_text())
+    if meta["questions"] != video_data.questions_json():
+        raise ValueError(f"{path} was trained on other questions than this code asks")
+    encoder = {**meta["encoder"], "full_attention": tuple(meta["encoder"]["full_attention"])}
+    return VideoModel(qwen_vit.Config(**encoder), answer_model.DecoderConfig(**meta["decoder"]), meta["resolution"],
+                      meta["frames"], checkpoints.restore_params(path / "params"))
+
+
+def to_float(video: jax.Array) -> jax.Array:
+    """uint8 frames -> float32 in [-1, 1] (as openpi's image inputs)."""
+    return video.astype(jnp.float32) / 127.5 - 1.0
+
+
+def masked_logits(logits: jax.Array) -> jax.Array:
+    """Each question's logits over its own answers only (B, Q, A)."""
+    return jnp.where(VALID, logits, -jnp.inf)
+
+
+def predict_fn(module: answer_model.AnswerModel, extras: bool = False):
+    """Jitted (params, uint8 video (B, T, R, R, 3)) -> answers int (B, Q), and the model's extras if asked
+    (what is timed and counted computes the answers alone)."""
+
+    def predict(params, video):
+        questions = jnp.broadcast_to(QUESTION_IDS, (video.shape[0], len(QUESTION_IDS)))
+        logits, more = module.apply({"params": params}, to_float(video), questions)
+        answers = jnp.argmax(masked_logits(logits), axis=-1)
+        return (answers, more) if extras else answers
+
+    return jax.jit(predict)
+
+
+def train(model: VideoModel, data: dict, config: train_lib.TrainConfig, workdir: pathlib.Path,
+          data_root: str) -> pathlib.Path:
+    """Fit `model` (its params ignored: initialised from config.seed) on the clips `data` ({"video", "answers"})
+    in `workdir`, resuming what is there; returns the finished model's directory."""
+    module = model.module()
+    train_lib.start_run(workdir, {"train": dataclasses.asdict(config), "model": model.meta(),
+                                  "data": {"root": os.path.normpath(data_root), "clips": len(data["video"])}})
+    final = workdir / "model"
+    if (final / "model.json").exists():
+        return final
+    questions = jnp.asarray(QUESTION_IDS)
+    sample = jnp.zeros((1, model.frames, model.resolution, model.resolution, 3), jnp.float32)
+    params = module.init(jax.random.key(config.seed), sample, questions[None])["params"]
+
+    def loss_fn(params, inputs, rng):
+        video, answers = inputs
+        logits, _ = module.apply({"params": params}, to_float(video),
+                                 jnp.broadcast_to(questions, (video.shape[0], len(questions))))
+        logp = jax.nn.log_softmax(masked_logits(logits), axis=-1)
+        return -jnp.mean(jnp.take_along_axis(logp, answers[..., None], axis=-1))
+
+    def batches(start):
+        index = start
+        while True:
+            pick = np.random.default_rng([config.seed, index]).integers(0, len(data["video"]), config.batch_size)
+            index += 1
+            yield jnp.asarray(data["video"][pick]), jnp.asarray(data["answers"][pick])
+
+    params = train_lib.fit(workdir, train_lib.Trainer(loss_fn, config), params, config, batches)
+    publish(final, dataclasses.replace(model, params=params).save)
+    return final
