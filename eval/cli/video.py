@@ -37,6 +37,7 @@ from stmerge_eval.policy.video_model import VideoModel, load_model
 from stmerge_eval.presets import VIDEO_SIZES, apply_smoke
 from stmerge_eval.report import plots
 from stmerge_eval.report.files import replace_block
+from stmerge_eval.report.results import VideoResults
 from stmerge_eval.report.tables import video_table
 from stmerge_jax.models import qwen_vit
 
@@ -108,11 +109,12 @@ def evaluate_command(args) -> int:
     return 0
 
 
-def write_outputs(result: dict, out: pathlib.Path, stem: str, readme: pathlib.Path | None, plot: pathlib.Path | None):
+def write_outputs(result: VideoResults, out: pathlib.Path, stem: str, readme: pathlib.Path | None,
+                  plot: pathlib.Path | None):
     text = video_table(result)
-    atomic_write(out / f"{stem}.json", json.dumps(result, indent=1).encode())
+    result.write(out / f"{stem}.json")
     atomic_write(out / f"{stem}.md", text.encode())
-    plots.fidelity_curves({r["name"]: r["fidelity"] for r in result["rows"][1:]}, plot or out / f"{stem}.png",
+    plots.fidelity_curves({r.name: r.fidelity for r in result.rows[1:]}, plot or out / f"{stem}.png",
                           title="encoder fidelity to the unmerged baseline, per layer")
     if readme is not None:
         replace_block(readme, "video_ablation", text)
@@ -121,10 +123,10 @@ def write_outputs(result: dict, out: pathlib.Path, stem: str, readme: pathlib.Pa
 
 def tables_command(args) -> int:
     try:
-        result = json.loads(pathlib.Path(args.results).read_text())
-        write_outputs(result, pathlib.Path(args.out), args.stem, args.readme, args.plot)
-    except (OSError, json.JSONDecodeError, KeyError) as e:
-        raise SystemExit(f"--results: {args.results} is not a video evaluation results file ({e!r})")
+        result = VideoResults.read(args.results)
+    except (OSError, ValueError) as e:
+        raise SystemExit(f"--results: {e}")
+    write_outputs(result, pathlib.Path(args.out), args.stem, args.readme, args.plot)
     return 0
 
 

@@ -11,6 +11,7 @@ from tqdm import tqdm
 
 from stmerge_eval.data import video_clips as video_data
 from stmerge_eval.policy.video_model import VideoModel, predict_fn
+from stmerge_eval.report.results import VideoResults, VideoRow
 from stmerge_eval.report.stats import paired_difference, wilson
 from stmerge_eval.report.timing import machine_info, time_interleaved
 from stmerge_jax.models import qwen_vit
@@ -63,10 +64,10 @@ def majority(truth: np.ndarray) -> dict:
 
 
 def evaluate(model: VideoModel, clips: np.ndarray, truth: np.ndarray, keep: float, layers: list[int], sigma: float,
-             sigma_t: float, batch: int, repeats: int) -> dict:
+             sigma_t: float, batch: int, repeats: int) -> VideoResults:
     """Every row of `variants` on the clips (uint8 (N, T, R, R, 3)) against the answers `truth` (N, Q): accuracy,
     the paired difference to the baseline, XLA's FLOPs count, batch-1 latency (all rows timed in turn, after
-    all are compiled), the encoder's per-layer fidelity to the baseline's. Returns the results dict."""
+    all are compiled), the encoder's per-layer fidelity to the baseline's."""
     start = time.perf_counter()
     rows = variants(model, keep, layers, sigma, sigma_t)
     fns, results = {}, []
@@ -86,17 +87,18 @@ def evaluate(model: VideoModel, clips: np.ndarray, truth: np.ndarray, keep: floa
         flops = (analysis[0] if isinstance(analysis, list) else analysis)["flops"]
         fns[name] = lambda predict=predict: predict(model.params, sample)
         tokens = row["schedule"].plan(extras["merge_state"].grid, model.encoder.depth)
-        results.append({"name": name, "what": row["what"], "schedule": row["schedule"].to_dict(),
-                        "merge_unit": row.get("merge_unit", "group"), "prune": row.get("prune"),
-                        "visual_tokens": int(extras["tokens"].shape[1]) if not row.get("prune") else row["prune"][1],
-                        "encoder_units": [n for n, _ in tokens] + [tokens[-1][1]],
-                        "gflops": flops / 1e9, **accuracy(correct),
-                        "difference": paired_difference(correct, base_correct),
-                        "fidelity": {k: mean_cosine(v, base_blocks[k]) for k, v in blocks.items()}})
+        score = accuracy(correct)
+        results.append(dict(
+            name=name, what=row["what"], schedule=row["schedule"].to_dict(), merge_unit=row.get("merge_unit", "group"),
+            prune=row.get("prune"),
+            visual_tokens=int(extras["tokens"].shape[1]) if not row.get("prune") else row["prune"][1],
+            encoder_units=tuple(n for n, _ in tokens) + (tokens[-1][1],), gflops=flops / 1e9,
+            accuracy=score["accuracy"], ci=tuple(score["ci"]), per_question=score["per_question"],
+            difference=paired_difference(correct, base_correct),
+            fidelity={k: mean_cosine(v, base_blocks[k]) for k, v in blocks.items()}))
     times = time_interleaved(list(fns.values()), repeats=repeats)
-    for r, ms in zip(results, times):
-        r["ms"], r["speedup"] = ms, times[0] / ms
-    return {"rows": results, "clips": len(clips), "questions": [q.key for q in video_data.QUESTIONS],
-            "keep": keep, "layers": list(layers), "sigma": sigma, "sigma_t": sigma_t, "repeats": repeats,
-            "model": model.meta(), "majority": majority(truth), "seconds": time.perf_counter() - start,
-            "machine": machine_info()}
+    return VideoResults(
+        rows=tuple(VideoRow(**r, ms=ms, speedup=times[0] / ms) for r, ms in zip(results, times)), clips=len(clips),
+        questions=tuple(q.key for q in video_data.QUESTIONS), keep=keep, layers=tuple(layers), sigma=sigma,
+        sigma_t=sigma_t, repeats=repeats, model=model.meta(), majority=majority(truth),
+        seconds=time.perf_counter() - start, machine=machine_info())

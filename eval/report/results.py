@@ -1,4 +1,5 @@
-"""Closed-loop results (`stmerge-vla evaluate`) as typed records: rows, their success summaries, whole files.
+"""Results as typed records: closed-loop rows, their success summaries and files (`stmerge-vla evaluate`), and
+video QA rows and files (`stmerge-video evaluate`).
 
 The JSON layout is the dataclasses' fields as they are (`to_dict`), so a results file reads back into the
 same objects (`ClosedLoopResults.read`); a file lacking a field, or holding one it should not, is refused
@@ -173,3 +174,68 @@ def combine(results: list[ClosedLoopResults]) -> ClosedLoopResults:
                                agents=tuple(a for result in results for a in result.agents),
                                merge_trained=tuple(a for result in results for a in result.merge_trained),
                                seconds=sum(result.seconds for result in results))
+
+
+@dataclasses.dataclass(frozen=True)
+class VideoRow:
+    """One row of the video QA table: a schedule switched on at inference, its cost and its answers' accuracy."""
+
+    name: str
+    what: str  # what the row changes, in words
+    schedule: dict  # `MergeSchedule.to_dict()`
+    merge_unit: str  # "group" (2x2 groups) or "token"
+    prune: tuple[int, int] | None  # FastV-style (decoder layer, visual tokens kept)
+    visual_tokens: int  # what the answer decoder reads
+    encoder_units: tuple[int, ...]  # units in each encoder layer, and after the last
+    gflops: float  # XLA's count of the compiled batch-1 call
+    accuracy: float
+    ci: tuple[float, float]
+    per_question: dict[str, float]
+    difference: tuple[float, float, float]  # paired difference to the baseline and its 95% interval
+    fidelity: dict[str, float]  # per encoder layer: mean cosine to the baseline's tokens
+    ms: float
+    speedup: float
+
+
+@dataclasses.dataclass(frozen=True)
+class VideoResults:
+    """A video QA results file (`stmerge-video evaluate`): every row on the same held-out clips."""
+
+    rows: tuple[VideoRow, ...]
+    clips: int
+    questions: tuple[str, ...]
+    keep: float
+    layers: tuple[int, ...]
+    sigma: float
+    sigma_t: float
+    repeats: int
+    model: dict  # `VideoModel.meta()`
+    majority: dict  # accuracy of always giving each question's commonest answer
+    seconds: float
+    machine: dict
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: Any, source: str = "the results") -> VideoResults:
+        _check_keys(cls, data, source, "a video evaluation results file")
+        rows = []
+        for i, r in enumerate(data["rows"]):
+            _check_keys(VideoRow, r, f"{source}, row {i}", "a video row")
+            rows.append(VideoRow(**{**r, "prune": tuple(r["prune"]) if r["prune"] else None,
+                                    "encoder_units": tuple(r["encoder_units"]), "ci": tuple(r["ci"]),
+                                    "difference": tuple(r["difference"])}))
+        return cls(**{**data, "rows": tuple(rows), "questions": tuple(data["questions"]),
+                      "layers": tuple(data["layers"])})
+
+    @classmethod
+    def read(cls, path: str | pathlib.Path) -> VideoResults:
+        try:
+            data = json.loads(pathlib.Path(path).read_text())
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{path} is not JSON ({e})") from None
+        return cls.from_dict(data, str(path))
+
+    def write(self, path: str | pathlib.Path) -> None:
+        atomic_write(pathlib.Path(path), json.dumps(self.to_dict(), indent=1).encode())

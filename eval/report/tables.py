@@ -4,7 +4,7 @@ through openpi's client) and the video QA ablation."""
 from __future__ import annotations
 
 from stmerge_eval.presets import MERGE_LAYERS
-from stmerge_eval.report.results import ClosedLoopResults, Summary, TunerRow
+from stmerge_eval.report.results import ClosedLoopResults, Summary, TunerRow, VideoResults
 from stmerge_jax.models import pi05
 
 
@@ -110,31 +110,31 @@ def client_table(result: dict) -> str:
             f"{result['seconds']:.0f} s.\n")
 
 
-def video_table(result: dict) -> str:
+def video_table(result: VideoResults) -> str:
     """The ablation and comparison table (markdown), shaped like the paper's."""
-    keys = result["questions"]
+    keys = result.questions
     head = ("| method | visual tokens | GFLOPs | ms/clip | speed-up | accuracy (95% CI) | vs baseline (95% CI) | "
             "fidelity | " + " | ".join(keys) + " |")
     lines = [head, "|" + "---|" * (8 + len(keys))]
-    depth = result["model"]["encoder"]["depth"]
-    for r in result["rows"]:
-        d, lo, hi = r["difference"]
-        diff = "-" if r["name"] == "baseline" else f"{100 * d:+.1f} ({100 * lo:+.1f} to {100 * hi:+.1f})"
-        fidelity = r["fidelity"][f"block{depth - 1:02d}"]
-        lines.append(f"| {r['name']} | {r['visual_tokens']} | {r['gflops']:.2f} | {r['ms']:.1f} | {r['speedup']:.2f}x | "
-                     f"{100 * r['accuracy']:.1f}% ({100 * r['ci'][0]:.0f}-{100 * r['ci'][1]:.0f}%) | {diff} | "
-                     f"{fidelity:.3f} | " + " | ".join(f"{100 * r['per_question'][k]:.0f}%" for k in keys) + " |")
-    m = result["majority"]
+    depth = result.model["encoder"]["depth"]
+    for r in result.rows:
+        d, lo, hi = r.difference
+        diff = "-" if r.name == "baseline" else f"{100 * d:+.1f} ({100 * lo:+.1f} to {100 * hi:+.1f})"
+        fidelity = r.fidelity[f"block{depth - 1:02d}"]
+        lines.append(f"| {r.name} | {r.visual_tokens} | {r.gflops:.2f} | {r.ms:.1f} | {r.speedup:.2f}x | "
+                     f"{100 * r.accuracy:.1f}% ({100 * r.ci[0]:.0f}-{100 * r.ci[1]:.0f}%) | {diff} | "
+                     f"{fidelity:.3f} | " + " | ".join(f"{100 * r.per_question[k]:.0f}%" for k in keys) + " |")
+    m = result.majority
     lines.append(f"| always the commonest answer | - | - | - | - | {100 * m['accuracy']:.1f}% | - | - | "
                  + " | ".join(f"{100 * m['per_question'][k]:.0f}%" for k in keys) + " |")
-    model = result["model"]
-    note = (f"\n{result['clips']} held-out clips x {len(keys)} questions ({model['frames']} frames at "
+    model, machine = result.model, result.machine
+    note = (f"\n{result.clips} held-out clips x {len(keys)} questions ({model['frames']} frames at "
             f"{model['resolution']} px; demonstration seeds never trained on); merging in encoder layer(s) "
-            f"{result['layers']} keeps {round(100 * result['keep'])}% of the visual tokens, switched on at "
+            f"{list(result.layers)} keeps {round(100 * result.keep)}% of the visual tokens, switched on at "
             "evaluation of a model trained without it; GFLOPs: XLA's count of the compiled batch-1 call (encoder "
             "and answer decoder); ms/clip: median of "
-            f"{result['repeats']} batch-1 calls, the rows called in turn; vs baseline: paired difference on the same "
+            f"{result.repeats} batch-1 calls, the rows called in turn; vs baseline: paired difference on the same "
             "questions; fidelity: mean cosine similarity of the encoder's last layer to the baseline's (unmerged "
-            f"onto the grid). Evaluation took {result['seconds'] / 60:.0f} min; jax {result['machine']['jax']} on "
-            f"{result['machine']['backend']} ({result['machine']['cpu']}), {result['machine']['date']}.\n")
+            f"onto the grid). Evaluation took {result.seconds / 60:.0f} min; jax {machine['jax']} on "
+            f"{machine['backend']} ({machine['cpu']}), {machine['date']}.\n")
     return "\n".join(lines) + "\n" + note
