@@ -94,8 +94,27 @@ SHARED_SETTINGS = ("suites", "tasks", "episodes", "split", "max_steps", "replan"
                    "demo_seeds")
 
 
+class _ResultsFile:
+    """Reading and writing a results record as JSON (the dataclass's fields as they are)."""
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def read(cls, path: str | pathlib.Path):
+        """A results file; ValueError naming the file if it is not JSON or not one of this kind."""
+        try:
+            data = json.loads(pathlib.Path(path).read_text())
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{path} is not JSON ({e})") from None
+        return cls.from_dict(data, str(path))
+
+    def write(self, path: str | pathlib.Path) -> None:
+        atomic_write(pathlib.Path(path), json.dumps(self.to_dict(), indent=1).encode())
+
+
 @dataclasses.dataclass(frozen=True)
-class ClosedLoopResults:
+class ClosedLoopResults(_ResultsFile):
     """A results file: every row evaluated on the same episodes (the first `episodes` seeds of `split` for each
     task), and how they were evaluated."""
 
@@ -117,9 +136,6 @@ class ClosedLoopResults:
     split: str = "validation"
     first_seed: int = SPLITS["validation"]
 
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
     @classmethod
     def from_dict(cls, data: Any, source: str = "the results") -> ClosedLoopResults:
         _check_keys(cls, data, source, "an evaluate results file")
@@ -131,18 +147,6 @@ class ClosedLoopResults:
             rows.append(Row(**{**r, "tasks": tasks, "suites": suites}))
         return cls(**{**data, "rows": tuple(rows), **{k: tuple(data[k]) for k in ("suites", "tasks", "agents",
                                                                                   "merge_trained")}})
-
-    @classmethod
-    def read(cls, path: str | pathlib.Path) -> ClosedLoopResults:
-        """A results file; ValueError naming the file if it is not JSON or not one."""
-        try:
-            data = json.loads(pathlib.Path(path).read_text())
-        except json.JSONDecodeError as e:
-            raise ValueError(f"{path} is not JSON ({e})") from None
-        return cls.from_dict(data, str(path))
-
-    def write(self, path: str | pathlib.Path) -> None:
-        atomic_write(pathlib.Path(path), json.dumps(self.to_dict(), indent=1).encode())
 
 
 def _check_keys(cls, data: Any, source: str, what: str) -> None:
@@ -198,7 +202,7 @@ class VideoRow:
 
 
 @dataclasses.dataclass(frozen=True)
-class VideoResults:
+class VideoResults(_ResultsFile):
     """A video QA results file (`stmerge-video evaluate`): every row on the same held-out clips."""
 
     rows: tuple[VideoRow, ...]
@@ -214,9 +218,6 @@ class VideoResults:
     seconds: float
     machine: dict
 
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
     @classmethod
     def from_dict(cls, data: Any, source: str = "the results") -> VideoResults:
         _check_keys(cls, data, source, "a video evaluation results file")
@@ -228,14 +229,3 @@ class VideoResults:
                                     "difference": tuple(r["difference"])}))
         return cls(**{**data, "rows": tuple(rows), "questions": tuple(data["questions"]),
                       "layers": tuple(data["layers"])})
-
-    @classmethod
-    def read(cls, path: str | pathlib.Path) -> VideoResults:
-        try:
-            data = json.loads(pathlib.Path(path).read_text())
-        except json.JSONDecodeError as e:
-            raise ValueError(f"{path} is not JSON ({e})") from None
-        return cls.from_dict(data, str(path))
-
-    def write(self, path: str | pathlib.Path) -> None:
-        atomic_write(pathlib.Path(path), json.dumps(self.to_dict(), indent=1).encode())
