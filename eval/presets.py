@@ -59,6 +59,12 @@ SMOKE = {
     "video train": {"size": "smoke", "steps": 12, "batch_size": 4, "warmup": 2, "checkpoint_every": 6, "log_every": 2},
     "video evaluate": {"repeats": 3, "batch": 4},
     "demos": {"tasks": ["0"], "episodes": 2, "resolution": 64, "batch": 2},
+    "bench experts": {"episodes": 2, "batch": 2, "tasks": 1},
+    "bench scenes": {"batches": [2], "resolutions": [64], "steps": 3, "tasks": 1},
+    "bench serve": {"agent": "base32", "clients": [1, 2], "requests": 3, "max_batch": 2},
+    # mu/14 has one layer, and ToMe's split removes at most half of a layer's tokens
+    "bench siglip": {"variant": "mu/14", "resolutions": [112, 224], "keeps": [0.75, 0.5], "layers": [0], "repeats": 1},
+    "bench pi05": {"stack": "smoke", "resolutions": [112, 224], "keeps": [0.3], "layers": [0], "repeats": 1},
 }
 
 

@@ -23,6 +23,7 @@ import numpy as np
 from tqdm import tqdm
 
 from stmerge_eval.arguments import positive_int
+from stmerge_eval.presets import apply_smoke
 from stmerge_eval.report.files import write_results
 from stmerge_eval.report.stats import wilson
 from stmerge_eval.report.timing import machine_info
@@ -42,7 +43,8 @@ def main(argv=None) -> dict:
     args = p.parse_args(argv)
     tasks = [t for t in scenes.covered_tasks() if t.suite in args.suites]
     if args.smoke:
-        tasks, args.episodes, args.batch = tasks[:1], 2, 2
+        apply_smoke(args, "bench experts")
+        tasks = tasks[:args.tasks]
     rows, start = [], time.perf_counter()
     for task in tqdm(tasks, desc="expert success", unit="task"):
         env = Env(task)

@@ -37,6 +37,7 @@ from tqdm import tqdm
 from stmerge_eval.arguments import positive_int
 from stmerge_eval.bench.options import check_schedule_arguments, schedule_parser
 from stmerge_eval.bench.siglip import methods, views
+from stmerge_eval.presets import apply_smoke
 from stmerge_eval.report.files import write_results
 from stmerge_eval.report.timing import machine_info, time_call
 from stmerge_jax.flops import ViTSize
@@ -155,7 +156,7 @@ def main(argv=None) -> None:
     parser.add_argument("--num-steps", type=positive_int, default=10, help="flow-matching Euler steps (pi0.5: 10)")
     args = parser.parse_args(argv)
     if args.smoke:
-        args.stack, args.resolutions, args.keeps, args.layers, args.repeats = "smoke", [112, 224], [0.3], [0], 1
+        apply_smoke(args, "bench pi05")
     size = STACKS[args.stack].vision_size
     check_schedule_arguments(args, size.depth, size.patch[0])
     result = run(args.stack, args.resolutions, args.keeps, args.layers, args.repeats, args.num_steps)

@@ -25,6 +25,7 @@ import time
 import jax
 
 from stmerge_eval.arguments import positive_int
+from stmerge_eval.presets import apply_smoke
 from stmerge_eval.report.files import write_results
 from stmerge_eval.report.timing import machine_info
 from stmerge_eval.sim import experts, render, scenes
@@ -71,7 +72,8 @@ def main(argv=None) -> dict:
     args = p.parse_args(argv)
     tasks = TASKS
     if args.smoke:
-        args.batches, args.resolutions, args.steps, tasks = [2], [64], 3, TASKS[:1]
+        apply_smoke(args, "bench scenes")
+        tasks = TASKS[:args.tasks]
     bad = [r for r in args.resolutions if not render.MIN_RESOLUTION <= r <= render.MAX_RESOLUTION]
     if bad:
         p.error(f"--resolutions must lie in [{render.MIN_RESOLUTION}, {render.MAX_RESOLUTION}], got {bad}")

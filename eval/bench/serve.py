@@ -34,6 +34,7 @@ import numpy as np
 from openpi_patch.policy import Pi05Policy
 from openpi_patch.serve import PolicyServer, packb
 from stmerge_eval.arguments import positive_int
+from stmerge_eval.presets import apply_smoke
 from stmerge_eval.report.files import write_results
 from stmerge_eval.report.timing import machine_info
 from stmerge_jax import checkpoints
@@ -146,7 +147,8 @@ def main(argv=None) -> None:
     p.add_argument("--smoke", action="store_true", help="the 32-px agent, 1 and 2 clients, 3 requests each (CI)")
     args = p.parse_args(argv)
     if args.smoke:
-        args.agent, args.clients, args.requests, args.max_batch = ROOT / "agents" / "base32", [1, 2], 3, 2
+        apply_smoke(args, "bench serve")
+        args.agent = ROOT / "agents" / args.agent
     if args.max_batch < 2:
         p.error(f"--max-batch must be >= 2 for a batching mode, got {args.max_batch}")
     if not (args.agent / "policy").is_dir():

@@ -38,6 +38,7 @@ from stmerge_eval.arguments import positive_int
 from stmerge_eval.bench.options import check_schedule_arguments, schedule_parser
 from stmerge_eval.data.tabletop import tabletop
 from stmerge_eval.policy.agent import load_agent
+from stmerge_eval.presets import apply_smoke
 from stmerge_eval.report.files import write_results
 from stmerge_eval.report.timing import machine_info, time_call
 from stmerge_jax.flops import ViTSize, constant_r_schedule, vit_flops
@@ -155,8 +156,7 @@ def main(argv=None) -> None:
                         help="agent directory whose trained SigLIP scores fidelity (default agents/ft128)")
     args = parser.parse_args(argv)
     if args.smoke:
-        # mu/14 has one layer, and ToMe's split removes at most half of a layer's tokens
-        args.variant, args.resolutions, args.keeps, args.layers, args.repeats = "mu/14", [112, 224], [0.75, 0.5], [0], 1
+        apply_smoke(args, "bench siglip")
     size = siglip.Module(variant=args.variant).size  # a clear error for an unknown variant before any compute
     check_schedule_arguments(args, size.depth, size.patch[0])
     try:
