@@ -26,6 +26,8 @@ import json
 import pathlib
 import sys
 
+import jax
+
 from stmerge_eval.arguments import merged_share, nonnegative_int, positive_float, positive_int
 from stmerge_eval.data import video_clips as video_data
 from stmerge_eval.data.dataset import Dataset, DatasetError
@@ -80,7 +82,7 @@ def train_command(args) -> int:
                                    checkpoint_every=args.checkpoint_every, log_every=args.log_every)
     model = VideoModel(qwen_vit.VARIANTS[variant], decoder, resolution, frames)
     workdir = pathlib.Path(args.out)
-    final = video_model.train(model, data, config, workdir, args.data)
+    final = video_model.train(model, data, config, workdir, args.data, devices=args.devices)
     print(f"model: {final}; curve: {workdir / 'loss.png'}")
     return 0
 
@@ -155,6 +157,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--checkpoint-every", type=positive_int, default=200)
     t.add_argument("--log-every", type=positive_int, default=20)
+    t.add_argument("--devices", type=positive_int, default=1,
+                   help="split each batch over this many of jax.devices() (data parallel; default 1)")
     t.add_argument("--smoke", action="store_true", help="the smoke size for 12 steps (CI)")
     t.set_defaults(run=train_command)
 
@@ -196,6 +200,9 @@ def _check(p: argparse.ArgumentParser, args) -> None:
         _, _, args.resolution, args.frames = VIDEO_SIZES[args.size]
     if args.command == "train" and not 0 <= args.warmup < args.steps:
         p.error(f"--warmup must be in [0, --steps), got {args.warmup}")
+    if args.command == "train" and (args.devices > jax.device_count() or args.batch_size % args.devices):
+        p.error(f"--devices {args.devices}: this process has {jax.device_count()} device(s), and --batch-size "
+                f"({args.batch_size}) must be a multiple of --devices")
     if args.command in ("evaluate", "tables"):
         path = args.model if args.command == "evaluate" else args.results
         if not pathlib.Path(path).exists():

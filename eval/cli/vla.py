@@ -28,6 +28,7 @@ import pathlib
 import sys
 import time
 
+import jax
 from tqdm import tqdm
 
 from stmerge_eval.arguments import keep_ratio, nonnegative_int, positive_float, positive_int
@@ -79,7 +80,7 @@ def train_command(args: argparse.Namespace) -> int:
           "per camera, "
           f"{config.steps} steps of {config.batch_size}")
     train_lib.train(agent, data, config, args.out, init=os.path.normpath(args.init) if args.init else None,
-                    snapshot_every=args.snapshot_every)
+                    snapshot_every=args.snapshot_every, devices=args.devices)
     print(f"agent: {pathlib.Path(args.out) / 'agent'}; curve: {pathlib.Path(args.out) / 'loss.png'}")
     return 0
 
@@ -256,6 +257,8 @@ def parser() -> argparse.ArgumentParser:
     t.add_argument("--snapshot-every", type=positive_int,
                    help="also keep the agent every N steps (a multiple of --checkpoint-every) in snapshots/, for "
                         "a learning curve (`curve`)")
+    t.add_argument("--devices", type=positive_int, default=1,
+                   help="split each batch over this many of jax.devices() (data parallel; default 1)")
     t.add_argument("--smoke", action="store_true", help="the smoke model for 12 steps (CI)")
     t.set_defaults(run=train_command)
 
@@ -348,6 +351,9 @@ def main(argv=None) -> int:
             p.error(f"need 0 <= --warmup < --steps and --lr > 0, got {args.warmup}, {args.steps}, {args.lr}")
         if not 0 <= args.shift < 0.5:
             p.error(f"--shift must be in [0, 0.5), got {args.shift}")
+        if args.devices > jax.device_count() or args.batch_size % args.devices:
+            p.error(f"--devices {args.devices}: this process has {jax.device_count()} device(s), and --batch-size "
+                    f"({args.batch_size}) must be a multiple of --devices")
     if args.command == "evaluate":
         if args.smoke:
             apply_smoke(args, "vla evaluate")

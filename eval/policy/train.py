@@ -147,6 +147,21 @@ class Trainer:
                                                                         "grad_norm": optax.tree_utils.tree_norm(grads)}
 
 
+def data_parallel(devices: int, batch_size: int) -> tuple[Callable, Callable]:
+    """(place the training state, place a batch) for a batch split over the first `devices` devices."""
+    if isinstance(devices, bool) or not isinstance(devices, int) or not 1 <= devices <= jax.device_count():
+        raise ValueError(f"devices must be an int in [1, {jax.device_count()}] (this process's jax.devices()), "
+                         f"got {devices!r}")
+    if batch_size % devices:
+        raise ValueError(f"the batch size {batch_size} must be a multiple of the devices ({devices}) it is split over")
+    if devices == 1:
+        return (lambda tree: tree), (lambda tree: tree)
+    mesh = jax.sharding.Mesh(np.asarray(jax.devices()[:devices]), ("data",))
+    replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+    split = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
+    return (lambda tree: jax.device_put(tree, replicated)), (lambda tree: jax.device_put(tree, split))
+
+
 def ema_decay(decay: float, step) -> jax.Array:
     """The average's decay at a (1-based) step, warmed up as (1 + step) / (10 + step) until it reaches `decay`.
 
@@ -215,7 +230,7 @@ def _metrics(path: pathlib.Path, upto: int | None) -> list[dict]:
 
 def train(agent: Agent, data: Dataset, config: TrainConfig, workdir: str | pathlib.Path, *, init: str | None = None,
           on_step: Callable[[int], None] | None = None, progress: bool = True,
-          snapshot_every: int | None = None) -> Agent:
+          snapshot_every: int | None = None, devices: int = 1) -> Agent:
     """Train `agent` on `data` in `workdir` (resuming what is there) and return the finished agent.
 
     init: where the initial agent came from (recorded in run.json). on_step(step) is called after
@@ -247,7 +262,7 @@ def train(agent: Agent, data: Dataset, config: TrainConfig, workdir: str | pathl
     params = fit(workdir, Trainer(loss, config), agent.params, config,
                  lambda start: (loss.inputs(b) for b in data.batches(config.batch_size, agent.horizon, seed=config.seed,
                                                                      start=start)),
-                 on_step=on_step, progress=progress, on_checkpoint=snapshot)
+                 on_step=on_step, progress=progress, on_checkpoint=snapshot, devices=devices)
     finished = dataclasses.replace(agent, params=params)
     files.publish(final, finished.save)
     return finished
@@ -272,15 +287,21 @@ def start_run(workdir: pathlib.Path, description: dict) -> None:
 
 def fit(workdir: pathlib.Path, trainer: Trainer, params, config: TrainConfig,
         batches: Callable[[int], Iterator], *, on_step: Callable[[int], None] | None = None,
-        progress: bool = True, on_checkpoint: Callable[[int, object], None] | None = None):
+        progress: bool = True, on_checkpoint: Callable[[int, object], None] | None = None, devices: int = 1):
     """The resumable loop: steps from the last checkpoint in `workdir` to `config.steps`; returns the average.
+
+    devices: split every batch over the first `devices` of `jax.devices()` (data parallel: the state is
+    replicated, XLA partitions the step); the same run as on one device up to float rounding, since the
+    random draws do not depend on how the batch is split. Not part of the run's identity: a run may resume
+    on another count.
 
     batches(start) yields the inputs of steps start + 1, start + 2, ... (each a function of its step
     alone, so that a resumed run sees what an uninterrupted one saw). Logs metrics.jsonl every
     `log_every` steps, checkpoints every `checkpoint_every` (then calls on_checkpoint(step, average
     params)), draws loss.png at the end.
     """
-    state = trainer.init_state(params)
+    place_state, place_batch = data_parallel(devices, config.batch_size)
+    state = place_state(trainer.init_state(params))
     options = ocp.CheckpointManagerOptions(max_to_keep=config.keep_checkpoints, create=True,
                                            enable_async_checkpointing=False)
     with ocp.CheckpointManager((workdir / "checkpoints").resolve(), options=options) as manager:
@@ -297,7 +318,7 @@ def fit(workdir: pathlib.Path, trainer: Trainer, params, config: TrainConfig,
         elapsed = rows[-1]["elapsed_s"] if rows else 0.0  # wall time of the steps kept, across restarts
         with bar, metrics_path.open("a") as log:
             for step in range(start + 1, config.steps + 1):
-                state, out = trainer.step(state, next(inputs), jax.random.fold_in(base_rng, step), step)
+                state, out = trainer.step(state, place_batch(next(inputs)), jax.random.fold_in(base_rng, step), step)
                 done_since += 1
                 if step % config.log_every == 0 or step == config.steps:
                     out = jax.device_get(out)

@@ -90,9 +90,10 @@ def predict_fn(module: answer_model.AnswerModel, extras: bool = False):
 
 
 def train(model: VideoModel, data: dict, config: train_lib.TrainConfig, workdir: pathlib.Path,
-          data_root: str) -> pathlib.Path:
+          data_root: str, devices: int = 1) -> pathlib.Path:
     """Fit `model` (its params ignored: initialised from config.seed) on the clips `data` ({"video", "answers"})
-    in `workdir`, resuming what is there; returns the finished model's directory."""
+    in `workdir`, resuming what is there, each batch split over `devices` devices; returns the finished model's
+    directory."""
     module = model.module()
     train_lib.start_run(workdir, {"train": dataclasses.asdict(config), "model": model.meta(),
                                   "data": {"root": os.path.normpath(data_root), "clips": len(data["video"])}})
@@ -117,6 +118,6 @@ def train(model: VideoModel, data: dict, config: train_lib.TrainConfig, workdir:
             index += 1
             yield jnp.asarray(data["video"][pick]), jnp.asarray(data["answers"][pick])
 
-    params = train_lib.fit(workdir, train_lib.Trainer(loss_fn, config), params, config, batches)
+    params = train_lib.fit(workdir, train_lib.Trainer(loss_fn, config), params, config, batches, devices=devices)
     publish(final, dataclasses.replace(model, params=params).save)
     return final

@@ -308,6 +308,8 @@ def test_bad_command_lines_exit_with_a_message(data, tmp_path, capsys):
          "--shift must be in \\[0, 0.5\\), got 0.5"),
         (["train", "--data", str(data.root), "--out", str(tmp_path / "r"), "--noise-samples", "0"],
          "argument --noise-samples: must be an integer >= 1, got '0'"),
+        (["train", "--data", str(data.root), "--out", str(tmp_path / "r"), "--devices", "3"],
+         "--devices 3: this process has 1 device\\(s\\)"),
         (["evaluate", "--agents", str(tmp_path)], "--agents .* is not an agent directory"),
         (["client", "--agent", str(tmp_path)], "--agent .* is not an agent directory"),
         (["client", "--agent", str(tmp_path), "--keep", "0.5"], "go together"),
