@@ -111,7 +111,9 @@ def test_commands_make_train_evaluate_and_tables(demos, tmp_path):
                        str(tmp_path / "res"), "--readme", str(readme)]) == 0
     result = json.loads((tmp_path / "res" / "video_ablation.json").read_text())
     names = [r["name"] for r in result["rows"]]
-    assert names[0] == "baseline" and "+ positional correction (ST-Merge)" in names and len(names) == 8
+    assert names[0] == "baseline" and "+ positional correction (ST-Merge)" in names and len(names) == 9
+    tome = next(r for r in result["rows"] if r["name"] == "ToMe (as published)")
+    assert len(tome["schedule"]["steps"]) == 2 and tome["visual_tokens"] == round(0.3 * result["rows"][0]["visual_tokens"])
     for r in result["rows"]:
         assert 0 <= r["accuracy"] <= 1 and r["ms"] > 0 and r["gflops"] > 0 and set(r["per_question"]) == set(
             result["questions"])
