@@ -1,8 +1,8 @@
 """Process settings that the scenes and benchmarks need, applied by one explicit call.
 
-`configure()` is the first statement of every command-line entry point (`stmerge_eval.cli.*`,
-`stmerge_eval.bench.*`) and of the test suite's conftest; a library user calls it before jax runs
-anything and before mujoco is imported:
+`configure()` is the first statement of every command-line entry point that runs jax or mujoco
+(`stmerge_eval.cli.*` but the tokenizer's, `stmerge_eval.bench.*`), of the notebooks and of the test suite's
+conftest; a library user calls it before jax runs anything and before mujoco is imported:
 
     from stmerge_eval import runtime
     runtime.configure()
