@@ -57,7 +57,7 @@ class Pi05Policy:
         """Actions for one example; results are on the host when this returns."""
         return self.infer_prepared([self.prepare(obs)])[0]
 
-    def prepare(self, obs: Mapping) -> dict:
+    def prepare(self, obs: Mapping) -> Observation:
         """One request checked and turned into model inputs with a batch axis of 1 (ValueError naming the fault)."""
         if not isinstance(obs, Mapping):
             raise ValueError(f"a request must be a dict with keys {_FIELDS}, got {type(obs).__name__}")
@@ -76,16 +76,15 @@ class Pi05Policy:
                 batched[key] = _batch(key, obs[key])
         if "state" not in batched:
             raise ValueError("the request has no 'state'")
-        self._policy.check_observation(batched)  # shapes and dtypes, before it is batched with others
-        return batched
+        return self._policy.check_observation(batched)  # before it is batched with others
 
-    def infer_prepared(self, prepared: list[dict]) -> list[dict]:
+    def infer_prepared(self, prepared: list[Observation]) -> list[dict]:
         """Actions for several prepared requests in one call, each with its own noise (the same answer it would
         get alone); results are on the host when this returns."""
         structure = jax.tree.structure(prepared[0])
         if any(jax.tree.structure(p) != structure for p in prepared[1:]):
             raise ValueError("requests batched together must have the same cameras and fields")
-        batched = jax.tree.map(lambda *xs: np.concatenate(xs), *prepared)
+        batched = jax.tree.map(lambda *xs: jnp.concatenate(xs), *prepared)
         c = self._policy.config
         keys = []
         with self._lock:
@@ -96,7 +95,7 @@ class Pi05Policy:
                     key = self._rng
                 keys.append(key)
         noise = jax.vmap(lambda k: jax.random.normal(k, (c.action_horizon, c.action_dim)))(jnp.stack(keys))
-        actions = self._policy.sample_actions(self._params, keys[0], Observation.from_dict(batched),
+        actions = self._policy.sample_actions(self._params, keys[0], batched,
                                               num_steps=self._num_steps, noise=noise)
         return [{"actions": a} for a in np.asarray(actions)]
 

@@ -26,6 +26,7 @@ import concurrent.futures
 import http
 import json
 import logging
+import threading
 import time
 import traceback
 
@@ -147,6 +148,15 @@ class PolicyServer:
     def serve_forever(self, started=None) -> None:
         """Serve until interrupted; `started` (a threading Event) is set once listening (for a server thread)."""
         asyncio.run(self.run(started))
+
+    def serve_in_background(self, timeout_s: float = 600) -> int:
+        """Serve from a daemon thread; return the bound port once listening (after the warm-up), or raise
+        RuntimeError if that takes longer than `timeout_s`."""
+        started = threading.Event()
+        threading.Thread(target=self.serve_forever, args=(started,), daemon=True).start()
+        if not started.wait(timeout=timeout_s):
+            raise RuntimeError(f"the policy server did not start within {timeout_s:.0f} s")
+        return self.port
 
     async def run(self, started=None) -> None:
         """Warm up, then serve until cancelled; `started.set()` (an asyncio or threading Event) once listening."""

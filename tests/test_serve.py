@@ -5,7 +5,6 @@ import os
 import subprocess
 import sys
 import textwrap
-import threading
 import urllib.request
 
 import jax
@@ -44,18 +43,14 @@ def policy():
 @pytest.fixture(scope="module")
 def server(policy):
     server = PolicyServer(policy, host="127.0.0.1", port=0)
-    started = threading.Event()
-    threading.Thread(target=lambda: __import__("asyncio").run(server.run(started)), daemon=True).start()
-    assert started.wait(120), "the server did not start"
+    server.serve_in_background(timeout_s=120)
     return server
 
 
 @pytest.fixture(scope="module")
 def batching_server(policy):
     server = PolicyServer(policy, host="127.0.0.1", port=0, max_batch=4, batch_window_ms=20)
-    started = threading.Event()
-    threading.Thread(target=lambda: __import__("asyncio").run(server.run(started)), daemon=True).start()
-    assert started.wait(300), "the batching server did not start"
+    server.serve_in_background(timeout_s=300)
     return server
 
 

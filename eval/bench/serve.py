@@ -27,7 +27,6 @@ import subprocess
 import sys
 import tempfile
 import textwrap
-import threading
 
 import numpy as np
 
@@ -80,13 +79,6 @@ def requests_for(policy: Pi05Policy, count: int) -> list[dict]:
     return out
 
 
-def serve_in_thread(server: PolicyServer) -> None:
-    started = threading.Event()
-    threading.Thread(target=server.serve_forever, args=(started,), daemon=True).start()
-    if not started.wait(timeout=900):
-        raise RuntimeError("the policy server did not start within 15 min")
-
-
 def run(agent: pathlib.Path, client_counts: list[int], per_client: int, max_batch: int, distinct: int) -> dict:
     model, params = checkpoints.load_policy(agent / "policy")
     policy = Pi05Policy(model, params, fresh_noise=False)
@@ -98,7 +90,7 @@ def run(agent: pathlib.Path, client_counts: list[int], per_client: int, max_batc
         path.write_bytes(packb({"requests": requests, "expected": expected}))
         for batch in (1, max_batch):
             server = PolicyServer(policy, host="127.0.0.1", port=0, max_batch=batch)
-            serve_in_thread(server)
+            server.serve_in_background(timeout_s=900)
             for clients in client_counts:
                 before = server.stats
                 done = subprocess.run([sys.executable, "-c", CLIENTS, str(server.port), str(clients),

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import collections
 import statistics
-import threading
 import time
 
 import jax.numpy as jnp
@@ -48,12 +47,8 @@ def run_client(agent: Agent, tasks: list[Task], seeds: list[int], replan: int, m
 
     from openpi_patch.serve import PolicyServer  # the serve extra, needed only here
 
-    server = PolicyServer(AgentPolicy(agent), host="127.0.0.1", port=0)
-    started = threading.Event()
-    threading.Thread(target=server.serve_forever, args=(started,), daemon=True).start()
-    if not started.wait(timeout=600):
-        raise RuntimeError("the policy server did not start within 10 min")
-    client = websocket_client_policy.WebsocketClientPolicy(host="127.0.0.1", port=server.port)
+    port = PolicyServer(AgentPolicy(agent), host="127.0.0.1", port=0).serve_in_background()
+    client = websocket_client_policy.WebsocketClientPolicy(host="127.0.0.1", port=port)
     episodes, start = [], time.perf_counter()
     for task in tasks:
         env = Env(task)

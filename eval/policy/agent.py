@@ -210,8 +210,8 @@ class AgentPolicy:
     def infer(self, request: Mapping) -> dict:
         return self.infer_prepared([self.prepare(request)])[0]
 
-    def prepare(self, request: Mapping) -> tuple[dict, np.ndarray, str]:
-        """One request checked (ValueError naming the fault): frames [1, R, R, 3], state [1, 8], prompt."""
+    def prepare(self, request: Mapping) -> pi05.Observation:
+        """One request checked and turned into the model's inputs, batch 1 (ValueError naming the fault)."""
         if not isinstance(request, Mapping) or set(request) != set(self.KEYS):
             got = sorted(request) if isinstance(request, Mapping) else type(request).__name__
             raise ValueError(f"a request must have exactly the keys {list(self.KEYS)}, got {got}")
@@ -220,14 +220,11 @@ class AgentPolicy:
             raise ValueError(f"'prompt' must be a str, got {type(prompt).__name__}")
         frames = {"agentview": np.asarray(request["observation/image"])[None],
                   "wrist": np.asarray(request["observation/wrist_image"])[None]}
-        state = np.asarray(request["observation/state"])[None]
-        self.agent.observation(frames, state, [prompt])  # checks shapes, dtypes and the prompt before batching
-        return frames, state, prompt
+        return self.agent.observation(frames, np.asarray(request["observation/state"])[None], [prompt])
 
-    def infer_prepared(self, prepared: list[tuple[dict, np.ndarray, str]]) -> list[dict]:
+    def infer_prepared(self, prepared: list[pi05.Observation]) -> list[dict]:
         """Several prepared requests in one call, each with the noise of its own call number."""
-        frames = {k: np.concatenate([f[k] for f, _, _ in prepared]) for k in prepared[0][0]}
-        obs = self.agent.observation(frames, np.concatenate([s for _, s, _ in prepared]), [p for _, _, p in prepared])
+        obs = jax.tree.map(lambda *xs: jnp.concatenate(xs), *prepared)
         c = self.agent.policy.config
         keys = jnp.stack([jax.random.fold_in(self._rng, self._calls + i) for i in range(len(prepared))])
         self._calls += len(prepared)
