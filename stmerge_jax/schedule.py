@@ -401,20 +401,22 @@ def method_config(method: str, grid: Triple) -> MergeConfig:
     raise ValueError(f"unknown merge method {method!r}: use one of {METHODS}")
 
 
-def method_schedule(method: str, grid: Triple, keep: float, layers: Sequence[int], depth: int | None = None
-                    ) -> MergeSchedule:
+def method_schedule(method: str, grid: Triple, keep: float, layers: Sequence[int], depth: int | None = None,
+                    mergeable: Sequence[int] | None = None) -> MergeSchedule:
     """`keep_ratio_schedule` with a method's reference config.
 
     ToMe's split removes at most half the tokens a layer. With `depth` (the encoder's) given, where
-    `layers` cannot reach `keep` ToMe goes on in the layers right after the last of them, as few as it
-    needs (up to depth - 1): the way to compare it with ST-Merge at equal tokens in shallow layers.
-    Without it, or beyond the encoder, ValueError.
+    `layers` cannot reach `keep` ToMe goes on in the layers after the last of them, as few as it needs:
+    the way to compare it with ST-Merge at equal tokens in shallow layers. `mergeable` names the layers
+    it may go on into (e.g. a RoPE ViT's full-attention layers; default every layer up to depth - 1).
+    Without depth, or beyond the encoder, ValueError.
     """
     config = method_config(method, grid)
     layers = list(layers)
     if depth is not None and config.bipartite and layers:
         n = math.prod(grid)
         remove = n - max(1, round(keep * n))
-        while _most_removed(n, len(layers)) < remove and layers[-1] + 1 < depth:
-            layers.append(layers[-1] + 1)
+        later = [layer for layer in (range(depth) if mergeable is None else mergeable) if layer > layers[-1]]
+        while _most_removed(n, len(layers)) < remove and later:
+            layers.append(later.pop(0))
     return keep_ratio_schedule(grid, keep, config, layers)

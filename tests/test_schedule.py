@@ -42,6 +42,11 @@ def test_tome_schedules_respect_its_cap_of_half_a_layer():
     assert [s.layer for s in sm.method_schedule("st-merge", grid, 0.1, [0, 1], depth=12).steps] == [0, 1]
     with pytest.raises(ValueError, match="needs 4 layers"):
         sm.method_schedule("tome", grid, 0.1, [0, 1], depth=3)
+    # only into the layers it may merge in (a RoPE ViT's full-attention layers)
+    tome = sm.method_schedule("tome", grid, 0.1, [2], depth=12, mergeable=(2, 5, 8, 11))
+    assert [s.layer for s in tome.steps] == [2, 5, 8, 11] and tome.plan(grid, 12)[-1][1] == 26
+    with pytest.raises(ValueError, match="needs 4 layers"):
+        sm.method_schedule("tome", grid, 0.1, [2], depth=12, mergeable=(2, 5, 8))
     with pytest.raises(ValueError, match="above ToMe's cap of half the tokens, 64"):
         sm.removal_schedule(grid, [128, 65], sm.tome_config(), [0, 1])
     with pytest.raises(ValueError, match="has no anchor cells"):

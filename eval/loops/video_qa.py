@@ -15,7 +15,7 @@ from stmerge_eval.report.results import VideoResults, VideoRow
 from stmerge_eval.report.stats import paired_difference, wilson
 from stmerge_eval.report.timing import machine_info, time_interleaved
 from stmerge_jax.models import qwen_vit
-from stmerge_jax.schedule import MergeConfig, MergeSchedule, ablation_configs, keep_ratio_schedule, tome_config
+from stmerge_jax.schedule import MergeConfig, MergeSchedule, ablation_configs, keep_ratio_schedule, method_schedule
 from stmerge_jax.tuner import mean_cosine
 
 
@@ -31,10 +31,11 @@ def variants(model: VideoModel, keep: float, layers: list[int], sigma: float, si
 
     visual = math.prod(groups)
     rows = {"baseline": {"schedule": MergeSchedule(), "what": "Qwen2.5-VL-style encoder, no merging"}}
-    tome = tome_layers(model, groups, keep, layers)
+    tome = method_schedule("tome", groups, keep, layers, depth=model.encoder.depth,
+                           mergeable=model.encoder.full_attention)
     rows.update({
-        "ToMe (as published)": {"schedule": keep_ratio_schedule(groups, keep, stages["tome"], tome),
-                                "what": f"bipartite split of the current sequence in full-attention layers {tome}"},
+        "ToMe (as published)": {"schedule": tome, "what": "bipartite split of the current sequence in layers "
+                                                          f"{[step.layer for step in tome.steps]}"},
         "ToMe's split on a fixed lattice": {"schedule": on(stages["tome-lattice"]),
                                             "what": "ToMe's alternation frozen into a (1, 1, 2) lattice, no prior"},
         "+ queue partitioning": {"schedule": on(stages["+queues"]), "what": "1 anchor + 7 candidate queues (2x2x2 cells)"},
@@ -58,20 +59,6 @@ def accuracy(correct: np.ndarray) -> dict:
     out = {"accuracy": float(correct.mean()), "ci": list(wilson(int(correct.sum()), n))}
     out["per_question"] = {q.key: float(correct[:, i].mean()) for i, q in enumerate(video_data.QUESTIONS)}
     return out
-
-
-def tome_layers(model: VideoModel, grid, keep: float, layers: list[int]) -> list[int]:
-    """`layers`, and as many of the encoder's next full-attention layers as ToMe needs to reach `keep` (its split
-    removes at most half the tokens a layer; merging runs in full-attention layers only)."""
-    candidates = list(layers) + [layer for layer in model.encoder.full_attention if layer > max(layers)]
-    for count in range(len(layers), len(candidates) + 1):
-        try:
-            keep_ratio_schedule(grid, keep, tome_config(), candidates[:count])
-            return candidates[:count]
-        except ValueError:
-            continue
-    raise ValueError(f"ToMe cannot keep {keep:.0%} of {math.prod(grid)} tokens in layers {candidates} (the "
-                     "merge layers and the full-attention layers after them)")
 
 
 def majority(truth: np.ndarray) -> dict:
