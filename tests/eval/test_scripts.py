@@ -29,6 +29,15 @@ def test_bench_serve_smoke(tmp_path):
     assert "| on (max 2) | 2 |" in (tmp_path / "bench_serve_smoke.md").read_text()
 
 
+def test_bench_serve_rejects_bad_arguments(capsys):
+    for argv, message in ((["--max-batch", "1"], "--max-batch must be >= 2 for a batching mode, got 1"),
+                          (["--agent", "docs"], "--agent: docs has no policy/ folder"),
+                          (["--clients", "0"], "argument --clients: must be an integer >= 1, got '0'")):
+        with pytest.raises(SystemExit):
+            bench_serve.main(argv)
+        assert message in capsys.readouterr().err
+
+
 def test_bench_merge_smoke(tmp_path):
     bench_merge.main(["--smoke", "--out", str(tmp_path)])
     result = json.loads((tmp_path / "bench_merge_smoke.json").read_text())
