@@ -62,6 +62,7 @@ SMOKE = {
     "bench experts": {"episodes": 2, "batch": 2, "tasks": 1},
     "bench scenes": {"batches": [2], "resolutions": [64], "steps": 3, "tasks": 1},
     "bench serve": {"agent": "base32", "clients": [1, 2], "requests": 3, "max_batch": 2},
+    "bench devices": {"model": "smoke", "batch": 4, "steps": 2, "noise_samples": 1, "model_devices": [1, 8]},
     # mu/14 has one layer, and ToMe's split removes at most half of a layer's tokens
     "bench siglip": {"variant": "mu/14", "resolutions": [112, 224], "keeps": [0.75, 0.5], "layers": [0], "repeats": 1},
     "bench pi05": {"stack": "smoke", "resolutions": [112, 224], "keeps": [0.3], "layers": [0], "repeats": 1},

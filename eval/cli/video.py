@@ -26,9 +26,8 @@ import json
 import pathlib
 import sys
 
-import jax
-
 from stmerge_eval.arguments import merged_share, nonnegative_int, positive_float, positive_int
+from stmerge_eval.cli import devices
 from stmerge_eval.data import video_clips as video_data
 from stmerge_eval.data.dataset import Dataset, DatasetError
 from stmerge_eval.files import atomic_write
@@ -106,7 +105,8 @@ def evaluate_command(args) -> int:
     bad = [layer for layer in layers if layer not in model.encoder.full_attention]
     if bad:
         raise SystemExit(f"--layers {bad}: merging runs in the full-attention layers {list(model.encoder.full_attention)}")
-    result = video_qa.evaluate(model, clips, truth, args.keep, layers, args.sigma, args.sigma_t, args.batch, args.repeats)
+    result = video_qa.evaluate(model, clips, truth, args.keep, layers, args.sigma, args.sigma_t, args.batch, args.repeats,
+                               devices=args.devices)
     write_outputs(result, pathlib.Path(args.out), args.stem, args.readme, args.plot)
     return 0
 
@@ -157,8 +157,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--checkpoint-every", type=positive_int, default=200)
     t.add_argument("--log-every", type=positive_int, default=20)
-    t.add_argument("--devices", type=positive_int, default=1,
-                   help="split each batch over this many of jax.devices() (data parallel; default 1)")
+    devices.add_arguments(t, hosts=True)
     t.add_argument("--smoke", action="store_true", help="the smoke size for 12 steps (CI)")
     t.set_defaults(run=train_command)
 
@@ -177,6 +176,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     e.add_argument("--stem", default="video_ablation")
     e.add_argument("--plot", type=pathlib.Path, help="where to save the fidelity plot")
     e.add_argument("--readme", type=pathlib.Path, help="markdown page whose video_ablation block to refresh (docs/video.md)")
+    devices.add_arguments(e, hosts=False)
     e.add_argument("--smoke", action="store_true", help="three timed calls per row (CI)")
     e.set_defaults(run=evaluate_command)
 
@@ -200,9 +200,10 @@ def _check(p: argparse.ArgumentParser, args) -> None:
         _, _, args.resolution, args.frames = VIDEO_SIZES[args.size]
     if args.command == "train" and not 0 <= args.warmup < args.steps:
         p.error(f"--warmup must be in [0, --steps), got {args.warmup}")
-    if args.command == "train" and (args.devices > jax.device_count() or args.batch_size % args.devices):
-        p.error(f"--devices {args.devices}: this process has {jax.device_count()} device(s), and --batch-size "
-                f"({args.batch_size}) must be a multiple of --devices")
+    if args.command == "train":
+        devices.start(p, args, args.batch_size)
+    if args.command == "evaluate":
+        devices.start(p, args, args.batch)
     if args.command in ("evaluate", "tables"):
         path = args.model if args.command == "evaluate" else args.results
         if not pathlib.Path(path).exists():

@@ -28,10 +28,10 @@ import pathlib
 import sys
 import time
 
-import jax
 from tqdm import tqdm
 
 from stmerge_eval.arguments import keep_ratio, nonnegative_int, positive_float, positive_int
+from stmerge_eval.cli import devices
 from stmerge_eval.data.dataset import Dataset, DatasetError
 from stmerge_eval.files import atomic_write
 from stmerge_eval.loops import closed_loop
@@ -144,7 +144,7 @@ def evaluate_command(args: argparse.Namespace) -> int:
     todo = entries(agents, keeps, args.methods, args.ablation, merge_trained)
     start = time.perf_counter()
     rows = closed_loop.evaluate(todo, tasks, args.episodes, args.replan, args.repeats, batch=args.batch,
-                                max_steps=args.max_steps, split=args.split)
+                                max_steps=args.max_steps, split=args.split, devices=args.devices)
     first = agents[0]
     suites = list(dict.fromkeys(t.suite for t in tasks))
     result = ClosedLoopResults(
@@ -257,8 +257,7 @@ def parser() -> argparse.ArgumentParser:
     t.add_argument("--snapshot-every", type=positive_int,
                    help="also keep the agent every N steps (a multiple of --checkpoint-every) in snapshots/, for "
                         "a learning curve (`curve`)")
-    t.add_argument("--devices", type=positive_int, default=1,
-                   help="split each batch over this many of jax.devices() (data parallel; default 1)")
+    devices.add_arguments(t, hosts=True)
     t.add_argument("--smoke", action="store_true", help="the smoke model for 12 steps (CI)")
     t.set_defaults(run=train_command)
 
@@ -287,6 +286,7 @@ def parser() -> argparse.ArgumentParser:
     e.add_argument("--stem", default="vla", help="results file names")
     e.add_argument("--plot", type=pathlib.Path, help="where to save the success-vs-latency plot")
     e.add_argument("--readme", type=pathlib.Path, help="markdown page whose vla_libero block to refresh (docs/closed_loop.md)")
+    devices.add_arguments(e, hosts=False)
     e.add_argument("--smoke", action="store_true", help="one task, two episodes, three timed calls (CI)")
     e.set_defaults(run=evaluate_command)
 
@@ -351,9 +351,7 @@ def main(argv=None) -> int:
             p.error(f"need 0 <= --warmup < --steps and --lr > 0, got {args.warmup}, {args.steps}, {args.lr}")
         if not 0 <= args.shift < 0.5:
             p.error(f"--shift must be in [0, 0.5), got {args.shift}")
-        if args.devices > jax.device_count() or args.batch_size % args.devices:
-            p.error(f"--devices {args.devices}: this process has {jax.device_count()} device(s), and --batch-size "
-                    f"({args.batch_size}) must be a multiple of --devices")
+        devices.start(p, args, args.batch_size)
     if args.command == "evaluate":
         if args.smoke:
             apply_smoke(args, "vla evaluate")
@@ -361,6 +359,7 @@ def main(argv=None) -> int:
             p.error("evaluate needs --agents")
         agent_dirs("--agents", args.agents)
         agent_dirs("--merge-trained", args.merge_trained)
+        devices.start(p, args, args.batch or args.episodes)
     if args.command == "client":
         agent_dirs("--agent", [args.agent])
     if args.command == "curve" and not args.run_dir.is_dir():

@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
+from stmerge_eval.parallel import DataParallel
 from stmerge_eval.policy.agent import Agent
 from stmerge_eval.presets import SPLITS
 from stmerge_eval.report.results import Row, TaskResult, summarise
@@ -53,9 +54,12 @@ def policy_noise(agent: Agent, keys: jax.Array, call: int) -> jax.Array:
 
 
 def run_episodes(agent: Agent, env: Env, renderer: Renderer, seeds: list[int], replan: int,
-                 max_steps: int | None = None) -> dict:
+                 max_steps: int | None = None, parallel: DataParallel | None = None) -> dict:
     """Episodes of the given seeds, all in one batch, each until success or the suite's step limit (or
     `max_steps`, if smaller: a shorter budget for quick checks).
+
+    parallel: the policy's calls split over its devices (the agent's parameters replicated on them, see
+    `replicated`); the simulation and the cameras stay on this host's first device, as they do without it.
 
     Returns per-episode success [B], length [B] and final robot state [B, 8]; the policy calls' count
     and wall milliseconds each (batched); the executed action entries of live episodes and how many
@@ -67,6 +71,8 @@ def run_episodes(agent: Agent, env: Env, renderer: Renderer, seeds: list[int], r
     limit = env.max_steps if max_steps is None else max_steps
     if not 1 <= limit <= env.max_steps:
         raise ValueError(f"max_steps must be in [1, {env.max_steps}] (the suite's limit), got {max_steps}")
+    parallel = parallel or DataParallel()
+    parallel.check_batch(len(seeds), "number of episodes in a batch")
     reset_keys, run_keys = episode_keys(env.task.name, seeds)
     state = env.reset(reset_keys)
     prompts = [env.task.language] * len(seeds)
@@ -74,9 +80,9 @@ def run_episodes(agent: Agent, env: Env, renderer: Renderer, seeds: list[int], r
     while not bool(np.all(state.done)) and call * replan < limit:
         frames = renderer.render_state(state)
         obs = agent.observation(frames, np.asarray(env.robot_state(state)), prompts)
-        noise = policy_noise(agent, run_keys, call)
+        obs, noise = parallel.split((obs, policy_noise(agent, run_keys, call)))
         start = time.perf_counter()
-        chunk = jax.block_until_ready(agent.sample(run_keys[0], obs, noise=noise))
+        chunk = parallel.fetch(jax.block_until_ready(agent.sample(run_keys[0], obs, noise=noise)))
         call_ms.append((time.perf_counter() - start) * 1e3)
         actions, was_clipped = agent.actions(chunk)
         live, n = ~np.asarray(state.done), min(replan, limit - call * replan)
@@ -107,6 +113,11 @@ def first_inputs(env: Env, renderer: Renderer, seed: int) -> tuple[dict, np.ndar
     return renderer.render_state(state), np.asarray(env.robot_state(state)), [env.task.language]
 
 
+def replicated(agent: Agent, parallel: DataParallel) -> Agent:
+    """The agent with its parameters on every device of `parallel`, for calls on batches split over them."""
+    return dataclasses.replace(agent, params=parallel.replicate(agent.params))
+
+
 def latencies_ms(calls: list[tuple[Agent, object]], repeats: int) -> list[float]:
     """Batch-1 milliseconds per policy call of each (agent, observation), timed interleaved."""
     rng = jax.random.key(0)
@@ -115,13 +126,21 @@ def latencies_ms(calls: list[tuple[Agent, object]], repeats: int) -> list[float]
 
 def evaluate(entries: list[Entry], tasks: list[Task], episodes: int, replan: int, repeats: int,
              batch: int | None = None, max_steps: int | None = None, progress: bool = True,
-             split: str = "validation") -> list[Row]:
+             split: str = "validation", devices: int = 1) -> list[Row]:
     """Every entry on `episodes` episodes of every task (the first seeds of `split`), `batch` at a time
     (default: all of a task's episodes at once); then each entry's latency at batch 1, all entries timed in
-    this run, interleaved. Returns one row per entry (`report.tables` makes the tables)."""
+    this run, interleaved. Returns one row per entry (`report.tables` makes the tables).
+
+    devices: the policy's calls split over the first `devices` of this host's devices (every batch a
+    multiple of them); the same episodes and noise as on one device. The latency is timed on one device.
+    """
     if not entries or not tasks or episodes < 1 or repeats < 1:
         raise ValueError(f"need entries, tasks, episodes >= 1 and repeats >= 1; got {len(entries)}, {len(tasks)}, "
                          f"{episodes}, {repeats}")
+    if jax.process_count() > 1:
+        raise ValueError("evaluate runs on one host: give each host its own share of the tasks and combine the "
+                         "results files (`stmerge-vla tables --results ...`)")
+    parallel = DataParallel(devices)
     seeds = split_seeds(split, episodes)
     names = [e.name for e in entries]
     if len(set(zip(names, (e.agent.resolution for e in entries)))) != len(entries):
@@ -133,6 +152,9 @@ def evaluate(entries: list[Entry], tasks: list[Task], episodes: int, replan: int
             raise ValueError(f"entry {entry.name!r}: the agent's vocabulary lacks words of {len(unread)} of the "
                              f"{len(tasks)} tasks' instructions: {unread} (evaluate it on the suites it was trained on)")
     batch = batch or episodes
+    for size in sorted({len(seeds[b:b + batch]) for b in range(0, episodes, batch)}):
+        parallel.check_batch(size, "number of episodes in a batch (--batch, or --episodes without it)")
+    placed = [replicated(e.agent, parallel) for e in entries]
     results = [{"tasks": {}, "seconds": 0.0, "calls": 0, "call_ms": [], "clipped": 0, "action_entries": 0,
                 "invalid_actions": 0} for _ in entries]
     samples = {}  # resolution -> one real observation (the first task's first frame), for the latency timing
@@ -142,12 +164,12 @@ def evaluate(entries: list[Entry], tasks: list[Task], episodes: int, replan: int
             env = Env(task)
             for res in sorted({e.agent.resolution for e in entries}):
                 with Renderer(env.mj_model, res) as renderer:
-                    for entry, result in zip(entries, results):
+                    for entry, agent, result in zip(entries, placed, results):
                         if entry.agent.resolution != res:
                             continue
                         start, success = time.perf_counter(), []
                         for b in range(0, episodes, batch):
-                            out = run_episodes(entry.agent, env, renderer, seeds[b:b + batch], replan, max_steps)
+                            out = run_episodes(agent, env, renderer, seeds[b:b + batch], replan, max_steps, parallel)
                             success += out["success"].tolist()
                             for k in ("calls", "clipped", "action_entries", "invalid_actions"):
                                 result[k] += out[k]

@@ -10,6 +10,7 @@ import numpy as np
 from tqdm import tqdm
 
 from stmerge_eval.data import video_clips as video_data
+from stmerge_eval.parallel import DataParallel
 from stmerge_eval.policy.video_model import VideoModel, predict_fn
 from stmerge_eval.report.results import VideoResults, VideoRow
 from stmerge_eval.report.stats import paired_difference, wilson
@@ -67,12 +68,24 @@ def majority(truth: np.ndarray) -> dict:
     return {"accuracy": float(np.mean(list(per.values()))), "per_question": per}
 
 
+def answers_of(predict, params, clips: np.ndarray, batch: int, parallel: DataParallel) -> np.ndarray:
+    """predict(params, clips) over the clips `batch` at a time, each batch split over `parallel`'s devices
+    (`params` replicated on them)."""
+    return np.concatenate([np.asarray(parallel.fetch(predict(params, parallel.split(clips[i:i + batch]))))
+                           for i in range(0, len(clips), batch)])
+
+
 def evaluate(model: VideoModel, clips: np.ndarray, truth: np.ndarray, keep: float, layers: list[int], sigma: float,
-             sigma_t: float, batch: int, repeats: int) -> VideoResults:
+             sigma_t: float, batch: int, repeats: int, devices: int = 1) -> VideoResults:
     """Every row of `variants` on the clips (uint8 (N, T, R, R, 3)) against the answers `truth` (N, Q): accuracy,
     the paired difference to the baseline, XLA's FLOPs count, batch-1 latency (all rows timed in turn, after
-    all are compiled), the encoder's per-layer fidelity to the baseline's."""
+    all are compiled), the encoder's per-layer fidelity to the baseline's. devices: the answers' batches split
+    over the first `devices` devices (each batch a multiple of them); FLOPs and latency are of one device."""
     start = time.perf_counter()
+    parallel = DataParallel(devices)
+    for size in sorted({len(clips[i:i + batch]) for i in range(0, len(clips), batch)}):
+        parallel.check_batch(size, "number of clips in a batch (--batch, and the last one)")
+    placed = parallel.replicate(model.params)
     rows = variants(model, keep, layers, sigma, sigma_t)
     fns, results = {}, []
     base_blocks = None
@@ -80,9 +93,7 @@ def evaluate(model: VideoModel, clips: np.ndarray, truth: np.ndarray, keep: floa
     for name, row in tqdm(rows.items(), desc="evaluate", unit="row"):
         module = model.module(row["schedule"], row.get("merge_unit", "group"), row.get("prune"))
         predict = predict_fn(module)
-        answers = np.concatenate([np.asarray(predict(model.params, jnp.asarray(clips[i:i + batch])))
-                                  for i in range(0, len(clips), batch)])
-        correct = answers == truth
+        correct = answers_of(predict, placed, clips, batch, parallel) == truth
         _, extras = predict_fn(module, extras=True)(model.params, jnp.asarray(clips[:batch]))
         blocks = {k: np.asarray(v) for k, v in extras["blocks"].items()}
         if base_blocks is None:

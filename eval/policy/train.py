@@ -40,6 +40,7 @@ from tqdm import tqdm
 from stmerge_eval import files
 from stmerge_eval.data.dataset import Dataset
 from stmerge_eval.data.tokenizer import SentencePieceTokenizer
+from stmerge_eval.parallel import DataParallel, is_main
 from stmerge_eval.policy.agent import STATE_DIM, Agent, Quantiles, load_agent, model_config
 from stmerge_eval.report import plots
 from stmerge_jax.models import pi05
@@ -147,21 +148,6 @@ class Trainer:
                                                                         "grad_norm": optax.tree_utils.tree_norm(grads)}
 
 
-def data_parallel(devices: int, batch_size: int) -> tuple[Callable, Callable]:
-    """(place the training state, place a batch) for a batch split over the first `devices` devices."""
-    if isinstance(devices, bool) or not isinstance(devices, int) or not 1 <= devices <= jax.device_count():
-        raise ValueError(f"devices must be an int in [1, {jax.device_count()}] (this process's jax.devices()), "
-                         f"got {devices!r}")
-    if batch_size % devices:
-        raise ValueError(f"the batch size {batch_size} must be a multiple of the devices ({devices}) it is split over")
-    if devices == 1:
-        return (lambda tree: tree), (lambda tree: tree)
-    mesh = jax.sharding.Mesh(np.asarray(jax.devices()[:devices]), ("data",))
-    replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
-    split = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
-    return (lambda tree: jax.device_put(tree, replicated)), (lambda tree: jax.device_put(tree, split))
-
-
 def ema_decay(decay: float, step) -> jax.Array:
     """The average's decay at a (1-based) step, warmed up as (1 + step) / (10 + step) until it reaches `decay`.
 
@@ -255,7 +241,8 @@ def train(agent: Agent, data: Dataset, config: TrainConfig, workdir: str | pathl
     loss = AgentLoss(agent, config)
 
     def snapshot(step: int, params) -> None:
-        if snapshot_every and step % snapshot_every == 0 and not (path := snapshot_dir(workdir, step)).exists():
+        if snapshot_every and step % snapshot_every == 0 and is_main() and \
+                not (path := snapshot_dir(workdir, step)).exists():
             path.parent.mkdir(exist_ok=True)
             files.publish(path, dataclasses.replace(agent, params=params).save)
 
@@ -264,7 +251,8 @@ def train(agent: Agent, data: Dataset, config: TrainConfig, workdir: str | pathl
                                                                      start=start)),
                  on_step=on_step, progress=progress, on_checkpoint=snapshot, devices=devices)
     finished = dataclasses.replace(agent, params=params)
-    files.publish(final, finished.save)
+    if is_main():
+        files.publish(final, finished.save)
     return finished
 
 
@@ -280,9 +268,11 @@ def snapshots(workdir: str | pathlib.Path) -> dict[int, pathlib.Path]:
 
 
 def start_run(workdir: pathlib.Path, description: dict) -> None:
-    """Create the run directory with its run.json, or check that the run there is this one."""
+    """Create the run directory with its run.json, or check that the run there is this one (on several
+    processes, every one checks; the main one writes)."""
     workdir.mkdir(parents=True, exist_ok=True)
-    _check_run(workdir, description)
+    if is_main() or (workdir / "run.json").exists():
+        _check_run(workdir, description)
 
 
 def fit(workdir: pathlib.Path, trainer: Trainer, params, config: TrainConfig,
@@ -293,15 +283,19 @@ def fit(workdir: pathlib.Path, trainer: Trainer, params, config: TrainConfig,
     devices: split every batch over the first `devices` of `jax.devices()` (data parallel: the state is
     replicated, XLA partitions the step); the same run as on one device up to float rounding, since the
     random draws do not depend on how the batch is split. Not part of the run's identity: a run may resume
-    on another count.
+    on another count. On several processes (`parallel.initialize`), every process runs this with the same
+    arguments and batches, all of them save the checkpoints together (orbax; `workdir` on a file system they
+    share), and only process 0 writes the metrics and the plot.
 
     batches(start) yields the inputs of steps start + 1, start + 2, ... (each a function of its step
     alone, so that a resumed run sees what an uninterrupted one saw). Logs metrics.jsonl every
     `log_every` steps, checkpoints every `checkpoint_every` (then calls on_checkpoint(step, average
     params)), draws loss.png at the end.
     """
-    place_state, place_batch = data_parallel(devices, config.batch_size)
-    state = place_state(trainer.init_state(params))
+    parallel = DataParallel(devices)
+    parallel.check_batch(config.batch_size)
+    state = parallel.replicate(trainer.init_state(params))
+    main = is_main()
     options = ocp.CheckpointManagerOptions(max_to_keep=config.keep_checkpoints, create=True,
                                            enable_async_checkpointing=False)
     with ocp.CheckpointManager((workdir / "checkpoints").resolve(), options=options) as manager:
@@ -310,18 +304,19 @@ def fit(workdir: pathlib.Path, trainer: Trainer, params, config: TrainConfig,
             state = manager.restore(start, args=ocp.args.StandardRestore(state))
         metrics_path = workdir / "metrics.jsonl"
         rows = _metrics(metrics_path, start)
-        files.atomic_write(metrics_path, "".join(json.dumps(r) + "\n" for r in rows).encode())
+        if main:
+            files.atomic_write(metrics_path, "".join(json.dumps(r) + "\n" for r in rows).encode())
         inputs = batches(start)
         base_rng, schedule = jax.random.key(config.seed), config.schedule()
-        bar = tqdm(total=config.steps, initial=start, desc="train", unit="step", disable=not progress)
+        bar = tqdm(total=config.steps, initial=start, desc="train", unit="step", disable=not (progress and main))
         tick, done_since = time.perf_counter(), 0
         elapsed = rows[-1]["elapsed_s"] if rows else 0.0  # wall time of the steps kept, across restarts
-        with bar, metrics_path.open("a") as log:
+        with bar, (metrics_path.open("a") if main else open(os.devnull, "w")) as log:
             for step in range(start + 1, config.steps + 1):
-                state, out = trainer.step(state, place_batch(next(inputs)), jax.random.fold_in(base_rng, step), step)
+                state, out = trainer.step(state, parallel.split(next(inputs)), jax.random.fold_in(base_rng, step), step)
                 done_since += 1
                 if step % config.log_every == 0 or step == config.steps:
-                    out = jax.device_get(out)
+                    out = parallel.fetch(out)
                     seconds = time.perf_counter() - tick
                     elapsed += seconds
                     row = {"step": step, "loss": float(out["loss"]), "grad_norm": float(out["grad_norm"]),
@@ -336,9 +331,9 @@ def fit(workdir: pathlib.Path, trainer: Trainer, params, config: TrainConfig,
                 if step % config.checkpoint_every == 0 or step == config.steps:
                     manager.save(step, args=ocp.args.StandardSave(state))
                     if on_checkpoint is not None:
-                        on_checkpoint(step, jax.device_get(state["ema"]))
+                        on_checkpoint(step, parallel.fetch(state["ema"]))
                 if on_step is not None:
                     on_step(step)
-    if rows:
+    if rows and main:
         plots.training_curve(rows, workdir / "loss.png", title=f"training {workdir.name}")
-    return jax.device_get(state["ema"])
+    return parallel.fetch(state["ema"])

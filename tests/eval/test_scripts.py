@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 
+from stmerge_eval.bench import devices as bench_devices
 from stmerge_eval.bench import experts as expert_success
 from stmerge_eval.bench import merge as bench_merge
 from stmerge_eval.bench import pi05 as bench_pi05
@@ -35,6 +36,30 @@ def test_bench_serve_rejects_bad_arguments(capsys):
                           (["--clients", "0"], "argument --clients: must be an integer >= 1, got '0'")):
         with pytest.raises(SystemExit):
             bench_serve.main(argv)
+        assert message in capsys.readouterr().err
+
+
+def test_bench_devices_smoke(tmp_path):
+    bench_devices.main(["--smoke", "--out", str(tmp_path)])
+    result = json.loads((tmp_path / "bench_devices_smoke.json").read_text())
+    assert [r["devices"] for r in result["measured"]] == [1, 2]
+    assert result["measured"][0]["train_samples_speedup"] == 1.0
+    assert all(r["train_samples_per_s"] > 0 and r["policy_actions_per_s"] > 0 for r in result["measured"])
+    paper = next(m for m in result["modelled"] if m["model"] == "paper")
+    assert 3.0e9 < paper["parameters"] < 3.6e9  # openpi's pi0.5: gemma_2b + gemma_300m + So400m/14
+    one, eight = paper["rows"]
+    assert one["speedup"] == 1.0 and 1.0 < eight["speedup"] < 8.0 and eight["all_reduce_ms"] > 0
+    assert "Modelled, not measured" in (tmp_path / "bench_devices_smoke.md").read_text()
+
+
+def test_bench_devices_rejects_bad_arguments(capsys):
+    for argv, message in ((["--batch", "3", "--devices", "1", "2"], "--batch 3 must be a multiple of every --devices"),
+                          (["--resolution", "30"], "--resolution 30 must be a multiple of the patch size 8"),
+                          (["--model-batch", "12", "--model-devices", "8"],
+                           "--model-batch 12 must be a multiple of every --model-devices count, not of [8]"),
+                          (["--link-gbs", "0"], "argument --link-gbs: must be a number > 0, got '0'")):
+        with pytest.raises(SystemExit):
+            bench_devices.main(argv)
         assert message in capsys.readouterr().err
 
 
