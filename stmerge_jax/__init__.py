@@ -7,6 +7,7 @@ from stmerge_jax.merge import (
     max_merge,
     merge,
     merged_rope,
+    pool,
     unmerge,
 )
 from stmerge_jax.positions import grid_coords, rope_2d
@@ -39,6 +40,7 @@ __all__ = [
     "max_merge",
     "merge",
     "merged_rope",
+    "pool",
     "removal_schedule",
     "rope_2d",
     "tome_config",

@@ -335,6 +335,20 @@ def unmerge(x: jax.Array, state: MergeState) -> jax.Array:
     return jnp.take_along_axis(x, index, axis=1)
 
 
+def pool(x0: jax.Array, state: MergeState) -> jax.Array:
+    """Average features of the original patches over the merge's groups: (B, N0, ...) -> (B, N, ...).
+
+    Token j gets the mean of the patches it holds (`source == j`); the inverse of `unmerge` on merged
+    tokens (pool(unmerge(x, state), state) == x). Features of a clean (unmerged) model pooled this way
+    are what merging would give if it changed nothing but the token count.
+    """
+    if x0.ndim < 2 or x0.shape[:2] != state.source.shape:
+        raise ValueError(f"x0 must be (B, N0, ...) with (B, N0) = {state.source.shape}, got {x0.shape}")
+    n = state.num_tokens
+    sums = jax.vmap(lambda v, s: jax.ops.segment_sum(v.astype(jnp.float32), s, num_segments=n))(x0, state.source)
+    return (sums / state.size.reshape(state.size.shape + (1,) * (x0.ndim - 2))).astype(x0.dtype)
+
+
 def attention_bias(state: MergeState) -> jax.Array:
     """Proportional attention (ToMe): log(size) added to the logits, (B, 1, 1, N)."""
     return jnp.log(state.size)[:, None, None, :]

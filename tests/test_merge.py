@@ -487,6 +487,20 @@ class TestBadInput:
         with pytest.raises(ValueError, match="x must be"):
             sm.unmerge(jnp.zeros((2, 5, 3)), self.state)
 
+    def test_pool_averages_each_tokens_patches(self):
+        """pool inverts unmerge, and gives each token the plain mean of the patches it holds."""
+        x = jax.random.normal(jax.random.key(0), (1, 64, 4))
+        for config in (sm.MergeConfig(stride=(1, 2, 2), sigma=1.5), sm.tome_config()):
+            merged, state = sm.merge(x, x, sm.init_state(1, (1, 8, 8)), 24, config)
+            np.testing.assert_allclose(sm.pool(sm.unmerge(merged, state), state), merged, atol=1e-6)
+            pooled, source = np.asarray(sm.pool(x, state))[0], np.asarray(state.source)[0]
+            for j in (0, 7, 39):
+                np.testing.assert_allclose(pooled[j], np.asarray(x)[0, source == j].mean(axis=0), atol=1e-6)
+            grads = jax.grad(lambda v: sm.pool(v, state).sum())(x)  # each patch counts 1 / its group's size
+            np.testing.assert_allclose(grads[0, :, 0], 1 / np.asarray(state.size)[0, source], atol=1e-6)
+        with pytest.raises(ValueError, match="x0 must be"):
+            sm.pool(jnp.zeros((1, 5, 3)), state)
+
     def test_non_dividing_stride_uses_partial_cells(self):
         """Documented padding rule: a 5x5 grid with stride 2 has 3x3 cells, border cells partial."""
         state = sm.init_state(1, (1, 5, 5))

@@ -137,3 +137,64 @@ def test_serving_an_openpi_policy(reference):
         ws.send(packb(obs))
         reply = unpackb(ws.recv())
     assert reply["actions"].shape == (10, 32) and "infer_ms" in reply["server_timing"]
+
+
+FSDP = """
+import jax, jax.numpy as jnp, numpy as np
+import flax.nnx as nnx
+from openpi.models import model as _model, pi0_config, siglip as openpi_siglip
+from openpi.training import sharding
+import openpi_patch
+import stmerge_jax as sm
+from stmerge_jax.models import siglip
+
+assert jax.device_count() == 4, jax.devices()
+small = {"width": 64, "depth": 4, "mlp_dim": 128, "num_heads": 4, "patch_size": (14, 14)}
+openpi_siglip.decode_variant = siglip.decode_variant = lambda variant: dict(small)
+config = pi0_config.Pi0Config(pi05=True, paligemma_variant="dummy", action_expert_variant="dummy", action_horizon=10,
+                              max_token_len=16, dtype="float32")
+rng = np.random.default_rng(0)
+images = {k: rng.uniform(-1, 1, (4, 224, 224, 3)).astype(np.float32) for k in _model.IMAGE_KEYS}
+obs = _model.Observation(images=images, image_masks={k: np.ones(4, bool) for k in _model.IMAGE_KEYS},
+                         state=np.zeros((4, 32), np.float32),
+                         tokenized_prompt=rng.integers(0, 1000, (4, 16)).astype(np.int32),
+                         tokenized_prompt_mask=np.ones((4, 16), bool))
+noise = jax.random.normal(jax.random.key(1), (4, 10, 32))
+schedule = sm.keep_ratio_schedule((1, 16, 16), 0.3, sm.MergeConfig(sigma=1.5, window=2), [0, 1])
+with openpi_patch.enabled(schedule):
+    model = config.create(jax.random.key(0))
+graphdef, state = nnx.split(model)
+leaves, treedef = jax.tree.flatten(state)  # perturbed: openpi zero-initialises the SigLIP head and adaRMS
+keys = jax.random.split(jax.random.key(3), len(leaves))
+state = treedef.unflatten([x + 0.05 * jax.random.normal(k, x.shape, x.dtype) for k, x in zip(keys, leaves)])
+
+def sample(state, obs, noise):
+    return nnx.merge(graphdef, state).sample_actions(jax.random.key(0), obs, noise=noise)
+
+one = np.asarray(jax.jit(sample)(state, obs, noise))
+mesh = sharding.make_mesh(num_fsdp_devices=2)  # openpi's (batch, fsdp) mesh and its parameter rule
+state_sharding = sharding.fsdp_sharding(state, mesh, min_size_mbytes=0)
+data = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(sharding.DATA_AXIS))
+split = [s for s in jax.tree.leaves(state_sharding) if any(a is not None for a in s.spec)]
+with sharding.set_mesh(mesh):
+    sharded = np.asarray(jax.jit(sample, in_shardings=(state_sharding, data, data))(
+        jax.device_put(state, state_sharding), jax.device_put(obs, data), jax.device_put(noise, data)))
+print("split", len(split), "of", len(jax.tree.leaves(state_sharding)))
+print("diff", float(np.abs(sharded - one).max()), float(np.abs(one).max()))
+"""
+
+
+def test_merging_under_openpis_fsdp_sharding():
+    """openpi's mesh (batch x fsdp) and fsdp_sharding, the patched model merging: the one-device actions."""
+    import os
+    import re
+    import subprocess
+    import sys
+
+    env = {**os.environ, "XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") +
+                                       " --xla_force_host_platform_device_count=4").strip()}
+    run = subprocess.run([sys.executable, "-c", FSDP], capture_output=True, text=True, env=env, timeout=900)
+    assert run.returncode == 0, run.stderr[-3000:]
+    split, total = map(int, re.search(r"split (\d+) of (\d+)", run.stdout).groups())
+    diff, scale = map(float, re.search(r"diff (\S+) (\S+)", run.stdout).groups())
+    assert split > total // 4 and diff < 1e-4 and scale > 0.1, run.stdout

@@ -229,6 +229,46 @@ def test_uint8_dict_observations_as_openpi(fixture):
     np.testing.assert_allclose(tokens, data["prefix/tokens"], atol=0.5)  # 8-bit quantised images
 
 
+def _rows(tokens, camera, n):
+    """The distinct token vectors of one camera's block of the prefix, sorted (to compare as sets)."""
+    block = np.round(np.asarray(tokens[0, camera * n:(camera + 1) * n]), 5)
+    return np.unique(block, axis=0)
+
+
+def test_diagnostic_prefixes_split_merging_into_the_encoders_and_the_lms_part(fixture, merging):
+    """"unmerged" broadcasts the merged tokens onto the grid; "averaged" gives the clean encoder's tokens
+    averaged over the same groups; "pooled" broadcasts those averages; without a schedule all are the model."""
+    _, config, params, obs = fixture
+    by_mode = {mode: pi05.Pi05(dataclasses.replace(merging.config, prefix=mode)) for mode in pi05.PREFIX_MODES}
+    n, n0 = merging.config.tokens_per_camera, 256
+    assert [p.config.tokens_per_camera for p in by_mode.values()] == [n, n0, n, n0]
+    tokens = {mode: p.embed_prefix(params, obs)[0] for mode, p in by_mode.items()}
+    assert [t.shape[1] for t in tokens.values()] == [3 * n + 16, 3 * n0 + 16, 3 * n + 16, 3 * n0 + 16]
+    for camera in range(3):
+        np.testing.assert_allclose(_rows(tokens["unmerged"], camera, n0), _rows(tokens["merged"], camera, n), atol=1e-4)
+        np.testing.assert_allclose(_rows(tokens["pooled"], camera, n0), _rows(tokens["averaged"], camera, n), atol=1e-4)
+    clean = pi05.Pi05(config).embed_prefix(params, obs)[0]
+    assert not np.allclose(tokens["averaged"], tokens["merged"], atol=1e-3)  # clean features differ from merged ones
+    # the averages of the clean tokens: their mean over a camera is the clean camera's mean (weights = group sizes)
+    sizes = np.asarray([len(np.flatnonzero(np.all(np.isclose(tokens["pooled"][0, :n0], t, atol=1e-5), axis=1)))
+                        for t in np.asarray(tokens["averaged"][0, :n])])
+    np.testing.assert_allclose((sizes[:, None] * np.asarray(tokens["averaged"][0, :n])).sum(0) / n0,
+                               np.asarray(clean[0, :n0]).mean(0), atol=1e-4)
+    for mode in pi05.PREFIX_MODES:  # no schedule: every mode is the model
+        plain = pi05.Pi05(dataclasses.replace(config, prefix=mode)).embed_prefix(params, obs)[0]
+        np.testing.assert_allclose(plain, clean, atol=1e-6)
+    flops = {mode: p.config.flops() for mode, p in by_mode.items()}
+    base = config.flops()
+    assert flops["unmerged"]["prefix"] == base["prefix"] and flops["unmerged"]["vision"] == flops["merged"]["vision"]
+    assert flops["averaged"]["vision"] == pytest.approx(flops["merged"]["vision"] + base["vision"])
+    assert flops["pooled"]["total"] == pytest.approx(base["total"] + flops["merged"]["vision"])
+    restored = pi05.Pi05Config.from_dict(json.loads(json.dumps(by_mode["pooled"].config.to_dict())))
+    assert restored.prefix == "pooled"
+    assert pi05.Pi05Config.from_dict({k: v for k, v in config.to_dict().items() if k != "prefix"}).prefix == "merged"
+    with pytest.raises(ValueError, match="prefix must be one of .*got 'tokens'"):
+        dataclasses.replace(config, prefix="tokens")
+
+
 def test_policy_flops_add_up(fixture, merging):
     _, config, _, _ = fixture
     base, merged = config.flops(num_steps=10), merging.config.flops(num_steps=10)

@@ -34,7 +34,7 @@ from stmerge_eval.arguments import keep_ratio, nonnegative_int, positive_float, 
 from stmerge_eval.cli import devices
 from stmerge_eval.data.dataset import Dataset, DatasetError
 from stmerge_eval.files import atomic_write
-from stmerge_eval.loops import closed_loop
+from stmerge_eval.loops import closed_loop, probe
 from stmerge_eval.loops.client import run_client
 from stmerge_eval.policy import agent as agent_lib
 from stmerge_eval.policy import train as train_lib
@@ -204,6 +204,26 @@ def curve_command(args: argparse.Namespace) -> int:
     return 0
 
 
+# -- offline probe -------------------------------------------------------------------------------------------
+def probe_command(args: argparse.Namespace) -> int:
+    agent = agent_lib.load_agent(args.agent)
+    tasks = [t for t in scenes.covered_tasks() if t.suite in args.suites][:args.tasks]
+    schedules = {f"{method} {keep:.0%}": merge_schedule(method, keep, agent.policy.config)
+                 for method in args.methods for keep in args.keeps}
+    result = probe.action_change(agent, schedules, probe.observations(agent, tasks, args.episodes))
+    result = {"agent": str(args.agent), "tasks": [t.name for t in tasks], "episodes": args.episodes,
+              "split": "validation", "first_seed": SPLITS["validation"], **result, "machine": machine_info()}
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    text = probe.table(result)
+    atomic_write(out / f"{args.stem}.json", json.dumps(result, indent=1).encode())
+    atomic_write(out / f"{args.stem}.md", text.encode())
+    if args.readme:
+        replace_block(args.readme, args.stem, text)
+    print(text)
+    return 0
+
+
 # -- through openpi's client ----------------------------------------------------------------------------------
 def client_command(args: argparse.Namespace) -> int:
     try:
@@ -318,6 +338,19 @@ def parser() -> argparse.ArgumentParser:
     lc.add_argument("--plot", type=pathlib.Path, help="where to save the picture")
     lc.set_defaults(run=curve_command)
 
+    pr = sub.add_parser("probe", help="offline: how much each schedule changes the actions, encoder's and LM's shares")
+    pr.add_argument("--agent", required=True, help="agent directory")
+    pr.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
+    pr.add_argument("--keeps", type=keep_ratio, nargs="+", default=[0.5, 0.25, 0.1],
+                    help="shares of each camera's tokens kept")
+    pr.add_argument("--suites", nargs="+", choices=scenes.COVERED_SUITES, default=["libero_spatial", "libero_object"])
+    pr.add_argument("--tasks", type=positive_int, help="only the first N covered tasks of the suites")
+    pr.add_argument("--episodes", type=positive_int, default=2, help="first-step observations per task")
+    pr.add_argument("--out", default="results")
+    pr.add_argument("--stem", default="probe")
+    pr.add_argument("--readme", type=pathlib.Path, help="markdown page whose <stem> block to refresh")
+    pr.set_defaults(run=probe_command)
+
     r = sub.add_parser("tables", help="the tables and the plot again, from results files")
     r.add_argument("--results", required=True, nargs="+",
                    help="results JSON written by evaluate; several (e.g. one per resolution) make one table")
@@ -360,7 +393,7 @@ def main(argv=None) -> int:
         agent_dirs("--agents", args.agents)
         agent_dirs("--merge-trained", args.merge_trained)
         devices.start(p, args, args.batch or args.episodes)
-    if args.command == "client":
+    if args.command in ("client", "probe"):
         agent_dirs("--agent", [args.agent])
     if args.command == "curve" and not args.run_dir.is_dir():
         p.error(f"--run {args.run_dir} is not a directory")

@@ -35,11 +35,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from stmerge_jax.flops import ViTSize, policy_flops
+from stmerge_jax.merge import pool, unmerge
 from stmerge_jax.models import gemma, siglip
 from stmerge_jax.schedule import MergeSchedule
 
 IMAGE_KEYS = ("base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb")
 CHECKPOINT_RESOLUTION = (224, 224)  # openpi's; the position embedding keeps its grid at every resolution
+PREFIX_MODES = ("merged", "unmerged", "averaged", "pooled")  # `Pi05Config.prefix`
 
 
 @flax.struct.dataclass
@@ -99,6 +101,13 @@ class Pi05Config:
       query_chunk: the decoder's attention takes queries in blocks of this many, which
         bounds its logits' memory at high resolution (`gemma.attend`; the same result up to
         float rounding); None: all at once, as openpi.
+      prefix: what the language model reads of each camera under the schedule. "merged": the merged
+        tokens (the method). Diagnoses that split merging's effect: "unmerged", the tokens merged
+        inside SigLIP and broadcast back onto the patch grid before the LM (the encoder's share:
+        the LM reads every position, nothing is saved there); "averaged", the unmerged SigLIP's
+        tokens averaged over the groups the merge forms (the LM's share: clean features, fewer
+        tokens; SigLIP runs twice); "pooled", those averages broadcast back onto the grid (what the
+        groups' averaging loses, with the LM reading every position as it was trained to).
     """
 
     vision: str | ViTSize = "So400m/14"
@@ -114,6 +123,7 @@ class Pi05Config:
     schedule: MergeSchedule = MergeSchedule()
     masked_cameras: tuple[str, ...] = ()
     query_chunk: int | None = 2048
+    prefix: str = "merged"
 
     def __post_init__(self):
         for name in ("action_dim", "action_horizon", "max_token_len", "vocab_size", "query_chunk"):
@@ -137,6 +147,8 @@ class Pi05Config:
             raise ValueError(f"resolution must be (H, W) ints, got {self.resolution!r}")
         if not isinstance(self.schedule, MergeSchedule):
             raise ValueError(f"schedule must be a MergeSchedule, got {type(self.schedule).__name__}")
+        if self.prefix not in PREFIX_MODES:
+            raise ValueError(f"prefix must be one of {PREFIX_MODES}, got {self.prefix!r}")
         if not isinstance(self.vision, (str, ViTSize)):
             raise ValueError(f"vision must be a SigLIP variant name or a ViTSize, got {self.vision!r}")
         lm, expert = self.lm, self.expert  # resolves and checks the variants
@@ -210,18 +222,29 @@ class Pi05Config:
 
     @property
     def tokens_per_camera(self) -> int:
-        """Image tokens per camera in the prefix (after the schedule)."""
+        """Image tokens per camera in the prefix (after the schedule; all of them with prefixes that unmerge)."""
         plan = self.schedule.plan(self.grid, self.vision_size.depth)
-        return plan[-1][1] if plan else math.prod(self.grid)
+        return plan[-1][1] if plan and self.prefix in ("merged", "averaged") else math.prod(self.grid)
 
     @property
     def prefix_cameras(self) -> tuple[str, ...]:
         return tuple(c for c in self.cameras if c not in self.masked_cameras)
 
     def flops(self, num_steps: int = 10) -> dict:
-        """Analytic FLOPs of one example's `sample_actions` (`flops.policy_flops`), prompt at max_token_len."""
-        return policy_flops(self.vision_size, self.lm, self.expert, self.grid, len(self.prefix_cameras),
-                            self.max_token_len, self.action_dim, self.action_horizon, num_steps, self.schedule)
+        """Analytic FLOPs of one example's `sample_actions` (`flops.policy_flops`), prompt at max_token_len; the
+        diagnostic prefixes count what they run (the LM at every position, or SigLIP twice)."""
+        def count(schedule):
+            return policy_flops(self.vision_size, self.lm, self.expert, self.grid, len(self.prefix_cameras),
+                                self.max_token_len, self.action_dim, self.action_horizon, num_steps, schedule)
+
+        out, clean = count(self.schedule), count(MergeSchedule())
+        if self.prefix == "unmerged":  # SigLIP merged, everything after it at full length
+            out = {**clean, "vision": out["vision"], "total": clean["total"] - clean["vision"] + out["vision"]}
+        elif self.prefix == "averaged":  # the clean SigLIP as well as the merged one
+            out = {**out, "vision": out["vision"] + clean["vision"], "total": out["total"] + clean["vision"]}
+        elif self.prefix == "pooled":  # both SigLIPs, everything after them at full length
+            out = {**clean, "vision": out["vision"] + clean["vision"], "total": clean["total"] + out["vision"]}
+        return out
 
 
 def make_attn_mask(input_mask: jax.Array, ar_mask: jax.Array) -> jax.Array:
@@ -412,8 +435,10 @@ class Pi05:
         if c.prefix_cameras:
             views = jnp.stack([obs.images[k] for k in c.prefix_cameras], axis=1)  # (B, C, H, W, 3)
             # train=True checkpoints SigLIP's layer activations for the backward pass (pi0.5 has no dropout)
-            image_tokens, _ = self.img.apply({"params": params["PaliGemma"]["img"]}, views, train=train,
-                                             rngs={"merge": rng})
+            image_tokens, out = self.img.apply({"params": params["PaliGemma"]["img"]}, views, train=train,
+                                               rngs={"merge": rng})
+            if c.prefix != "merged" and c.schedule.steps:
+                image_tokens = self._diagnostic_prefix(params, views, image_tokens, out["merge_state"], train)
             tokens.append(image_tokens)
             n = c.tokens_per_camera
             masks += [jnp.repeat(obs.image_masks[k][:, None], n, axis=1) for k in c.prefix_cameras]
@@ -423,6 +448,19 @@ class Pi05:
         tokens = jnp.concatenate([t.astype(c.dtype) for t in tokens], axis=1)
         mask = jnp.concatenate(masks, axis=1)
         return tokens, mask, jnp.zeros(mask.shape[1], bool)
+
+    def _diagnostic_prefix(self, params, views, merged, state, train):
+        """The image tokens (B, C * n, D) of a diagnostic prefix (see `Pi05Config.prefix`)."""
+        b, cams = views.shape[:2]
+        merged = merged.reshape(b * cams, state.num_tokens, -1)
+        if self.config.prefix == "unmerged":
+            return unmerge(merged, state).reshape(b, -1, merged.shape[-1])
+        clean_module = self.img.clone(schedule=MergeSchedule())
+        clean, _ = clean_module.apply({"params": params["PaliGemma"]["img"]}, views, train=train)
+        averaged = pool(clean.reshape(b * cams, -1, clean.shape[-1]), state)
+        if self.config.prefix == "pooled":
+            averaged = unmerge(averaged, state)
+        return averaged.reshape(b, -1, clean.shape[-1])
 
     def _embed_suffix(self, params, x_t, time):
         """Action tokens (B, A, D_e) and the adaRMS condition (B, D_e) for noisy actions at times (B,)."""

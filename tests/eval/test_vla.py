@@ -295,6 +295,18 @@ def test_evaluation_is_independent_of_batch_companions(data, tmp_path):
     np.testing.assert_allclose(both["robot_state"][1], alone["robot_state"][0], atol=1e-5)
 
 
+def test_probe_scores_each_schedule_and_its_two_sides(tmp_path, capsys):
+    vla.main(["probe", "--agent", str(ROOT / "agents" / "base32"), "--tasks", "1", "--episodes", "2",
+              "--methods", "st-merge", "--keeps", "0.5", "--out", str(tmp_path), "--stem", "p"])
+    result = json.loads((tmp_path / "p.json").read_text())
+    (row,) = result["rows"]
+    assert row["name"] == "st-merge 50%" and row["tokens_per_camera"] == 8 and result["examples"] == 2
+    assert set(row["rms"]) == {"merged", "unmerged", "averaged", "pooled"} and result["baseline_rms"] > 0.1
+    assert all(0 < v < 2 for v in row["rms"].values())
+    assert row["gflops"]["merged"] < result["baseline_gflops"] < row["gflops"]["pooled"]
+    assert "| st-merge 50% | 8 |" in (tmp_path / "p.md").read_text()
+
+
 def test_bad_command_lines_exit_with_a_message(data, tmp_path, capsys):
     for argv, message in [
         (["train", "--data", str(tmp_path), "--out", str(tmp_path / "r")], "--data: "),
@@ -320,6 +332,8 @@ def test_bad_command_lines_exit_with_a_message(data, tmp_path, capsys):
         (["evaluate", "--agents", str(ROOT / "agents" / "base32"), "--episodes", "3", "--devices", "2"],
          "--devices 2: there are 1 device"),
         (["client", "--agent", str(tmp_path)], "--agent .* is not an agent directory"),
+        (["probe", "--agent", str(tmp_path)], "--agent .* is not an agent directory"),
+        (["probe", "--agent", str(tmp_path), "--keeps", "0"], "argument --keeps: must be a share of tokens kept"),
         (["client", "--agent", str(tmp_path), "--keep", "0.5"], "go together"),
         (["tables", "--results", str(tmp_path / "none.json")], "does not exist"),
     ]:

@@ -1,0 +1,96 @@
+"""Offline probe: how much merging changes an agent's actions, and which side of the model the change comes from.
+
+On real observations (the first step of validation episodes: the scenes as the closed loop starts them),
+every schedule's action chunk is compared with the unmerged agent's under the same flow noise: the RMS of the
+difference of normalised chunks (the action dimensions the scenes execute), beside the RMS of the unmerged
+chunk itself. Each schedule is scored with the prefixes of `Pi05Config.prefix`: "merged" (the method as it
+runs), "unmerged" (merged inside SigLIP, unmerged before the language model: the encoder's share),
+"averaged" (the clean encoder's tokens averaged over the same groups: the language model's share) and
+"pooled" (those averages broadcast back onto the grid: what the averaging itself loses, the sequence the
+language model reads left as it was trained on; "averaged" minus "pooled" is the shorter sequence's part). No
+episode is run: the score is cheap, and a few closed-loop points check that it ranks schedules as success does.
+"""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+from tqdm import tqdm
+
+from stmerge_eval.loops.closed_loop import first_inputs, policy_noise, split_seeds
+from stmerge_eval.policy.agent import Agent
+from stmerge_eval.sim.bddl import Task
+from stmerge_eval.sim.env import ACTION_DIM, Env
+from stmerge_eval.sim.experts import episode_keys
+from stmerge_eval.sim.render import Renderer
+from stmerge_jax.models.pi05 import PREFIX_MODES
+from stmerge_jax.schedule import MergeSchedule
+
+
+def observations(agent: Agent, tasks: list[Task], episodes: int) -> list[tuple[object, jax.Array]]:
+    """(observation, flow noise) of the first step of the first `episodes` validation seeds of each task."""
+    if not tasks or episodes < 1:
+        raise ValueError(f"need tasks and episodes >= 1, got {len(tasks)} tasks and {episodes} episodes")
+    out = []
+    for task in tasks:
+        env, seeds = Env(task), split_seeds("validation", episodes)
+        with Renderer(env.mj_model, agent.resolution) as renderer:
+            frames, state = [], []
+            for seed in seeds:  # one at a time: first_inputs renders one episode's first frame
+                f, s, _ = first_inputs(env, renderer, seed)
+                frames.append(f)
+                state.append(s)
+        frames = {k: np.concatenate([f[k] for f in frames]) for k in frames[0]}
+        obs = agent.observation(frames, np.concatenate(state), [task.language] * len(seeds))
+        out.append((obs, policy_noise(agent, episode_keys(task.name, seeds)[1], 0)))
+    return out
+
+
+def action_change(agent: Agent, schedules: dict[str, MergeSchedule], inputs: list[tuple[object, jax.Array]],
+                  progress: bool = True) -> dict:
+    """RMS change of the normalised action chunk under each schedule and prefix mode, against the unmerged agent.
+
+    Returns {"baseline_rms": RMS of the unmerged chunks, "rows": [{"name", "tokens_per_camera",
+    "gflops": {mode: ...}, "rms": {mode: ...}}]}."""
+    if not schedules:
+        raise ValueError("need at least one schedule")
+    base = agent.with_config(schedule=MergeSchedule(), prefix="merged")
+    rng = jax.random.key(0)
+
+    def chunks(policy_agent):
+        return np.concatenate([np.asarray(policy_agent.sample(rng, obs, noise=noise))[..., :ACTION_DIM]
+                               for obs, noise in inputs])
+
+    reference = chunks(base)
+    rows = []
+    bar = tqdm(total=len(schedules) * len(PREFIX_MODES), desc="probe", unit="variant", disable=not progress)
+    with bar:
+        for name, schedule in schedules.items():
+            row = {"name": name, "tokens_per_camera": agent.with_config(schedule=schedule).policy.config.tokens_per_camera,
+                   "gflops": {}, "rms": {}}
+            for mode in PREFIX_MODES:
+                variant = agent.with_config(schedule=schedule, prefix=mode)
+                row["rms"][mode] = float(np.sqrt(np.mean((chunks(variant) - reference) ** 2)))
+                row["gflops"][mode] = variant.policy.config.flops(agent.num_steps)["total"] / 1e9
+                bar.update()
+            rows.append(row)
+    return {"baseline_rms": float(np.sqrt(np.mean(reference ** 2))), "examples": int(len(reference)),
+            "baseline_gflops": base.policy.config.flops(agent.num_steps)["total"] / 1e9,
+            "baseline_tokens_per_camera": base.policy.config.tokens_per_camera, "rows": rows}
+
+
+def table(result: dict) -> str:
+    """The probe as markdown: one row per schedule, the RMS change per prefix mode and the LM's share."""
+    lines = ["| schedule | tokens per camera | merged prefix (as run) | encoder only (unmerged before the LM) | "
+             "LM only (clean tokens averaged over the groups) | averaging only (those averages on the full grid) |",
+             "|---|---|---|---|---|---|"]
+    for r in result["rows"]:
+        rms = r["rms"]
+        lines.append(f"| {r['name']} | {r['tokens_per_camera']} | {rms['merged']:.3f} | {rms['unmerged']:.3f} | "
+                     f"{rms['averaged']:.3f} | {rms['pooled']:.3f} |")
+    lines += ["", f"RMS change of the normalised action chunk against the unmerged agent "
+              f"({result['baseline_tokens_per_camera']} tokens per camera), same flow noise, over "
+              f"{result['examples']} first-step observations; the unmerged chunk's own RMS is "
+              f"{result['baseline_rms']:.3f}."]
+    return "\n".join(lines) + "\n"
+
