@@ -81,6 +81,23 @@ def test_query_chunks_give_the_same_attention(chunk):
     np.testing.assert_allclose(gemma.attend(q, k, v, mask, chunk), gemma.attend(q, k, v, mask), rtol=1e-6, atol=1e-6)
 
 
+@pytest.mark.parametrize("chunk", [None, 3])
+def test_a_key_biased_by_log_k_attends_as_k_copies_of_it(chunk):
+    """Proportional attention: one key with bias log(k) gives the softmax of k equal copies of that key."""
+    keys = jax.random.split(jax.random.key(1), 3)
+    q = jax.random.normal(keys[0], (2, 5, 1, 2, 8))
+    k, v = jax.random.normal(keys[1], (2, 2, 6, 1, 8))
+    copies = np.array([1, 3, 1, 2, 1, 4])  # key j stands for copies[j] equal ones
+    expanded = [np.repeat(np.asarray(a), copies, axis=1) for a in (k, v)]
+    mask = jnp.ones((2, 5, 6), bool)
+    bias = jnp.broadcast_to(jnp.log(jnp.asarray(copies, jnp.float32)), (2, 6))
+    np.testing.assert_allclose(gemma.attend(q, k, v, mask, chunk, key_bias=bias),
+                               gemma.attend(q, *expanded, jnp.ones((2, 5, int(copies.sum())), bool), chunk),
+                               rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(gemma.attend(q, k, v, mask, chunk, key_bias=jnp.zeros((2, 6))),
+                               gemma.attend(q, k, v, mask, chunk), rtol=0, atol=0)
+
+
 def test_adarms_condition_is_required_where_configured():
     module = gemma.Module((LM, EXPERT), adarms=(False, True), vocab_size=100)
     params = module.init(jax.random.key(0), method="init_all")["params"]

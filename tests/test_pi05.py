@@ -269,6 +269,31 @@ def test_diagnostic_prefixes_split_merging_into_the_encoders_and_the_lms_part(fi
         dataclasses.replace(config, prefix="tokens")
 
 
+def test_size_bias_is_proportional_attention_in_the_language_model(fixture, merging):
+    """Without merging it changes nothing (log 1 = 0); with merging it weighs each image token by its patches,
+    in the prefix pass and where the action expert reads the cached prefix, for sampling and the loss alike."""
+    data, config, params, obs = fixture
+    plain = pi05.Pi05(dataclasses.replace(config, size_bias=True))
+    np.testing.assert_allclose(plain.sample_actions(params, jax.random.key(0), obs, noise=data["sample/noise"]),
+                               data["sample/actions"], atol=1e-4, rtol=0)
+    biased = pi05.Pi05(dataclasses.replace(merging.config, size_bias=True))
+    kv, mask, bias = biased.prefill(params, obs)
+    n = merging.config.tokens_per_camera
+    assert bias.shape == mask.shape == (2, 3 * n + 16) and np.all(np.asarray(bias)[:, 3 * n:] == 0)
+    assert np.exp(np.asarray(bias)[:, :n]).sum(axis=1) == pytest.approx([256, 256])  # a camera's patches
+    assert merging.prefill(params, obs)[2] is None
+    a = merging.sample_actions(params, jax.random.key(0), obs, noise=data["sample/noise"])
+    b = biased.sample_actions(params, jax.random.key(0), obs, noise=data["sample/noise"])
+    assert np.isfinite(b).all() and not np.allclose(a, b, atol=1e-4)
+    actions = jnp.asarray(data["sample/actions"])
+    loss = biased.compute_loss(params, jax.random.key(2), obs, actions, noise_samples=2)
+    assert loss.shape == (2, 10) and np.isfinite(loss).all()
+    assert not np.allclose(loss, merging.compute_loss(params, jax.random.key(2), obs, actions, noise_samples=2))
+    assert pi05.Pi05Config.from_dict(json.loads(json.dumps(biased.config.to_dict()))).size_bias is True
+    with pytest.raises(ValueError, match="size_bias must be a bool, got 1"):
+        dataclasses.replace(config, size_bias=1)
+
+
 def test_policy_flops_add_up(fixture, merging):
     _, config, _, _ = fixture
     base, merged = config.flops(num_steps=10), merging.config.flops(num_steps=10)

@@ -87,10 +87,11 @@ def train_command(args: argparse.Namespace) -> int:
 
 # -- evaluate ----------------------------------------------------------------------------------------------------
 def entries(agents: list[agent_lib.Agent], keeps: list[float], methods: list[str], ablation: bool,
-            merge_trained: list[agent_lib.Agent]) -> list[closed_loop.Entry]:
-    """What to evaluate: per agent (one per resolution) the baseline and each method keeping its `keep`;
-    the ablation's "+queues" stage (ST-Merge's config without its prior) at the highest resolution;
-    agents fine-tuned with merging under their own schedule."""
+            merge_trained: list[agent_lib.Agent], size_bias: bool = False) -> list[closed_loop.Entry]:
+    """What to evaluate: per agent (one per resolution) the baseline and each method keeping its `keep`
+    (and, with `size_bias`, each method again with proportional attention in the language model); the
+    ablation's "+queues" stage (ST-Merge's config without its prior) at the highest resolution; agents
+    fine-tuned with merging under their own schedule."""
     out = []
     top = max(a.resolution for a in agents)
     for agent, keep in zip(agents, keeps):
@@ -99,6 +100,9 @@ def entries(agents: list[agent_lib.Agent], keeps: list[float], methods: list[str
         for method in methods:
             schedule = merge_schedule(method, keep, base.policy.config)
             out.append(closed_loop.Entry(f"{method} {keep:.0%}", base.with_config(schedule=schedule), "no merging"))
+            if size_bias:
+                out.append(closed_loop.Entry(f"{method} {keep:.0%} + LM size bias",
+                                             base.with_config(schedule=schedule, size_bias=True), "no merging"))
         if ablation and agent.resolution == top:
             grid = base.policy.config.grid
             queues = dataclasses.replace(method_config("st-merge", grid), sigma=None, window=None)
@@ -141,7 +145,7 @@ def evaluate_command(args: argparse.Namespace) -> int:
     tasks = [t for t in scenes.covered_tasks() if t.suite in args.suites]
     if args.tasks:
         tasks = tasks[:args.tasks]
-    todo = entries(agents, keeps, args.methods, args.ablation, merge_trained)
+    todo = entries(agents, keeps, args.methods, args.ablation, merge_trained, args.size_bias)
     start = time.perf_counter()
     rows = closed_loop.evaluate(todo, tasks, args.episodes, args.replan, args.repeats, batch=args.batch,
                                 max_steps=args.max_steps, split=args.split, devices=args.devices)
@@ -249,6 +253,13 @@ def client_command(args: argparse.Namespace) -> int:
     return 0
 
 
+def task_arguments(p: argparse.ArgumentParser, episodes: int, what: str) -> None:
+    """--suites, --tasks and --episodes: which covered tasks, and how many episodes of each."""
+    p.add_argument("--suites", nargs="+", choices=scenes.COVERED_SUITES, default=["libero_spatial", "libero_object"])
+    p.add_argument("--tasks", type=positive_int, help="only the first N covered tasks of the suites")
+    p.add_argument("--episodes", type=positive_int, default=episodes, help=what)
+
+
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="stmerge-vla", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -288,10 +299,10 @@ def parser() -> argparse.ArgumentParser:
                         "(default: the ladder's, LADDERS)")
     e.add_argument("--methods", nargs="*", choices=METHODS, default=list(METHODS))
     e.add_argument("--ablation", action="store_true", help="add the ablation's +queues stage at the top resolution")
+    e.add_argument("--size-bias", action="store_true",
+                   help="add each method again with proportional attention in the language model (Pi05Config.size_bias)")
     e.add_argument("--merge-trained", nargs="*", default=[], help="agents fine-tuned with merging (own schedule)")
-    e.add_argument("--suites", nargs="+", choices=scenes.COVERED_SUITES, default=["libero_spatial", "libero_object"])
-    e.add_argument("--tasks", type=positive_int, help="only the first N covered tasks of the suites")
-    e.add_argument("--episodes", type=positive_int, default=20, help="episodes per task")
+    task_arguments(e, episodes=20, what="episodes per task")
     e.add_argument("--split", choices=sorted(SPLITS), default="validation",
                    help="seed range: validation (choose recipes and schedules on it) or test (measure a reported "
                         "table once, with what validation chose); default validation")
@@ -328,9 +339,7 @@ def parser() -> argparse.ArgumentParser:
     lc = sub.add_parser("curve", help="a training run's learning curve: closed-loop success of its snapshots")
     lc.add_argument("--run", dest="run_dir", required=True, type=pathlib.Path,
                     help="run directory trained with --snapshot-every")
-    lc.add_argument("--suites", nargs="+", choices=scenes.COVERED_SUITES, default=["libero_spatial", "libero_object"])
-    lc.add_argument("--tasks", type=positive_int, help="only the first N covered tasks of the suites")
-    lc.add_argument("--episodes", type=positive_int, default=5, help="episodes per task")
+    task_arguments(lc, episodes=5, what="episodes per task")
     lc.add_argument("--max-steps", type=positive_int, help="end episodes after this many steps")
     lc.add_argument("--replan", type=positive_int, default=REPLAN_STEPS)
     lc.add_argument("--out", default="results")
@@ -343,9 +352,7 @@ def parser() -> argparse.ArgumentParser:
     pr.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
     pr.add_argument("--keeps", type=keep_ratio, nargs="+", default=[0.5, 0.25, 0.1],
                     help="shares of each camera's tokens kept")
-    pr.add_argument("--suites", nargs="+", choices=scenes.COVERED_SUITES, default=["libero_spatial", "libero_object"])
-    pr.add_argument("--tasks", type=positive_int, help="only the first N covered tasks of the suites")
-    pr.add_argument("--episodes", type=positive_int, default=2, help="first-step observations per task")
+    task_arguments(pr, episodes=2, what="first-step observations per task")
     pr.add_argument("--out", default="results")
     pr.add_argument("--stem", default="probe")
     pr.add_argument("--readme", type=pathlib.Path, help="markdown page whose <stem> block to refresh")

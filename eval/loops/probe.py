@@ -7,7 +7,9 @@ chunk itself. Each schedule is scored with the prefixes of `Pi05Config.prefix`: 
 runs), "unmerged" (merged inside SigLIP, unmerged before the language model: the encoder's share),
 "averaged" (the clean encoder's tokens averaged over the same groups: the language model's share) and
 "pooled" (those averages broadcast back onto the grid: what the averaging itself loses, the sequence the
-language model reads left as it was trained on; "averaged" minus "pooled" is the shorter sequence's part). No
+language model reads left as it was trained on; "averaged" minus "pooled" is the shorter sequence's part).
+A fifth variant runs the method with proportional attention in the language model (`Pi05Config.size_bias`:
+each image token's key weighted by the patches it stands for), a training-free fix aimed at that part. No
 episode is run: the score is cheap, and a few closed-loop points check that it ranks schedules as success does.
 """
 
@@ -25,6 +27,10 @@ from stmerge_eval.sim.experts import episode_keys
 from stmerge_eval.sim.render import Renderer
 from stmerge_jax.models.pi05 import PREFIX_MODES
 from stmerge_jax.schedule import MergeSchedule
+
+# variant name -> the Pi05Config fields it sets beside the schedule
+VARIANTS = {**{mode: {"prefix": mode, "size_bias": False} for mode in PREFIX_MODES},
+            "size_bias": {"prefix": "merged", "size_bias": True}}
 
 
 def observations(agent: Agent, tasks: list[Task], episodes: int) -> list[tuple[object, jax.Array]]:
@@ -48,13 +54,14 @@ def observations(agent: Agent, tasks: list[Task], episodes: int) -> list[tuple[o
 
 def action_change(agent: Agent, schedules: dict[str, MergeSchedule], inputs: list[tuple[object, jax.Array]],
                   progress: bool = True) -> dict:
-    """RMS change of the normalised action chunk under each schedule and prefix mode, against the unmerged agent.
+    """RMS change of the normalised action chunk under each schedule and `VARIANTS` entry, against the unmerged
+    agent.
 
     Returns {"baseline_rms": RMS of the unmerged chunks, "rows": [{"name", "tokens_per_camera",
-    "gflops": {mode: ...}, "rms": {mode: ...}}]}."""
+    "gflops": {variant: ...}, "rms": {variant: ...}}]}."""
     if not schedules:
         raise ValueError("need at least one schedule")
-    base = agent.with_config(schedule=MergeSchedule(), prefix="merged")
+    base = agent.with_config(schedule=MergeSchedule(), prefix="merged", size_bias=False)
     rng = jax.random.key(0)
 
     def chunks(policy_agent):
@@ -63,15 +70,15 @@ def action_change(agent: Agent, schedules: dict[str, MergeSchedule], inputs: lis
 
     reference = chunks(base)
     rows = []
-    bar = tqdm(total=len(schedules) * len(PREFIX_MODES), desc="probe", unit="variant", disable=not progress)
+    bar = tqdm(total=len(schedules) * len(VARIANTS), desc="probe", unit="variant", disable=not progress)
     with bar:
         for name, schedule in schedules.items():
             row = {"name": name, "tokens_per_camera": agent.with_config(schedule=schedule).policy.config.tokens_per_camera,
                    "gflops": {}, "rms": {}}
-            for mode in PREFIX_MODES:
-                variant = agent.with_config(schedule=schedule, prefix=mode)
-                row["rms"][mode] = float(np.sqrt(np.mean((chunks(variant) - reference) ** 2)))
-                row["gflops"][mode] = variant.policy.config.flops(agent.num_steps)["total"] / 1e9
+            for label, fields in VARIANTS.items():
+                variant = agent.with_config(schedule=schedule, **fields)
+                row["rms"][label] = float(np.sqrt(np.mean((chunks(variant) - reference) ** 2)))
+                row["gflops"][label] = variant.policy.config.flops(agent.num_steps)["total"] / 1e9
                 bar.update()
             rows.append(row)
     return {"baseline_rms": float(np.sqrt(np.mean(reference ** 2))), "examples": int(len(reference)),
@@ -82,12 +89,12 @@ def action_change(agent: Agent, schedules: dict[str, MergeSchedule], inputs: lis
 def table(result: dict) -> str:
     """The probe as markdown: one row per schedule, the RMS change per prefix mode and the LM's share."""
     lines = ["| schedule | tokens per camera | merged prefix (as run) | encoder only (unmerged before the LM) | "
-             "LM only (clean tokens averaged over the groups) | averaging only (those averages on the full grid) |",
-             "|---|---|---|---|---|---|"]
+             "LM only (clean tokens averaged over the groups) | averaging only (those averages on the full grid) | "
+             "method + proportional attention in the LM |", "|---|---|---|---|---|---|---|"]
     for r in result["rows"]:
         rms = r["rms"]
         lines.append(f"| {r['name']} | {r['tokens_per_camera']} | {rms['merged']:.3f} | {rms['unmerged']:.3f} | "
-                     f"{rms['averaged']:.3f} | {rms['pooled']:.3f} |")
+                     f"{rms['averaged']:.3f} | {rms['pooled']:.3f} | {rms['size_bias']:.3f} |")
     lines += ["", f"RMS change of the normalised action chunk against the unmerged agent "
               f"({result['baseline_tokens_per_camera']} tokens per camera), same flow noise, over "
               f"{result['examples']} first-step observations; the unmerged chunk's own RMS is "

@@ -126,18 +126,24 @@ class _Einsum(nn.Module):
         return jnp.einsum(equation, x, self.param("w", self.init, self.shape).astype(x.dtype))
 
 
-def _attend_block(q, k, v, mask):
+def _attend_block(q, k, v, mask, key_bias=None):
     # Heads first, then (queries, head_dim): XLA's CPU matmuls and softmax are several times
     # faster in this layout than on the (B, T, K, G, H) one.
     q, k, v = q.transpose(0, 2, 3, 1, 4), k.transpose(0, 2, 1, 3), v.transpose(0, 2, 1, 3)
     logits = jnp.einsum("bkgth,bksh->bkgts", q, k, preferred_element_type=jnp.float32)
+    if key_bias is not None:
+        logits = logits + key_bias[:, None, None, None, :].astype(jnp.float32)
     logits = jnp.where(mask[:, None, None], logits, jnp.finfo(jnp.float32).min)
     probs = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
     return jnp.einsum("bkgts,bksh->bkgth", probs, v).transpose(0, 3, 1, 2, 4)
 
 
-def attend(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array, query_chunk: int | None = None) -> jax.Array:
+def attend(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array, query_chunk: int | None = None,
+           key_bias: jax.Array | None = None) -> jax.Array:
     """Masked softmax attention, q (B, T, K, G, H) over k, v (B, S, K, H); mask (B, T, S). Returns (B, T, K, G, H).
+
+    key_bias: (B, S) added to every query's logit of each key (None: nothing), e.g. log(size) of merged
+    tokens for proportional attention.
 
     Logits and softmax are float32. With query_chunk, the queries go through in blocks of
     that many (`lax.map`), so the logits never take more than (B, K, G, query_chunk, S):
@@ -146,7 +152,7 @@ def attend(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array, query_chun
     """
     length = q.shape[1]
     if query_chunk is None or length <= query_chunk:
-        return _attend_block(q, k, v, mask)
+        return _attend_block(q, k, v, mask, key_bias)
     blocks = -(-length // query_chunk)
     pad = blocks * query_chunk - length  # padded queries see nothing and are cut off again
     q = jnp.pad(q, ((0, 0), (0, pad), (0, 0), (0, 0), (0, 0)))
@@ -155,7 +161,7 @@ def attend(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array, query_chun
     def split(x):  # (B, blocks * chunk, ...) -> (blocks, B, chunk, ...)
         return jnp.moveaxis(x.reshape(x.shape[0], blocks, query_chunk, *x.shape[2:]), 1, 0)
 
-    out = jax.lax.map(lambda qm: _attend_block(qm[0], k, v, qm[1]), (split(q), split(mask)))
+    out = jax.lax.map(lambda qm: _attend_block(qm[0], k, v, qm[1], key_bias), (split(q), split(mask)))
     return jnp.moveaxis(out, 0, 1).reshape(q.shape)[:, :length]
 
 
@@ -166,8 +172,9 @@ class Attention(nn.Module):
     query_chunk: int | None = None
 
     @nn.compact
-    def __call__(self, xs, positions, mask, kv_cache):
-        """xs: per expert (B, L_i, D_i) or None; positions (B, L); mask (B, 1, L, S_cache + L).
+    def __call__(self, xs, positions, mask, kv_cache, key_bias=None):
+        """xs: per expert (B, L_i, D_i) or None; positions (B, L); mask (B, 1, L, S_cache + L);
+        key_bias (B, S_cache + L) or None (`attend`).
 
         Returns per expert (B, L_i, D_i) or None, and this layer's (K, V) over cache + new tokens.
         """
@@ -199,7 +206,9 @@ class Attention(nn.Module):
 
         b, length, heads, _ = q.shape
         q = q.reshape(b, length, kv_heads, heads // kv_heads, head_dim)  # query heads grouped by their kv head
-        encoded = attend(q, k, v, mask[:, 0], self.query_chunk).reshape(b, length, heads, head_dim)
+        if key_bias is not None and key_bias.shape != (q.shape[0], k.shape[1]):
+            raise ValueError(f"key_bias {key_bias.shape} does not fit {k.shape[1]} keys")
+        encoded = attend(q, k, v, mask[:, 0], self.query_chunk, key_bias).reshape(b, length, heads, head_dim)
 
         out, start = [], 0
         for i, (x, c) in enumerate(zip(xs, self.configs)):
@@ -241,12 +250,13 @@ class Block(nn.Module):
     query_chunk: int | None = None
 
     @nn.compact
-    def __call__(self, xs, kv_cache, positions, mask, adarms_cond):
+    def __call__(self, xs, kv_cache, positions, mask, adarms_cond, key_bias=None):
         normed, gates = [], []
         for i, (x, cond) in enumerate(zip(xs, adarms_cond)):
             y, gate = (None, None) if x is None else RMSNorm(name=_name("pre_attention_norm", i))(x, cond)
             normed.append(y), gates.append(gate)
-        attended, kv = Attention(self.configs, self.query_chunk, name="attn")(normed, positions, mask, kv_cache)
+        attended, kv = Attention(self.configs, self.query_chunk, name="attn")(normed, positions, mask, kv_cache,
+                                                                              key_bias)
         xs = [_residual(x, y, g) for x, y, g in zip(xs, attended, gates)]
 
         out = []
@@ -287,7 +297,7 @@ class Module(nn.Module):
         self.embedder = Embedder(self.vocab_size, first.width)
         block = nn.remat(Block, prevent_cse=False, policy=jax.checkpoint_policies.nothing_saveable)
         self.layers = nn.scan(block, variable_axes={"params": 0}, split_rngs={"params": True},
-                              in_axes=(0, nn.broadcast, nn.broadcast, nn.broadcast), length=first.depth)(
+                              in_axes=(0, nn.broadcast, nn.broadcast, nn.broadcast, nn.broadcast), length=first.depth)(
                                   self.configs, self.query_chunk)
         self.final_norms = [RMSNorm(name=_name("final_norm", i)) for i in range(len(self.configs))]
 
@@ -296,7 +306,7 @@ class Module(nn.Module):
         return self.embedder(tokens).astype(self.embed_dtype)
 
     def __call__(self, xs: Sequence[jax.Array | None], positions: jax.Array, mask: jax.Array,
-                 adarms_cond: Sequence[jax.Array | None] | None = None, kv_cache=None):
+                 adarms_cond: Sequence[jax.Array | None] | None = None, kv_cache=None, key_bias=None):
         """Run the experts whose tokens are given.
 
         Args:
@@ -305,6 +315,7 @@ class Module(nn.Module):
           mask: (B, L, S) bool, which of the S = cached + L keys each query sees.
           adarms_cond: per expert, (B, C) conditioning of its adaRMS norms or None.
           kv_cache: (K, V) from an earlier call, each (depth, B, S_cache, kv_heads, head_dim).
+          key_bias: (B, S) float added to the attention logits of each key (`attend`), or None.
 
         Returns:
           per expert its output tokens (after the final norm) or None, and the (K, V) cache
@@ -316,7 +327,7 @@ class Module(nn.Module):
             if flag != (cond is not None) and xs[i] is not None:
                 raise ValueError(f"expert {i} {'needs' if flag else 'takes no'} adarms_cond")
         xs = [None if x is None else jnp.asarray(x, self.embed_dtype) for x in xs]
-        xs, kv_cache = self.layers(xs, kv_cache, positions, jnp.asarray(mask)[:, None], list(adarms_cond))
+        xs, kv_cache = self.layers(xs, kv_cache, positions, jnp.asarray(mask)[:, None], list(adarms_cond), key_bias)
         return [None if x is None else norm(x, c)[0] for norm, x, c in zip(self.final_norms, xs, adarms_cond)], kv_cache
 
     def init_all(self):

@@ -124,6 +124,7 @@ class Pi05Config:
     masked_cameras: tuple[str, ...] = ()
     query_chunk: int | None = 2048
     prefix: str = "merged"
+    size_bias: bool = False
 
     def __post_init__(self):
         for name in ("action_dim", "action_horizon", "max_token_len", "vocab_size", "query_chunk"):
@@ -149,6 +150,8 @@ class Pi05Config:
             raise ValueError(f"schedule must be a MergeSchedule, got {type(self.schedule).__name__}")
         if self.prefix not in PREFIX_MODES:
             raise ValueError(f"prefix must be one of {PREFIX_MODES}, got {self.prefix!r}")
+        if not isinstance(self.size_bias, bool):
+            raise ValueError(f"size_bias must be a bool, got {self.size_bias!r}")
         if not isinstance(self.vision, (str, ViTSize)):
             raise ValueError(f"vision must be a SigLIP variant name or a ViTSize, got {self.vision!r}")
         lm, expert = self.lm, self.expert  # resolves and checks the variants
@@ -421,7 +424,7 @@ class Pi05:
 
         rng seeds the schedule's random anchors (needed only if a step draws them).
         """
-        return self._embed_prefix(params, self.check_observation(obs), self._merge_rng(rng), False)
+        return self._embed_prefix(params, self.check_observation(obs), self._merge_rng(rng), False)[:3]
 
     def _merge_rng(self, rng):
         if rng is None and any(s.config.random_anchor for s in self.config.schedule.steps):
@@ -431,7 +434,7 @@ class Pi05:
     @functools.partial(jax.jit, static_argnums=(0, 4))
     def _embed_prefix(self, params, obs, rng, train):
         c = self.config
-        tokens, masks = [], []
+        tokens, masks, biases = [], [], []
         if c.prefix_cameras:
             views = jnp.stack([obs.images[k] for k in c.prefix_cameras], axis=1)  # (B, C, H, W, 3)
             # train=True checkpoints SigLIP's layer activations for the backward pass (pi0.5 has no dropout)
@@ -442,12 +445,19 @@ class Pi05:
             tokens.append(image_tokens)
             n = c.tokens_per_camera
             masks += [jnp.repeat(obs.image_masks[k][:, None], n, axis=1) for k in c.prefix_cameras]
+            if c.size_bias:  # log(patches per token), the cameras' tokens in turn; 0 for the prompt's
+                sizes = out["merge_state"].size if c.prefix in ("merged", "averaged") else \
+                    jnp.ones((views.shape[0] * views.shape[1], n), jnp.float32)
+                biases.append(jnp.log(sizes).reshape(views.shape[0], -1))
         if obs.tokenized_prompt is not None:
             tokens.append(self.llm.apply({"params": params["PaliGemma"]["llm"]}, obs.tokenized_prompt, method="embed"))
             masks.append(obs.tokenized_prompt_mask)
         tokens = jnp.concatenate([t.astype(c.dtype) for t in tokens], axis=1)
         mask = jnp.concatenate(masks, axis=1)
-        return tokens, mask, jnp.zeros(mask.shape[1], bool)
+        bias = None
+        if biases:
+            bias = jnp.concatenate(biases + [jnp.zeros((mask.shape[0], mask.shape[1] - biases[0].shape[1]))], axis=1)
+        return tokens, mask, jnp.zeros(mask.shape[1], bool), bias
 
     def _diagnostic_prefix(self, params, views, merged, state, train):
         """The image tokens (B, C * n, D) of a diagnostic prefix (see `Pi05Config.prefix`)."""
@@ -495,9 +505,10 @@ class Pi05:
         time = jax.random.beta(time_rng, 1.5, 1, (samples * batch,)) * 0.999 + 0.001
         actions = jnp.tile(actions, (samples, 1, 1))
         x_t = time[:, None, None] * noise + (1 - time[:, None, None]) * actions
-        kv, mask = self._prefill(params, obs, merge_rng, train)
+        kv, mask, bias = self._prefill(params, obs, merge_rng, train)
         # the prefix cannot see the suffix, so its cache serves every pair as the joint pass would
-        cache = jax.tree.map(lambda a: jnp.concatenate([a] * samples, axis=1), kv), jnp.tile(mask, (samples, 1))
+        cache = (jax.tree.map(lambda a: jnp.concatenate([a] * samples, axis=1), kv), jnp.tile(mask, (samples, 1)),
+                 None if bias is None else jnp.tile(bias, (samples, 1)))
         v_t = self._velocity(params, cache, x_t, time)
         loss = jnp.mean(jnp.square(v_t - (noise - actions)), axis=-1)
         return jnp.mean(loss.reshape(samples, batch, -1), axis=0)
@@ -535,15 +546,15 @@ class Pi05:
         return jax.lax.fori_loop(0, num_steps, step, (noise, jnp.float32(1.0)))[0]
 
     def prefill(self, params, obs, rng=None):
-        """The prefix's (KV cache, input mask), computed once per observation."""
+        """The prefix's (KV cache, input mask, key bias or None), computed once per observation."""
         return self._prefill(params, self.check_observation(obs), self._merge_rng(rng), False)
 
     @functools.partial(jax.jit, static_argnums=(0, 4))
     def _prefill(self, params, obs, rng, train):
-        tokens, mask, ar = self._embed_prefix(params, obs, rng, train)
+        tokens, mask, ar, bias = self._embed_prefix(params, obs, rng, train)
         _, kv = self.llm.apply({"params": params["PaliGemma"]["llm"]}, [tokens, None], jnp.cumsum(mask, axis=1) - 1,
-                               make_attn_mask(mask, ar))
-        return kv, mask
+                               make_attn_mask(mask, ar), key_bias=bias)
+        return kv, mask, bias
 
     def velocity(self, params, cache, x_t, time):
         """The network's velocity (B, action_horizon, action_dim) at noisy actions x_t and times (B,)."""
@@ -554,13 +565,14 @@ class Pi05:
 
     @functools.partial(jax.jit, static_argnums=0)
     def _velocity(self, params, cache, x_t, time):
-        kv, prefix_mask = cache
+        kv, prefix_mask, prefix_bias = cache
         suffix, cond = self._embed_suffix(params, x_t, time)
         batch, length = suffix.shape[:2]
         suffix_mask = jnp.ones((batch, length), bool)
         mask = jnp.concatenate([jnp.broadcast_to(prefix_mask[:, None, :], (batch, length, prefix_mask.shape[1])),
                                 make_attn_mask(suffix_mask, self._suffix_ar())], axis=-1)
         positions = jnp.sum(prefix_mask, axis=-1)[:, None] + jnp.cumsum(suffix_mask, axis=-1) - 1
+        bias = None if prefix_bias is None else jnp.concatenate([prefix_bias, jnp.zeros((batch, length))], axis=1)
         (_, out), _ = self.llm.apply({"params": params["PaliGemma"]["llm"]}, [None, suffix], positions, mask,
-                                     [None, cond], kv_cache=kv)
+                                     [None, cond], kv_cache=kv, key_bias=bias)
         return _linear(params["action_out_proj"], out)

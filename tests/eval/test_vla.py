@@ -208,17 +208,18 @@ def test_commands_train_evaluate_and_tables(data, tmp_path, capsys):
     start, end = markers("vla_libero")
     readme.write_text(f"intro\n{start}\nold\n{end}\n")
     assert vla.main(["evaluate", "--smoke", "--agents", str(run / "agent"), "--keeps", "0.25", "--ablation",
-                     "--merge-trained", str(merged / "agent"), "--out", str(tmp_path / "res"),
+                     "--size-bias", "--merge-trained", str(merged / "agent"), "--out", str(tmp_path / "res"),
                      "--readme", str(readme)]) == 0
     result = json.loads((tmp_path / "res" / "vla_smoke.json").read_text())
     names = [r["name"] for r in result["rows"]]
-    assert names == ["baseline", "tome 25%", "st-merge 25%", "+queues 25%", "st-merge 25% (fine-tuned with it)"]
+    assert names == ["baseline", "tome 25%", "tome 25% + LM size bias", "st-merge 25%", "st-merge 25% + LM size bias",
+                     "+queues 25%", "st-merge 25% (fine-tuned with it)"]
     for r in result["rows"]:
         s = r["suites"]["all"]
         assert s["episodes"] == 2 and 0 <= s["ci95"][0] <= s["rate"] <= s["ci95"][1] <= 1
         assert r["latency_ms"] > 0 and r["calls"] > 0 and r["invalid_actions"] == 0
         assert r["tasks"][TASK.name]["episodes"] == 2 and 0 <= r["clipped_share"] <= 1
-    assert [r["tokens_per_camera"] for r in result["rows"]] == [16, 4, 4, 4, 4]
+    assert [r["tokens_per_camera"] for r in result["rows"]] == [16, 4, 4, 4, 4, 4, 4]
     assert result["rows"][-1]["trained"] == "st-merge 25%"
     md = (tmp_path / "res" / "vla_smoke.md").read_text()
     record = results.ClosedLoopResults.from_dict(result)
@@ -301,7 +302,7 @@ def test_probe_scores_each_schedule_and_its_two_sides(tmp_path, capsys):
     result = json.loads((tmp_path / "p.json").read_text())
     (row,) = result["rows"]
     assert row["name"] == "st-merge 50%" and row["tokens_per_camera"] == 8 and result["examples"] == 2
-    assert set(row["rms"]) == {"merged", "unmerged", "averaged", "pooled"} and result["baseline_rms"] > 0.1
+    assert set(row["rms"]) == {"merged", "unmerged", "averaged", "pooled", "size_bias"} and result["baseline_rms"] > 0.1
     assert all(0 < v < 2 for v in row["rms"].values())
     assert row["gflops"]["merged"] < result["baseline_gflops"] < row["gflops"]["pooled"]
     assert "| st-merge 50% | 8 |" in (tmp_path / "p.md").read_text()
