@@ -72,7 +72,9 @@ class DataParallel:
         if self.devices == 1 and jax.process_count() == 1:
             return tree
         for leaf in jax.tree.leaves(tree):
-            self.check_batch(np.shape(leaf)[0] if np.ndim(leaf) else 0, "leading axis")
+            if not np.ndim(leaf):
+                raise ValueError("every leaf split over the devices needs a leading (batch) axis; got a scalar")
+            self.check_batch(np.shape(leaf)[0], "leading axis")
         return self._place(tree, NamedSharding(self.mesh, PartitionSpec("data")))
 
     @staticmethod

@@ -49,7 +49,8 @@ SCRIPT = FIT + textwrap.dedent("""
     assert jax.device_count() == 2, jax.devices()
     out = {devices: run(pathlib.Path(sys.argv[1]) / f"d{devices}", devices) for devices in (1, 2)}
     errors = []
-    for make in (lambda: DataParallel(3), lambda: DataParallel(2).check_batch(7), lambda: DataParallel(0)):
+    for make in (lambda: DataParallel(3), lambda: DataParallel(2).check_batch(7), lambda: DataParallel(0),
+                 lambda: DataParallel(2).split({"x": np.float32(1.0)})):
         try:
             make()
         except ValueError as e:
@@ -90,6 +91,7 @@ def test_training_over_two_devices_is_the_one_device_run(tmp_path):
     assert "devices must be an int in [1, 2]" in out["errors"][0] and "got 3" in out["errors"][0]
     assert "batch size 7 must be a multiple of the devices (2)" in out["errors"][1]
     assert "got 0" in out["errors"][2]
+    assert "needs a leading (batch) axis; got a scalar" in out["errors"][3]
 
 
 def test_training_over_two_processes_is_the_one_process_run(tmp_path):
