@@ -79,6 +79,9 @@ class DataParallel:
 
     @staticmethod
     def _place(tree, sharding: NamedSharding):
+        if jax.process_count() == 1:  # device to device, no copy through the host
+            return jax.device_put(tree, sharding)
+
         def one(leaf):
             value = np.asarray(leaf)
             return jax.make_array_from_callback(value.shape, sharding, lambda index: value[index])
