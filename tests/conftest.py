@@ -1,4 +1,5 @@
-"""Test set-up: XLA flags before jax is imported, deterministic hypothesis, compiled programs dropped per module."""
+"""Test set-up: XLA flags before jax is imported, a compilation cache for the run, deterministic hypothesis,
+compiled programs dropped per module."""
 
 # isort: off
 from stmerge_eval import runtime
@@ -7,10 +8,22 @@ runtime.configure()  # XLA's flag for MJX and headless OpenGL, before jax starts
 # isort: on
 
 import gc
+import os
+import shutil
+import tempfile
 
 import jax
 import pytest
 from hypothesis import HealthCheck, settings
+
+# One on-disk compilation cache for the whole run: most of the suite's time is XLA compiling the same smoke
+# programs (a scene's step, a policy's call) again in other tests, in the other xdist worker and in the
+# subprocesses the tests start (they inherit the variable). Made by the first process that loads this file (the
+# xdist controller, before it starts its workers) and removed by it at the end; a cache the caller named is kept.
+_OWN_CACHE = None
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    _OWN_CACHE = os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="stmerge-jax-test-cache-")
+jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
 
 settings.register_profile(
     "ci", max_examples=25, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow]
@@ -29,3 +42,8 @@ def _release_compiled_programs():
     yield
     jax.clear_caches()
     gc.collect()
+
+
+def pytest_unconfigure(config):
+    if _OWN_CACHE is not None:
+        shutil.rmtree(_OWN_CACHE, ignore_errors=True)

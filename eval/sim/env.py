@@ -159,16 +159,12 @@ class Env:
         return EnvState(data=data, target=qpos[:GANTRY], grip=jnp.array(-1.0, jnp.float32), t=jnp.zeros((), jnp.int32),
                         done=false, success=false, invalid_actions=jnp.zeros((), jnp.int32))
 
-    @functools.cached_property
-    def _reset(self):
-        return jax.jit(jax.vmap(self._reset_one))
-
     def reset(self, keys: jax.Array) -> EnvState:
         """keys: typed keys [B] (or raw uint32 [B, 2]) -> EnvState of B freshly placed scenes."""
         raw = not jax.dtypes.issubdtype(keys.dtype, jax.dtypes.prng_key)
         if keys.ndim != (2 if raw else 1) or keys.shape[0] < 1 or (raw and keys.shape[1] != 2):
             raise ValueError(f"keys must be [B] typed PRNG keys or [B, 2] raw keys, got {keys.dtype}{list(keys.shape)}")
-        return self._reset(keys)
+        return _reset_batch(self, keys)
 
     def reset_seed(self, seed: int, num_envs: int) -> EnvState:
         """B scenes placed from one integer seed (environment i from fold_in(seed, i))."""
@@ -193,10 +189,6 @@ class Env:
         return EnvState(data=data, target=target, grip=grip, t=t, done=success | (t >= self.max_steps),
                         success=success, invalid_actions=state.invalid_actions + (~valid).astype(jnp.int32))
 
-    @functools.cached_property
-    def _step(self):
-        return jax.jit(jax.vmap(self._step_one))
-
     def step(self, state: EnvState, actions: jax.Array) -> EnvState:
         """(EnvState of B, actions [B, 7]) -> EnvState after one 20 Hz control step (jitted, vmapped).
         Environments already done keep stepping physically; their t, success and done stay."""
@@ -204,7 +196,7 @@ class Env:
         if actions.shape != (batch, ACTION_DIM):
             raise ValueError(f"actions must have shape ({batch}, {ACTION_DIM}) for {batch} environments, "
                              f"got {tuple(actions.shape)}")
-        return self._step(state, actions)
+        return _step_batch(self, state, actions)
 
     # -- observations --------------------------------------------------------------------------
     def robot_state(self, state: EnvState) -> jax.Array:
@@ -259,6 +251,18 @@ class Policy:
     def __call__(self, carry, state: EnvState, keys: jax.Array):
         """-> (carry, actions [B, 7], labels [B, 7])."""
         raise NotImplementedError
+
+
+# The Env is static and equal for the same task: a new Env of a task compiles nothing again (an evaluation per
+# checkpoint, per test) until jax's caches are cleared.
+@functools.partial(jax.jit, static_argnums=0)
+def _reset_batch(env: Env, keys: jax.Array) -> EnvState:
+    return jax.vmap(env._reset_one)(keys)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _step_batch(env: Env, state: EnvState, actions: jax.Array) -> EnvState:
+    return jax.vmap(env._step_one)(state, actions)
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 2))
