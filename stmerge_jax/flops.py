@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 from stmerge_jax.schedule import MergeSchedule, Triple, keep_ratio_schedule, step_matches
 
@@ -148,26 +148,61 @@ def budget_schedule(size: ViTSize, grid: Triple, budget: float, config, layers) 
     return best
 
 
-def constant_r_schedule(size: ViTSize, grid: Triple, target_flops: float, config,
-                        cost: Callable[[MergeSchedule], float] | None = None) -> tuple[int, MergeSchedule]:
-    """ToMe's own schedule (its `model.r = r`): r in every layer, cut to half of a layer's tokens where it has
-    fewer than 2r (as ToMe's `bipartite_soft_matching` cuts it); the r whose FLOPs come closest to
-    `target_flops`: the encoder's (one example, as `vit_flops`), or `cost(schedule)`'s (e.g. a whole policy's).
-    Returns (r, the schedule with each layer's actual r)."""
+def constant_r_schedule(grid: Triple, layers: Sequence[int], target_flops: float, config,
+                        cost: Callable[[MergeSchedule], float]) -> tuple[int, MergeSchedule]:
+    """ToMe's own schedule (its `model.r = r`): r in each of `layers` (ToMe: every layer; a RoPE ViT: its
+    full-attention layers), cut to half of a layer's tokens where it has fewer than 2r (as ToMe's
+    `bipartite_soft_matching` cuts it); the r whose `cost(schedule)` comes closest to `target_flops`
+    (e.g. `vit_flops(...)["total"]` for the encoder, or a whole policy's). Returns (r, the schedule with each
+    layer's actual r)."""
     if isinstance(target_flops, bool) or not isinstance(target_flops, (int, float)) or not target_flops > 0:
         raise ValueError(f"target_flops must be a number > 0, got {target_flops!r}")
+    layers = list(layers)
+    if not layers or sorted(set(layers)) != layers or layers[0] < 0:
+        raise ValueError(f"layers must be distinct increasing layer indices >= 0, got {layers}")
     n = math.prod(grid)
     best = None
     for r in range(n // 2 + 1):
         removals, tokens = [], n
-        for _ in range(size.depth):
+        for _ in layers:
             removals.append(min(r, tokens // 2))
             tokens -= removals[-1]
-        schedule = MergeSchedule.uniform(config, range(size.depth), removals)
-        gap = abs((vit_flops(size, grid, schedule)["total"] if cost is None else cost(schedule)) - target_flops)
+        schedule = MergeSchedule.uniform(config, layers, removals)
+        gap = abs(cost(schedule) - target_flops)
         if best is None or gap < best[0]:
             best = (gap, r, schedule)
     return best[1], best[2]
+
+
+@dataclasses.dataclass(frozen=True)
+class DecoderSize:
+    """A decoder-only language model's sizes (grouped-query attention, gated MLP), as `decoder_layer_flops` reads
+    them."""
+
+    width: int
+    depth: int
+    num_heads: int
+    num_kv_heads: int
+    head_dim: int
+    mlp_dim: int
+
+
+QWEN25_7B_LLM = DecoderSize(width=3584, depth=28, num_heads=28, num_kv_heads=4, head_dim=128, mlp_dim=18944)
+
+
+def vlm_prefill_flops(encoder, llm, grid: Triple, per_unit: int, text_tokens: int,
+                      schedule: MergeSchedule | None = None) -> dict:
+    """FLOPs of one video through a Qwen2.5-VL-style model up to its first answer token: the RoPE ViT
+    (`rope_vit_flops`, merging under `schedule`) and the language model's pass over the tokens the patch
+    merger gives (one per remaining 2 x 2 group; all of them where single tokens were unmerged before it) and
+    `text_tokens`. encoder: `qwen_vit.Config`; llm: a `DecoderSize`. Returns "encoder", "llm", "total",
+    "visual_tokens"."""
+    vision = rope_vit_flops(encoder, grid, per_unit, schedule)
+    plan = (schedule or MergeSchedule()).plan(grid, encoder.depth)
+    visual = plan[-1][1] if plan and per_unit > 1 else math.prod(grid) * per_unit // encoder.merge_size**2
+    tokens = visual + text_tokens
+    lm = llm.depth * decoder_layer_flops([(llm, tokens)], tokens)
+    return {"encoder": vision["total"], "llm": lm, "total": vision["total"] + lm, "visual_tokens": visual}
 
 
 def decoder_layer_flops(experts, keys: int) -> float:

@@ -5,8 +5,17 @@ import jax.numpy as jnp
 import pytest
 
 import stmerge_jax as sm
-from stmerge_jax.flops import ViTSize, budget_schedule, constant_r_schedule, vit_flops
-from stmerge_jax.models import siglip
+from stmerge_jax.flops import (
+    QWEN25_7B_LLM,
+    ViTSize,
+    budget_schedule,
+    constant_r_schedule,
+    decoder_layer_flops,
+    rope_vit_flops,
+    vit_flops,
+    vlm_prefill_flops,
+)
+from stmerge_jax.models import qwen_vit, siglip
 from stmerge_jax.schedule import MergeSchedule, keep_ratio_schedule
 
 
@@ -90,12 +99,36 @@ def _cut(r, tokens=256, depth=6):
 def test_tomes_own_schedule_matches_a_flops_target():
     size = ViTSize(width=64, depth=6, mlp_dim=128, num_heads=4, patch=(14, 14))
     grid = (1, 16, 16)
+    def cost(schedule):
+        return vit_flops(size, grid, schedule)["total"]
+
     for keep in (0.5, 0.1):
         target = vit_flops(size, grid, keep_ratio_schedule(grid, keep, sm.MergeConfig(sigma=1.0), [0, 1]))["total"]
-        r, own = constant_r_schedule(size, grid, target, sm.tome_config())
+        r, own = constant_r_schedule(grid, range(6), target, sm.tome_config(), cost)
         assert [(s.layer, s.r) for s in own.steps] == list(enumerate(_cut(r)))
         flops = [vit_flops(size, grid, sm.MergeSchedule.uniform(sm.tome_config(), range(6), _cut(q)))["total"]
                  for q in (r - 1, r, r + 1)]
         assert abs(flops[1] - target) <= min(abs(flops[0] - target), abs(flops[2] - target))
     with pytest.raises(ValueError, match="target_flops must be a number > 0"):
-        constant_r_schedule(size, grid, 0.0, sm.tome_config())
+        constant_r_schedule(grid, range(6), 0.0, sm.tome_config(), cost)
+    with pytest.raises(ValueError, match="layers must be distinct increasing"):
+        constant_r_schedule(grid, [3, 1], target, sm.tome_config(), cost)
+    r, own = constant_r_schedule(grid, [1, 4], target, sm.tome_config(), cost)  # only where the encoder may merge
+    assert [s.layer for s in own.steps] == [1, 4] and [s.r for s in own.steps] == _cut(r)[:2]
+
+
+def test_vlm_prefill_flops_counts_the_tokens_the_merger_gives():
+    encoder = qwen_vit.VARIANTS["7B"]
+    groups, _ = qwen_vit.unit_grid(encoder, (1, 16, 448, 448, 3), "group")  # 8 slices of 16 x 16 groups
+    tokens, _ = qwen_vit.unit_grid(encoder, (1, 16, 448, 448, 3), "token")
+    base = vlm_prefill_flops(encoder, QWEN25_7B_LLM, groups, 4, 64)
+    assert base["visual_tokens"] == 8 * 16 * 16
+    assert base["llm"] == QWEN25_7B_LLM.depth * decoder_layer_flops([(QWEN25_7B_LLM, 2048 + 64)], 2048 + 64)
+    assert base["encoder"] == rope_vit_flops(encoder, groups, 4)["total"]
+    merged = vlm_prefill_flops(encoder, QWEN25_7B_LLM, groups, 4, 64,
+                               keep_ratio_schedule(groups, 0.3, sm.MergeConfig(stride=(2, 2, 2)), [7]))
+    assert merged["visual_tokens"] == round(0.3 * 2048) and merged["total"] < 0.5 * base["total"]
+    single = vlm_prefill_flops(encoder, QWEN25_7B_LLM, tokens, 1, 64,
+                               keep_ratio_schedule(tokens, 0.3, sm.MergeConfig(stride=(2, 2, 2)), [7]))
+    assert single["visual_tokens"] == 2048 and single["llm"] == base["llm"]  # unmerged before the merger
+    assert single["encoder"] < base["encoder"]

@@ -56,12 +56,11 @@ def methods(size: ViTSize, grid, keeps, layers, cost=None) -> dict[str, MergeSch
     every layer, ToMe's `model.r`, cut to half a layer's tokens as ToMe cuts it) at the FLOPs of the ST-Merge row:
     the encoder's, or those of `cost(schedule)` (e.g. the whole policy's)."""
     out = {"baseline": MergeSchedule()}
+    cost = cost or (lambda schedule: vit_flops(size, grid, schedule)["total"])
     for keep in keeps:
         for method in METHODS:
             out[f"{method} {keep:.0%}"] = method_schedule(method, grid, keep, layers, depth=size.depth)
-        st_merge = out[f"st-merge {keep:.0%}"]
-        target = vit_flops(size, grid, st_merge)["total"] if cost is None else cost(st_merge)
-        r, own = constant_r_schedule(size, grid, target, tome_config(), cost)
+        r, own = constant_r_schedule(grid, range(size.depth), cost(out[f"st-merge {keep:.0%}"]), tome_config(), cost)
         out[f"tome, own schedule r={r} (FLOPs of st-merge {keep:.0%})"] = own
     return out
 

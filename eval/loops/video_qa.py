@@ -15,8 +15,16 @@ from stmerge_eval.policy.video_model import VideoModel, predict_fn
 from stmerge_eval.report.results import VideoResults, VideoRow
 from stmerge_eval.report.stats import paired_difference, wilson
 from stmerge_eval.report.timing import machine_info, time_interleaved
+from stmerge_jax.flops import constant_r_schedule, rope_vit_flops
 from stmerge_jax.models import qwen_vit
-from stmerge_jax.schedule import MergeConfig, MergeSchedule, ablation_configs, keep_ratio_schedule, method_schedule
+from stmerge_jax.schedule import (
+    MergeConfig,
+    MergeSchedule,
+    ablation_configs,
+    keep_ratio_schedule,
+    method_config,
+    method_schedule,
+)
 from stmerge_jax.tuner import mean_cosine
 
 
@@ -34,15 +42,26 @@ def variants(model: VideoModel, keep: float, layers: list[int], sigma: float, si
     rows = {"baseline": {"schedule": MergeSchedule(), "what": "Qwen2.5-VL-style encoder, no merging"}}
     tome = method_schedule("tome", groups, keep, layers, depth=model.encoder.depth,
                            mergeable=model.encoder.full_attention)
+    st_merge = on(stages["+poscorr"])
+
+    def encoder_flops(schedule):
+        return rope_vit_flops(model.encoder, groups, model.encoder.merge_size**2, schedule)["total"]
+
+    r, own = constant_r_schedule(groups, model.encoder.full_attention, encoder_flops(st_merge),
+                                 method_config("tome", groups), encoder_flops)
     rows.update({
         "ToMe (as published)": {"schedule": tome, "what": "bipartite split of the current sequence in layers "
                                                           f"{[step.layer for step in tome.steps]}"},
+        "ToMe, its own schedule": {"schedule": own, "what": f"ToMe's model.r = {r} in every full-attention layer, "
+                                                            "cut to half a layer's tokens "
+                                                            f"({', '.join(str(s.r) for s in own.steps)}), at "
+                                                            "ST-Merge's encoder FLOPs"},
         "ToMe's split on a fixed lattice": {"schedule": on(stages["tome-lattice"]),
                                             "what": "ToMe's alternation frozen into a (1, 1, 2) lattice, no prior"},
         "+ queue partitioning": {"schedule": on(stages["+queues"]), "what": "1 anchor + 7 candidate queues (2x2x2 cells)"},
         "+ spatio-temporal prior": {"schedule": on(stages["+prior"]),
                                     "what": f"Gaussian prior, sigma {sigma} groups, sigma_t {sigma_t} slices"},
-        "+ positional correction (ST-Merge)": {"schedule": on(stages["+poscorr"]),
+        "+ positional correction (ST-Merge)": {"schedule": st_merge,
                                                "what": "merged tokens' RoPE: renormalised mean of their sources'"},
         "ST-Merge, single-token units": {"schedule": on(stages["+poscorr"], tokens), "merge_unit": "token",
                                          "what": "patches merged one by one, unmerged before the 2x2 merger"},

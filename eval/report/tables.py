@@ -135,6 +135,7 @@ def video_table(result: VideoResults) -> str:
             "and answer decoder); ms/clip: median of "
             f"{result.repeats} batch-1 calls, the rows called in turn; vs baseline: paired difference on the same "
             "questions; fidelity: mean cosine similarity of the encoder's last layer to the baseline's (unmerged "
-            f"onto the grid). Evaluation took {result.seconds / 60:.0f} min; jax {machine['jax']} on "
+            "onto the grid); what each row does: its `what` in the results file. Evaluation took "
+            f"{result.seconds / 60:.0f} min; jax {machine['jax']} on "
             f"{machine['backend']} ({machine['cpu']}), {machine['date']}.\n")
     return "\n".join(lines) + "\n" + note

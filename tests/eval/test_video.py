@@ -111,9 +111,11 @@ def test_commands_make_train_evaluate_and_tables(demos, tmp_path):
                        str(tmp_path / "res"), "--readme", str(readme)]) == 0
     result = json.loads((tmp_path / "res" / "video_ablation.json").read_text())
     names = [r["name"] for r in result["rows"]]
-    assert names[0] == "baseline" and "+ positional correction (ST-Merge)" in names and len(names) == 9
+    assert names[0] == "baseline" and "+ positional correction (ST-Merge)" in names and len(names) == 10
     tome = next(r for r in result["rows"] if r["name"] == "ToMe (as published)")
     assert len(tome["schedule"]["steps"]) == 2 and tome["visual_tokens"] == round(0.3 * result["rows"][0]["visual_tokens"])
+    own = next(r for r in result["rows"] if r["name"] == "ToMe, its own schedule")  # r in every full-attention layer
+    assert [s["layer"] for s in own["schedule"]["steps"]] == [1, 3] and own["schedule"]["steps"][0]["r"] > 0
     for r in result["rows"]:
         assert 0 <= r["accuracy"] <= 1 and r["ms"] > 0 and r["gflops"] > 0 and set(r["per_question"]) == set(
             result["questions"])
@@ -127,6 +129,19 @@ def test_commands_make_train_evaluate_and_tables(demos, tmp_path):
     assert video.main(["tables", "--results", str(tmp_path / "res" / "video_ablation.json"), "--out",
                        str(tmp_path / "again")]) == 0
     assert (tmp_path / "again" / "video_ablation.md").read_text() == md
+
+
+def test_flops_at_the_papers_scale(tmp_path):
+    readme = tmp_path / "video.md"
+    start, end = markers("video_flops")
+    readme.write_text(f"{start}\n{end}\n")
+    assert video.main(["flops", "--keeps", "0.3", "--out", str(tmp_path), "--readme", str(readme)]) == 0
+    result = json.loads((tmp_path / "video_flops_7b.json").read_text())
+    rows = [r for r in result["rows"] if r["frames"] == 16 and r["side"] == 448]
+    assert [r["method"] for r in rows] == ["baseline", "st-merge 30%", "st-merge 30%, single-token units",
+                                           "keep at the paper's ratio"]
+    assert rows[0]["visual_tokens"] == 2048 and rows[1]["ratio"] < rows[2]["ratio"] < 1
+    assert 0.3 < rows[3]["keep"] < 1 and "55.07" in readme.read_text()
 
 
 def test_pruning_keeps_each_questions_most_attended_tokens():
