@@ -3,6 +3,7 @@
     stmerge-video make --demos data/demos32 --out data/videoqa       # clips and answers, train / test split
     stmerge-video train --data data/videoqa --out runs/videoqa --steps 3000
     stmerge-video evaluate --model runs/videoqa/model --readme docs/video.md
+    stmerge-video flops --out docs/results --readme docs/video.md      # Qwen2.5-VL-7B's FLOPs, by the model
 
 `make` draws clips of the demonstrations' episodes again at the encoder's resolution (`stmerge_eval.data.video_clips`);
 `train` fits the answer model (`stmerge_eval.policy.answer_model`: `qwen_vit.VARIANTS["cpu"]` and a 2-layer decoder)
@@ -10,7 +11,8 @@ without merging, resumably (`stmerge_eval.policy.train.fit`); `evaluate` answers
 the ablation switched on at inference (training-free) and writes accuracy with 95% intervals, the
 paired difference to the baseline, GFLOPs (XLA's count of the compiled call), batch-1 latency per clip
 (all rows timed in turn in one run) and the fidelity of the encoder's output to the unmerged one.
-`--smoke` runs each at a tiny size (CI).
+`flops` gives the FLOPs model's count for Qwen2.5-VL-7B on standard video inputs beside the paper's
+(`stmerge_eval.report.paper_scale`). `--smoke` runs each at a tiny size (CI).
 """
 
 from __future__ import annotations
@@ -36,8 +38,8 @@ from stmerge_eval.policy import train as train_lib
 from stmerge_eval.policy import video_model
 from stmerge_eval.policy.video_model import VideoModel, load_model
 from stmerge_eval.presets import VIDEO_SIZES, apply_smoke
-from stmerge_eval.report import plots
-from stmerge_eval.report.files import replace_block
+from stmerge_eval.report import paper_scale, plots
+from stmerge_eval.report.files import replace_block, write_results
 from stmerge_eval.report.results import VideoResults
 from stmerge_eval.report.tables import video_table
 from stmerge_jax.models import qwen_vit
@@ -132,6 +134,12 @@ def tables_command(args) -> int:
     return 0
 
 
+def flops_command(args) -> int:
+    result = paper_scale.table(keeps=args.keeps, text_tokens=args.text_tokens)
+    write_results(pathlib.Path(args.out), args.stem, result, paper_scale.markdown(result), args.readme, "video_flops")
+    return 0
+
+
 # -- command line ------------------------------------------------------------------------------------------------
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="stmerge-video", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -179,6 +187,14 @@ def parse_args(argv=None) -> argparse.Namespace:
     devices.add_arguments(e, hosts=False)
     e.add_argument("--smoke", action="store_true", help="three timed calls per row (CI)")
     e.set_defaults(run=evaluate_command)
+
+    f = sub.add_parser("flops", help="Qwen2.5-VL-7B's FLOPs on standard video inputs, by the FLOPs model")
+    f.add_argument("--keeps", type=merged_share, nargs="+", default=[0.5, 0.3], help="shares of visual tokens kept")
+    f.add_argument("--text-tokens", type=nonnegative_int, default=64, help="prompt tokens beside the video")
+    f.add_argument("--out", default="results")
+    f.add_argument("--stem", default="video_flops_7b")
+    f.add_argument("--readme", type=pathlib.Path, help="markdown page whose video_flops block to refresh")
+    f.set_defaults(run=flops_command)
 
     r = sub.add_parser("tables", help="the table and the plot again, from a results file")
     r.add_argument("--results", required=True)
