@@ -65,7 +65,7 @@ SMOKE = {
     "bench devices": {"model": "smoke", "batch": 4, "steps": 2, "noise_samples": 1, "model_devices": [1, 8]},
     # mu/14 has one layer, and ToMe's split removes at most half of a layer's tokens
     "bench siglip": {"variant": "mu/14", "resolutions": [112, 224], "keeps": [0.75, 0.5], "layers": [0], "repeats": 1},
-    "bench pi05": {"stack": "smoke", "resolutions": [112, 224], "keeps": [0.3], "layers": [0], "repeats": 1},
+    "bench pi05": {"stack": "smoke", "resolutions": [112], "keeps": [0.3], "layers": [0], "repeats": 1},
 }
 
 

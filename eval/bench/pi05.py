@@ -1,19 +1,21 @@
 """Benchmark: end-to-end pi0.5 `sample_actions` latency with ToMe and ST-Merge, 224 to 1024 px.
 
-In one process and one run, per resolution: the policy (three cameras, as pi0.5; 10 flow
-steps; batch 1; float32) without merging, and with ToMe and ST-Merge schedules that keep a
-share of each camera's tokens after SigLIP's first layers (`--keeps`, `--layers`). For each:
-milliseconds per `sample_actions`, speed-up over the baseline, the speed-up the FLOPs model
-predicts for this stack, measured / predicted, and the speed-up the model predicts for the
-full-size pi0.5 (So400m/14 + gemma_2b + gemma_300m, max_token_len 200) under the same schedule.
+In one process and one run, per resolution: the policy (three cameras as pi0.5, or two with the
+masked one left out as in LIBERO; 10 flow steps; batch 1) without merging, and with ToMe and ST-Merge
+schedules that keep a share of each camera's tokens after SigLIP's first layers (`--keeps`,
+`--layers`), and ToMe with its own constant-r schedule at ST-Merge's FLOPs. For each: milliseconds
+per `sample_actions`, speed-up over the baseline, the speed-up the FLOPs model predicts for this stack,
+measured / predicted, the measured latency shares of SigLIP, the prefix pass and the action expert,
+the process's peak memory, and the speed-up the FLOPs model predicts for the full-size pi0.5.
 
-A full-size pi0.5 does not fit this CPU's time, so the measured stack is scaled down
-(`--stack`); its baseline's cost shares (vision / prefix LM / action expert) are given from
-the FLOPs model and as measured latency (SigLIP alone, then + prefix pass, then + Euler
-steps), beside the full-size shares. Weights are freshly initialised: latency does not
-depend on them (fidelity of the schedules is checked by the evaluation, not here).
+`--stack full` times openpi's pi0.5 at its real size (So400m/14 + gemma_2b + gemma_300m, 13.4 GB of
+float32 parameters; a 224-px call takes about a minute on 2 cores, a 1024-px one much longer: run it in
+the background); `--stack cpu` a scaled-down stack whose token costs keep pi0.5's proportions. Weights
+are freshly initialised: latency does not depend on their values (fidelity of the schedules is checked
+by the evaluation, not here). The results file is rewritten after each resolution.
 
   stmerge-bench-pi05                        # scaled stack at 224, 512, 1024 px (~15 min)
+  stmerge-bench-pi05 --stack full --warmup 0 --readme docs/models.md   # the real size (hours)
   stmerge-bench-pi05 --resolutions 224 512 --keeps 0.3
   stmerge-bench-pi05 --smoke                # tiny, for CI
   stmerge-bench-pi05 --readme docs/models.md   # refresh the docs table
@@ -28,25 +30,28 @@ runtime.configure()  # an entry point: XLA's flag and headless OpenGL before jax
 # isort: on
 
 import dataclasses
+import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from stmerge_eval.arguments import positive_int
+from stmerge_eval.arguments import nonnegative_int, positive_int
 from stmerge_eval.bench.options import check_schedule_arguments, schedule_parser
 from stmerge_eval.bench.siglip import methods, views
 from stmerge_eval.presets import apply_smoke
 from stmerge_eval.report.files import write_results
-from stmerge_eval.report.timing import machine_info, time_call
+from stmerge_eval.report.timing import PeakRSS, machine_info, time_call
 from stmerge_jax.flops import ViTSize
 from stmerge_jax.models import gemma, pi05
 
-# Scaled-down pi0.5 stacks. "cpu": an 8-layer SigLIP of width 128 and gemma's 4-layer "cpu_lm" /
-# "cpu_expert" pair, so that an LM token costs about 4x a SigLIP token (pi0.5: 4.8x); pi0.5's LIBERO
-# action shape.
+# The stacks timed. "full": openpi's pi0.5 (So400m/14 + gemma_2b + gemma_300m, pi05_libero's action shape and
+# prompt length) at its real size, about 13.4 GB of float32 parameters. Scaled-down stacks: "cpu", an 8-layer
+# SigLIP of width 128 and gemma's 4-layer "cpu_lm" / "cpu_expert" pair, so that an LM token costs about 4x a
+# SigLIP token (pi0.5: 4.8x); "smoke", for CI.
 STACKS = {
+    "full": pi05.Pi05Config(action_dim=32, action_horizon=10, dtype="float32"),
     "cpu": pi05.Pi05Config(
         vision=ViTSize(128, 8, 512, 2, (14, 14)), paligemma_variant="cpu_lm", action_expert_variant="cpu_expert",
         action_dim=32, action_horizon=10, max_token_len=48, dtype="float32", vocab_size=1024),
@@ -57,17 +62,21 @@ STACKS = {
 }
 FULL = pi05.Pi05Config(action_horizon=10)  # openpi's pi05 sizes (pi05_libero's action horizon)
 SHARES = ("vision", "prefix", "action_expert")
+# The paper's measured pi0.5 speed-ups with ST-Merge (on a GPU, keeping 50 / 25 / 10% of SigLIP's tokens).
+PAPER = {224: (1.7, 0.5), 512: (3.1, 0.25), 1024: (8.3, 0.1)}
+MASKED_CAMERA = "right_wrist_0_rgb"  # LIBERO has no right wrist camera: openpi masks it
 
 
 def observation(config: pi05.Pi05Config, seed: int = 0) -> pi05.Observation:
-    """One example: tabletop views for every camera and a prompt of half max_token_len tokens."""
+    """One example: tabletop views for every camera (the masked ones' masks False) and a prompt of half
+    max_token_len tokens."""
     res = config.resolution[0]
     images = views(res, len(config.cameras))[0]
     length = config.max_token_len
     prompt = np.random.default_rng(seed).integers(0, config.vocab_size, (1, length), dtype=np.int32)
     return pi05.Observation(
         images={k: jnp.asarray(images[i][None]) for i, k in enumerate(config.cameras)},
-        image_masks={k: jnp.ones((1,), bool) for k in config.cameras},
+        image_masks={k: jnp.full((1,), k not in config.masked_cameras) for k in config.cameras},
         state=jnp.zeros((1, config.action_dim), jnp.float32),
         tokenized_prompt=jnp.asarray(prompt), tokenized_prompt_mask=jnp.asarray(np.arange(length) < length // 2)[None])
 
@@ -76,49 +85,74 @@ def shares(flops: dict) -> dict[str, float]:
     return {k: flops[k] / flops["total"] for k in SHARES}
 
 
-def measured_shares(policy, params, obs, repeats: int) -> dict[str, float]:
-    """Latency shares of the baseline: SigLIP, + the prefix pass, + the Euler steps."""
+def compiled(fn, *args):
+    """fn jitted and compiled ahead of time for args (nothing runs), and the seconds it took."""
+    start = time.perf_counter()
+    out = jax.jit(fn).lower(*args).compile()
+    return out, time.perf_counter() - start
+
+
+def measure(policy: pi05.Pi05, params, obs, repeats: int, warmup: int, num_steps: int) -> dict:
+    """One row: `sample_actions` (batch 1) compiled ahead of time, then `warmup` untimed and `repeats` timed calls
+    (the median); the process's peak resident memory during them and XLA's planned bytes for the call; and the
+    latency of its stages: SigLIP with the prompt's embedding (`embed_prefix`), and one action-expert step on the
+    cached prefix (`velocity`, x num_steps), the prefix pass being the rest."""
     rng = jax.random.key(0)
-    encode = jax.jit(lambda p, o: policy.embed_prefix(p, o)[0])
-    prefill = jax.jit(lambda p, o: policy.prefill(p, o)[0])
-    sample = jax.jit(lambda p, o: policy.sample_actions(p, rng, o))
-    ms = [time_call(fn, params, obs, repeats=repeats) for fn in (encode, prefill, sample)]
-    return {"vision": ms[0] / ms[2], "prefix": (ms[1] - ms[0]) / ms[2], "action_expert": (ms[2] - ms[1]) / ms[2]}
+    sample, compile_s = compiled(lambda p, o: policy.sample_actions(p, rng, o, num_steps=num_steps), params, obs)
+    memory = sample.memory_analysis()
+    with PeakRSS() as rss:
+        ms = time_call(sample, params, obs, repeats=repeats, warmup=warmup)
+    encode, _ = compiled(lambda p, o: policy.embed_prefix(p, o)[0], params, obs)
+    encode_ms = time_call(encode, params, obs, repeats=repeats, warmup=warmup)
+    cache = policy.prefill(params, obs)
+    x_t = jnp.zeros((1, policy.config.action_horizon, policy.config.action_dim), jnp.float32)
+    step, _ = compiled(policy.velocity, params, cache, x_t, jnp.ones((1,), jnp.float32))
+    step_ms = time_call(step, params, cache, x_t, jnp.ones((1,), jnp.float32), repeats=repeats, warmup=warmup)
+    vision, action = encode_ms / ms, num_steps * step_ms / ms
+    return {"ms": ms, "compile_s": compile_s, "peak_rss_gb": rss.peak / 2**30,
+            "xla_temp_gb": memory.temp_size_in_bytes / 2**30 if memory is not None else None,
+            "measured_shares": {"vision": vision, "prefix": 1.0 - vision - action, "action_expert": action}}
 
 
-def run(stack: str, resolutions, keeps, layers, repeats: int, num_steps: int) -> dict:
-    base_config = STACKS[stack]
+def run(stack: str, resolutions, keeps, layers, repeats: int, num_steps: int, warmup: int = 1,
+        dtype: str | None = None, drop_masked: bool = False, on_resolution=None) -> dict:
+    """Every schedule of `methods` at each resolution, timed in one process; `on_resolution(result)` after each
+    resolution with the rows so far (a long run leaves what it measured)."""
+    base_config = dataclasses.replace(STACKS[stack], dtype=dtype or STACKS[stack].dtype,
+                                      masked_cameras=(MASKED_CAMERA,) if drop_masked else ())
     params = pi05.Pi05(base_config).init(jax.random.key(0))  # the tree is the same at every resolution
-    rows, stack_shares = [], {}
+    result = {"stack": stack, "config": _describe(base_config), "dtype": base_config.dtype,
+              "cameras": list(base_config.prefix_cameras), "layers": list(layers), "repeats": repeats,
+              "warmup": warmup, "num_steps": num_steps, "shares": {}, "paper": PAPER, "machine": machine_info(),
+              "rows": []}
+    start = time.perf_counter()
     for res in tqdm(resolutions, desc="bench_pi05", unit="res"):
         config = dataclasses.replace(base_config, resolution=(res, res))
-        full = dataclasses.replace(FULL, resolution=(res, res))
+        full = dataclasses.replace(FULL, resolution=(res, res), masked_cameras=base_config.masked_cameras)
         obs = observation(config)
         schedules = methods(config.vision_size, config.grid, keeps, layers,  # ToMe's own schedule at equal policy FLOPs
                             lambda s, c=config: dataclasses.replace(c, schedule=s).flops(num_steps)["total"])
-        base_policy = pi05.Pi05(config)
-        stack_shares[res] = {"flops": shares(config.flops(num_steps)), "full_flops": shares(full.flops(num_steps)),
-                             "measured": measured_shares(base_policy, params, obs, repeats)}
+        result["shares"][res] = {"flops": shares(config.flops(num_steps)), "full_flops": shares(full.flops(num_steps))}
         base = None
         for name, schedule in tqdm(schedules.items(), desc=f"{res}px", unit="method", leave=False):
             policy = pi05.Pi05(dataclasses.replace(config, schedule=schedule))
-            sample = jax.jit(lambda p, o, policy=policy: policy.sample_actions(p, jax.random.key(0), o,
-                                                                               num_steps=num_steps))
-            ms = time_call(sample, params, obs, repeats=repeats)
+            timed = measure(policy, params, obs, repeats, warmup, num_steps)
             flops = policy.config.flops(num_steps)
             full_flops = dataclasses.replace(full, schedule=schedule).flops(num_steps)
-            base = base or {"ms": ms, "flops": flops["total"], "full": full_flops["total"]}
-            rows.append({
+            base = base or {"ms": timed["ms"], "flops": flops["total"], "full": full_flops["total"]}
+            result["rows"].append({
                 "resolution": res, "method": name, "tokens_per_camera": flops["tokens_per_camera"],
-                "prefix_tokens": flops["prefix_tokens"], "ms": ms, "speedup": base["ms"] / ms,
+                "prefix_tokens": flops["prefix_tokens"], **timed, "speedup": base["ms"] / timed["ms"],
                 "predicted_speedup": base["flops"] / flops["total"],
-                "measured_over_predicted": (base["ms"] / ms) / (base["flops"] / flops["total"]),
-                "gflops": flops["total"] / 1e9, "full_predicted_speedup": base["full"] / full_flops["total"],
-                "full_tflops": full_flops["total"] / 1e12,
+                "measured_over_predicted": (base["ms"] / timed["ms"]) / (base["flops"] / flops["total"]),
+                "gflops": flops["total"] / 1e9, "flops_shares": shares(flops),
+                "full_predicted_speedup": base["full"] / full_flops["total"], "full_tflops": full_flops["total"] / 1e12,
                 "schedule": [(s.layer, s.r, s.config.stride) for s in schedule.steps],
             })
-    return {"stack": stack, "config": _describe(base_config), "layers": list(layers), "repeats": repeats,
-            "num_steps": num_steps, "shares": stack_shares, "machine": machine_info(), "rows": rows}
+        result["seconds"] = time.perf_counter() - start
+        if on_resolution is not None:
+            on_resolution(result)
+    return result
 
 
 def _describe(config: pi05.Pi05Config) -> str:
@@ -131,37 +165,56 @@ def _describe(config: pi05.Pi05Config) -> str:
 
 def markdown(result: dict) -> str:
     lines = ["| px | method | tokens/camera | prefix tokens | ms | speed-up | predicted (FLOPs) | measured/predicted "
-             "| full pi0.5 predicted |", "|---|---|---|---|---|---|---|---|---|"]
+             "| vision / prefix / action expert, measured | peak RSS GB | full pi0.5 predicted | paper (measured) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in result["rows"]:
+        paper = PAPER.get(r["resolution"])
+        paper = f"{paper[0]}x at keep {paper[1]:.0%}" if paper and r["method"] == "baseline" else ""
+        split = " / ".join(f"{r['measured_shares'][k]:.0%}" for k in SHARES)
         lines.append(f"| {r['resolution']} | {r['method']} | {r['tokens_per_camera']} | {r['prefix_tokens']} | "
                      f"{r['ms']:.0f} | {r['speedup']:.2f}x | {r['predicted_speedup']:.2f}x | "
-                     f"{r['measured_over_predicted']:.2f} | {r['full_predicted_speedup']:.2f}x |")
-    lines += ["", "Baseline cost shares, vision / prefix LM / action expert:", "",
-              "| px | scaled stack, FLOPs | scaled stack, measured latency | full pi0.5, FLOPs |", "|---|---|---|---|"]
+                     f"{r['measured_over_predicted']:.2f} | {split} | {r['peak_rss_gb']:.1f} | "
+                     f"{r['full_predicted_speedup']:.2f}x | {paper} |")
+    lines += ["", "Baseline cost shares by the FLOPs model, vision / prefix LM / action expert:", "",
+              "| px | this stack | full pi0.5 |", "|---|---|---|"]
     for res, s in result["shares"].items():
-        cells = [" / ".join(f"{s[kind][k]:.0%}" for k in SHARES) for kind in ("flops", "measured", "full_flops")]
+        cells = [" / ".join(f"{s[kind][k]:.0%}" for k in SHARES) for kind in ("flops", "full_flops")]
         lines.append(f"| {res} | " + " | ".join(cells) + " |")
     m = result["machine"]
-    lines += ["", f"Scaled stack `{result['stack']}`: {result['config']}. `sample_actions` with "
-              f"{result['num_steps']} flow steps, batch 1, float32; merges in SigLIP layers {result['layers']}; "
-              f"median of {result['repeats']} calls after one compile call; jax {m['jax']} on {m['backend']} "
-              f"({m['cpu']}), {m['date']}. Full pi0.5: So400m/14 + gemma_2b + gemma_300m, prompt 200 tokens, FLOPs "
-              "model only."]
+    lines += ["", f"Stack `{result['stack']}`: {result['config']}. `sample_actions` with {result['num_steps']} flow "
+              f"steps, batch 1, {result['dtype']}, cameras {', '.join(result['cameras'])}; merges in SigLIP layers "
+              f"{result['layers']}; compiled ahead of time, then {result['warmup']} untimed and {result['repeats']} "
+              "timed calls (the median); measured shares: `embed_prefix` (SigLIP) and one action-expert step x "
+              "the flow steps, timed alone, the prefix pass the rest; peak RSS: the process's while the row ran; "
+              f"random weights (latency does not depend on their values). jax {m['jax']} on {m['backend']} "
+              f"({m['cpu']}), {m['date']}; {result.get('seconds', 0) / 60:.0f} min. Full pi0.5: So400m/14 + "
+              "gemma_2b + gemma_300m, prompt 200 tokens; the paper's speed-ups were measured on a GPU."]
     return "\n".join(lines) + "\n"
 
 
 def main(argv=None) -> None:
     parser = schedule_parser("stmerge-bench-pi05", __doc__, keeps=[0.3, 0.1])
-    parser.add_argument("--stack", default="cpu", choices=sorted(STACKS), help="scaled-down stack (default cpu)")
+    parser.add_argument("--stack", default="cpu", choices=sorted(STACKS), help="stack to time (default cpu)")
     parser.add_argument("--num-steps", type=positive_int, default=10, help="flow-matching Euler steps (pi0.5: 10)")
+    parser.add_argument("--dtype", choices=("float32", "bfloat16"), help="activations' dtype (default: the stack's)")
+    parser.add_argument("--drop-masked", action="store_true",
+                        help=f"2 cameras: {MASKED_CAMERA} masked and left out of the prefix (LIBERO's case)")
+    parser.add_argument("--warmup", type=nonnegative_int, default=1, help="untimed calls after compiling, per row")
+    parser.add_argument("--stem", help="results file name (default: bench_pi05 for the cpu stack, else "
+                                       "bench_pi05_<stack>)")
     args = parser.parse_args(argv)
     if args.smoke:
         apply_smoke(args, "bench pi05")
     size = STACKS[args.stack].vision_size
     check_schedule_arguments(args, size.depth, size.patch[0])
-    result = run(args.stack, args.resolutions, args.keeps, args.layers, args.repeats, args.num_steps)
-    stem = "bench_pi05_smoke" if args.smoke else "bench_pi05"
-    write_results(args.out, stem, result, markdown(result), args.readme, "bench_pi05")
+    block = "bench_pi05" if args.stack == "cpu" else f"bench_pi05_{args.stack}"  # the docs page's table
+    stem = args.stem or ("bench_pi05_smoke" if args.smoke else block)
+
+    def save(result):
+        write_results(args.out, stem, result, markdown(result), args.readme, block)
+
+    save(run(args.stack, args.resolutions, args.keeps, args.layers, args.repeats, args.num_steps, args.warmup,
+             args.dtype, args.drop_masked, on_resolution=save))
 
 
 if __name__ == "__main__":

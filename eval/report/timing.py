@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import os
 import platform
 import statistics
+import threading
 import time
 
 import jax
@@ -37,6 +39,36 @@ def time_interleaved(fns, repeats: int = 5) -> list[float]:
             jax.block_until_ready(fn())
             out.append((time.perf_counter() - start) * 1e3)
     return [statistics.median(t) for t in times]
+
+
+class PeakRSS:
+    """The process's largest resident memory (bytes) while the block runs, sampled every `every` seconds
+    (`peak` after the block). The kernel's own peak (ru_maxrss) covers the whole process, not one block."""
+
+    def __init__(self, every: float = 0.05):
+        self.every, self.peak = every, 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._sample, daemon=True)
+
+    @staticmethod
+    def resident() -> int:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+    def _sample(self):
+        while not self._stop.is_set():
+            self.peak = max(self.peak, self.resident())
+            self._stop.wait(self.every)
+
+    def __enter__(self):
+        self.peak = self.resident()
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+        self.peak = max(self.peak, self.resident())
 
 
 def machine_info() -> dict:

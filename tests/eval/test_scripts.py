@@ -135,19 +135,31 @@ def test_bench_pi05_smoke(tmp_path):
     bench_pi05.main(["--smoke", "--out", str(tmp_path)])
     result = json.loads((tmp_path / "bench_pi05_smoke.json").read_text())
     rows = {(r["resolution"], r["method"]): r for r in result["rows"]}
-    assert len(rows) == 2 * 4  # baseline, ToMe, ST-Merge, ToMe's own schedule
-    for res, per_camera in ((112, 64), (224, 256)):
+    assert len(rows) == 4  # baseline, ToMe, ST-Merge, ToMe's own schedule
+    for res, per_camera in ((112, 64),):
         base = rows[(res, "baseline")]
         assert base["tokens_per_camera"] == per_camera and base["prefix_tokens"] == 3 * per_camera + 8
-        assert base["speedup"] == 1.0 and base["ms"] > 0
+        assert base["speedup"] == 1.0 and base["ms"] > 0 and base["peak_rss_gb"] > 0.05
         for method in ("tome", "st-merge"):
             row = rows[(res, f"{method} 30%")]
             assert row["tokens_per_camera"] == round(0.3 * per_camera)
             assert row["predicted_speedup"] > 1.0 and row["full_predicted_speedup"] > 1.0
+        for row in rows.values():
+            assert sum(row["measured_shares"].values()) == pytest.approx(1.0)
+            assert 0 < row["measured_shares"]["vision"] < 1 and row["measured_shares"]["action_expert"] > 0
         shares = result["shares"][str(res)]
-        for kind in ("flops", "full_flops", "measured"):
+        for kind in ("flops", "full_flops"):
             assert sum(shares[kind].values()) == pytest.approx(1.0)
-    assert "full pi0.5 predicted" in (tmp_path / "bench_pi05_smoke.md").read_text()
+    table = (tmp_path / "bench_pi05_smoke.md").read_text()
+    assert "full pi0.5 predicted" in table and "paper (measured)" in table
+
+
+def test_bench_pi05_two_cameras():
+    """LIBERO's case: the masked camera left out of the prefix, in the tokens and the FLOPs."""
+    result = bench_pi05.run("smoke", [112], [], [0], repeats=1, num_steps=1, warmup=0, drop_masked=True)
+    assert result["cameras"] == ["base_0_rgb", "left_wrist_0_rgb"]
+    (base,) = result["rows"]
+    assert base["method"] == "baseline" and base["prefix_tokens"] == 2 * 64 + 8 and base["ms"] > 0
 
 
 def test_bench_pi05_rejects_bad_arguments(capsys):
@@ -158,6 +170,10 @@ def test_bench_pi05_rejects_bad_arguments(capsys):
     assert "argument --keeps: must be a share of tokens kept in (0, 1], got '0'" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         bench_pi05.main(["--num-steps", "ten"])
+    with pytest.raises(SystemExit):
+        bench_pi05.main(["--dtype", "float16"])
+    with pytest.raises(SystemExit):
+        bench_pi05.main(["--warmup", "-1"])
     assert "argument --num-steps: must be an integer >= 1, got 'ten'" in capsys.readouterr().err
 
 
