@@ -104,7 +104,8 @@ def measure(policy: pi05.Pi05, params, obs, repeats: int, warmup: int, num_steps
         ms = time_call(sample, params, obs, repeats=repeats, warmup=warmup)
     encode, _ = compiled(lambda p, o: policy.embed_prefix(p, o)[0], params, obs)
     encode_ms = time_call(encode, params, obs, repeats=repeats, warmup=warmup)
-    cache = policy.prefill(params, obs)
+    # a cache of the prefill's shapes, not its values (latency does not depend on them): no extra prefix pass
+    cache = jax.tree.map(lambda s: jnp.ones(s.shape, s.dtype), jax.eval_shape(policy.prefill, params, obs))
     x_t = jnp.zeros((1, policy.config.action_horizon, policy.config.action_dim), jnp.float32)
     step, _ = compiled(policy.velocity, params, cache, x_t, jnp.ones((1,), jnp.float32))
     step_ms = time_call(step, params, cache, x_t, jnp.ones((1,), jnp.float32), repeats=repeats, warmup=warmup)

@@ -131,7 +131,7 @@ def test_commands_make_train_evaluate_and_tables(demos, tmp_path):
     assert (tmp_path / "again" / "video_ablation.md").read_text() == md
 
 
-def test_flops_at_the_papers_scale(tmp_path):
+def test_flops_at_the_papers_scale(tmp_path, capsys):
     readme = tmp_path / "video.md"
     start, end = markers("video_flops")
     readme.write_text(f"{start}\n{end}\n")
@@ -142,6 +142,12 @@ def test_flops_at_the_papers_scale(tmp_path):
                                            "keep at the paper's ratio"]
     assert rows[0]["visual_tokens"] == 2048 and rows[1]["ratio"] < rows[2]["ratio"] < 1
     assert 0.3 < rows[3]["keep"] < 1 and "55.07" in readme.read_text()
+    with pytest.raises(SystemExit):
+        video.main(["flops", "--keeps", "1.5"])
+    with pytest.raises(SystemExit):
+        video.main(["flops", "--text-tokens", "-3"])
+    err = capsys.readouterr().err
+    assert "must be a share of tokens kept in (0, 1), got '1.5'" in err and "must be an integer >= 0, got '-3'" in err
 
 
 def test_pruning_keeps_each_questions_most_attended_tokens():
