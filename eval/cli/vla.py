@@ -3,6 +3,7 @@
     stmerge-vla train --data data/demos32 --out runs/base32                      # from scratch
     stmerge-vla train --data data/demos128 --init runs/base32/agent --out runs/ft128 --steps 600
     stmerge-vla train ... --method st-merge --keep 0.1                            # fine-tune with merging on
+    stmerge-vla train ... --every-budget 0.1 0.25 0.5                             # one policy for every budget
     stmerge-vla evaluate --agents runs/base32/agent runs/ft64/agent runs/ft128/agent --readme docs/closed_loop.md
     stmerge-vla tables --results results/vla.json --readme docs/closed_loop.md           # tables from a results file
     stmerge-vla tables --results results/vla32.json results/vla64.json ...       # runs split by resolution
@@ -30,7 +31,7 @@ import time
 
 from tqdm import tqdm
 
-from stmerge_eval.arguments import keep_ratio, nonnegative_int, positive_float, positive_int
+from stmerge_eval.arguments import keep_ratio, merged_share, nonnegative_int, positive_float, positive_int
 from stmerge_eval.cli import devices
 from stmerge_eval.data.dataset import Dataset, DatasetError
 from stmerge_eval.files import atomic_write
@@ -76,13 +77,24 @@ def train_command(args: argparse.Namespace) -> int:
                                     discrete_state=args.state_tokens)
     if args.method:
         agent = agent.with_config(schedule=merge_schedule(args.method, args.keep, agent.policy.config))
+    schedules = every_budget(agent, args.every_budget, args.every_budget_layers) if args.every_budget else ()
     print(f"training {args.out}: {len(data)} episodes at {res} px, {agent.policy.config.tokens_per_camera} tokens "
           "per camera, "
           f"{config.steps} steps of {config.batch_size}")
     train_lib.train(agent, data, config, args.out, init=os.path.normpath(args.init) if args.init else None,
-                    snapshot_every=args.snapshot_every, devices=args.devices)
+                    snapshot_every=args.snapshot_every, devices=args.devices, schedules=schedules)
     print(f"agent: {pathlib.Path(args.out) / 'agent'}; curve: {pathlib.Path(args.out) / 'loss.png'}")
     return 0
+
+
+def every_budget(agent: agent_lib.Agent, keeps, starts) -> list[MergeSchedule]:
+    """No merging, and each method keeping each share in the SigLIP layers (start, start + 1, ...) for each start."""
+    depth, span = agent.policy.config.vision_size.depth, len(MERGE_LAYERS)
+    if max(starts) + span > depth:
+        raise SystemExit(f"--every-budget-layers: merging in {span} layers from {max(starts)} needs more than the "
+                         f"agent's {depth} SigLIP layers (starts up to {depth - span})")
+    return [MergeSchedule()] + [merge_schedule(method, keep, agent.policy.config, range(start, start + span))
+                                for method in METHODS for keep in keeps for start in sorted(set(starts))]
 
 
 # -- evaluate ----------------------------------------------------------------------------------------------------
@@ -274,6 +286,12 @@ def parser() -> argparse.ArgumentParser:
                         "pi05_libero, and the default here, leave it out)")
     t.add_argument("--method", choices=METHODS, help="train with this merge method on (needs --keep)")
     t.add_argument("--keep", type=keep_ratio, help="share of each camera's tokens kept by --method")
+    t.add_argument("--every-budget", type=merged_share, nargs="+", metavar="KEEP",
+                   help="one set of weights for every budget: each batch trains unmerged, or with ToMe or ST-Merge "
+                        "keeping one of these shares, drawn at random (not with --method)")
+    t.add_argument("--every-budget-layers", type=nonnegative_int, nargs="+", default=[MERGE_LAYERS[0]], metavar="L",
+                   help=f"with --every-budget: the first of the {len(MERGE_LAYERS)} SigLIP layers each draw merges in, "
+                        "one of these (default %(default)s)")
     t.add_argument("--steps", type=positive_int, default=5000)
     t.add_argument("--batch-size", type=positive_int, default=32)
     t.add_argument("--lr", type=positive_float, default=3e-4, help="peak learning rate")
@@ -380,6 +398,8 @@ def main(argv=None) -> int:
 
     if args.command in ("train", "client") and (args.method is None) != (args.keep is None):
         p.error("--method and --keep go together")
+    if args.command == "train" and args.method and args.every_budget:
+        p.error("--every-budget draws its own schedules: not with --method")
     if args.command == "train":
         if args.smoke:
             args.model = args.model or (None if args.init else "smoke")

@@ -28,7 +28,7 @@ import json
 import os
 import pathlib
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -44,6 +44,7 @@ from stmerge_eval.parallel import DataParallel, is_main
 from stmerge_eval.policy.agent import STATE_DIM, Agent, Quantiles, load_agent, model_config
 from stmerge_eval.report import plots
 from stmerge_jax.models import pi05
+from stmerge_jax.schedule import MergeSchedule
 
 
 @dataclasses.dataclass(frozen=True)
@@ -158,18 +159,35 @@ def ema_decay(decay: float, step) -> jax.Array:
 
 
 class AgentLoss:
-    """openpi's flow-matching loss of an agent on dataset batches, with the camera shift augmentation."""
+    """openpi's flow-matching loss of an agent on dataset batches, with the camera shift augmentation.
 
-    def __init__(self, agent: Agent, config: TrainConfig):
+    schedules: with two or more, each batch is trained under one of them (the agent's weights under each merge
+    schedule, uniformly at random from the step's key): one set of weights for every budget. With none, the agent's
+    own schedule.
+    """
+
+    def __init__(self, agent: Agent, config: TrainConfig, schedules: Sequence[MergeSchedule] = ()):
+        schedules = tuple(schedules)
+        if len(schedules) == 1 or not all(isinstance(s, MergeSchedule) for s in schedules):
+            raise ValueError(f"schedules must be none, or two or more MergeSchedules, got {schedules!r}")
         self.agent, self.config = agent, config
         self.max_shift = round(config.shift * agent.resolution)
+        self.policies = tuple(agent.with_config(schedule=s).policy for s in schedules)
 
     def __call__(self, params, inputs, rng):
         obs, actions, weight = inputs
         shift_rng, loss_rng = jax.random.split(rng)
         obs = obs.replace(images=augment(shift_rng, obs.images, self.max_shift))
-        per_step = self.agent.policy.compute_loss(params, loss_rng, obs, actions, train=True,
-                                                  noise_samples=self.config.noise_samples)  # [B, H]
+
+        def loss_under(policy):
+            return lambda: policy.compute_loss(params, loss_rng, obs, actions, train=True,
+                                               noise_samples=self.config.noise_samples)  # [B, H]
+
+        if self.policies:  # the draw's key is apart from the others: without schedules, batches train as before
+            pick = jax.random.randint(jax.random.fold_in(rng, 1), (), 0, len(self.policies))
+            per_step = jax.lax.switch(pick, [loss_under(p) for p in self.policies])
+        else:
+            per_step = loss_under(self.agent.policy)()
         return jnp.sum(per_step * weight) / jnp.maximum(jnp.sum(weight), 1.0)
 
     def inputs(self, batch: dict) -> tuple[pi05.Observation, jax.Array, jax.Array]:
@@ -181,11 +199,15 @@ class AgentLoss:
         return obs, jnp.asarray(agent.model_actions(batch["actions"])), weight
 
 
-def describe(agent: Agent, config: TrainConfig, data: Dataset, init: str | None) -> dict:
+def describe(agent: Agent, config: TrainConfig, data: Dataset, init: str | None,
+             schedules: Sequence[MergeSchedule] = ()) -> dict:
     """What identifies a run: a rerun in the same directory must describe itself the same way."""
-    return {"train": dataclasses.asdict(config), "model": agent.policy.config.to_dict(), "agent": agent.meta(),
-            "data": {"root": os.path.normpath(data.root), "episodes": len(data),
-                     "resolution": data.resolution}, "init": init}
+    out = {"train": dataclasses.asdict(config), "model": agent.policy.config.to_dict(), "agent": agent.meta(),
+           "data": {"root": os.path.normpath(data.root), "episodes": len(data),
+                    "resolution": data.resolution}, "init": init}
+    if schedules:
+        out["random_schedules"] = [s.to_dict() for s in schedules]
+    return out
 
 
 def _check_run(workdir: pathlib.Path, description: dict) -> None:
@@ -216,12 +238,13 @@ def _metrics(path: pathlib.Path, upto: int | None) -> list[dict]:
 
 def train(agent: Agent, data: Dataset, config: TrainConfig, workdir: str | pathlib.Path, *, init: str | None = None,
           on_step: Callable[[int], None] | None = None, progress: bool = True,
-          snapshot_every: int | None = None, devices: int = 1) -> Agent:
+          snapshot_every: int | None = None, devices: int = 1, schedules: Sequence[MergeSchedule] = ()) -> Agent:
     """Train `agent` on `data` in `workdir` (resuming what is there) and return the finished agent.
 
     init: where the initial agent came from (recorded in run.json). on_step(step) is called after
     each step (tests use it to interrupt a run). snapshot_every: also write the agent of every that
-    many steps to `snapshots/<step>` (it changes nothing in the training).
+    many steps to `snapshots/<step>` (it changes nothing in the training). schedules: train each batch under one
+    of them, drawn at random (`AgentLoss`); the agent keeps its own schedule.
     """
     if snapshot_every is not None and (isinstance(snapshot_every, bool) or not isinstance(snapshot_every, int)
                                        or snapshot_every < 1):
@@ -235,10 +258,10 @@ def train(agent: Agent, data: Dataset, config: TrainConfig, workdir: str | pathl
     if data.resolution != agent.resolution:
         raise ValueError(f"the data's frames are {data.resolution} px but the agent sees {agent.resolution} px")
     final = workdir / "agent"
-    start_run(workdir, describe(agent, config, data, init))
+    loss = AgentLoss(agent, config, schedules)
+    start_run(workdir, describe(agent, config, data, init, schedules))
     if (final / "agent.json").exists():
         return load_agent(final)
-    loss = AgentLoss(agent, config)
 
     def snapshot(step: int, params) -> None:
         if snapshot_every and step % snapshot_every == 0 and is_main() and \

@@ -1,5 +1,6 @@
 """stmerge_eval.policy.agent, stmerge_eval.policy.train, stmerge_eval.loops.closed_loop and the stmerge_eval.cli.vla commands, on the smoke model and tiny data."""
 
+import dataclasses
 import json
 import pathlib
 import re
@@ -58,6 +59,43 @@ def _fixed_loss(agent, data):
     obs, actions, weight = train.AgentLoss(agent, CONFIG).inputs(next(data.batches(16, agent.horizon, seed=123)))
     per_step = agent.policy.compute_loss(agent.params, jax.random.key(7), obs, actions)
     return float(np.sum(per_step * weight) / np.sum(weight))
+
+
+def test_every_budget_trains_each_batch_under_one_drawn_schedule(data, tmp_path, capsys):
+    """--every-budget: each batch's loss is exactly one schedule's loss, the draw follows the step's key, and
+    the run records the schedules and ends with an unmerged agent."""
+    agent = _fresh(data)  # its SigLIP head starts at zero (openpi's init), so merging changes nothing until trained:
+    leaves, tree = jax.tree.flatten(agent.params)  # weights moved off it
+    keys = jax.random.split(jax.random.key(0), len(leaves))
+    agent = dataclasses.replace(agent, params=tree.unflatten(
+        [x + 0.05 * jax.random.normal(k, x.shape, x.dtype) for k, x in zip(keys, leaves)]))
+    schedules = vla.every_budget(agent, [0.5], [0])
+    names = [len(s.steps) and s.steps[0].config.bipartite for s in schedules]
+    assert len(schedules) == 3 and names == [0, True, False]  # unmerged, ToMe, ST-Merge
+    mixed = train.AgentLoss(agent, CONFIG, schedules)
+    inputs = mixed.inputs(next(data.batches(4, agent.horizon, seed=5)))
+    alone = [float(train.AgentLoss(agent.with_config(schedule=s), CONFIG)(agent.params, inputs, jax.random.key(3)))
+             for s in schedules]
+    assert len(set(alone)) == 3  # the schedules change the loss
+    drawn = [float(mixed(agent.params, inputs, jax.random.key(k))) for k in (3, 3)]
+    assert drawn[0] == drawn[1] and min(abs(drawn[0] - a) for a in alone) < 1e-6
+    picked = {int(jax.random.randint(jax.random.fold_in(jax.random.key(k), 1), (), 0, 3)) for k in range(12)}
+    assert picked == {0, 1, 2}  # twelve steps' keys draw every schedule
+    assert float(train.AgentLoss(agent, CONFIG)(agent.params, inputs, jax.random.key(3))) == alone[0]
+    with pytest.raises(ValueError, match="two or more MergeSchedules"):
+        train.AgentLoss(agent, CONFIG, schedules[:1])
+    run = tmp_path / "every"
+    assert vla.main(["train", "--smoke", "--data", str(data.root), "--out", str(run), "--every-budget", "0.5"]) == 0
+    described = json.loads((run / "run.json").read_text())
+    assert described["random_schedules"] == json.loads(json.dumps([s.to_dict() for s in schedules]))
+    assert agent_lib.load_agent(run / "agent").policy.config.schedule.steps == ()
+    with pytest.raises(SystemExit):
+        vla.main(["train", "--smoke", "--data", str(data.root), "--out", str(run), "--every-budget", "0.5",
+                  "--method", "tome", "--keep", "0.5"])
+    assert "--every-budget draws its own schedules: not with --method" in capsys.readouterr().err
+    with pytest.raises(SystemExit, match="--every-budget-layers"):
+        vla.main(["train", "--smoke", "--data", str(data.root), "--out", str(tmp_path / "x"), "--every-budget", "0.5",
+                  "--every-budget-layers", "1"])
 
 
 def test_training_lowers_the_loss_and_writes_its_run(data, tmp_path):
