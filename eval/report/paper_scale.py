@@ -10,9 +10,10 @@ from __future__ import annotations
 
 from stmerge_jax.flops import QWEN25_7B_LLM, vlm_prefill_flops
 from stmerge_jax.models import qwen_vit
-from stmerge_jax.schedule import MergeConfig, keep_ratio_schedule
+from stmerge_jax.schedule import ablation_configs, keep_ratio_schedule
 
 PAPER_TFLOPS = {"baseline": 55.07, "st-merge": 28.11}  # Qwen2.5-VL-7B, the paper's video table
+ST_MERGE = ablation_configs(stride=(2, 2, 2))["+poscorr"]  # the video table's ST-Merge (its sigma leaves FLOPs alone)
 INPUTS = ((16, 448), (32, 336), (32, 448), (64, 224), (64, 336))  # (frames, side in px)
 
 
@@ -22,7 +23,7 @@ def _ratio_keep(encoder, grid, layer, text_tokens, target: float) -> float:
     lo, hi = 0.01, 1.0
     for _ in range(30):
         mid = (lo + hi) / 2
-        schedule = keep_ratio_schedule(grid, mid, MergeConfig(stride=(2, 2, 2)), [layer])
+        schedule = keep_ratio_schedule(grid, mid, ST_MERGE, [layer])
         if vlm_prefill_flops(encoder, QWEN25_7B_LLM, grid, 4, text_tokens, schedule)["total"] / base < target:
             lo = mid
         else:
@@ -46,9 +47,9 @@ def table(keeps=(0.5, 0.3), text_tokens: int = 64, inputs=INPUTS) -> dict:
         variants = [("baseline", groups, 4, None)]
         for keep in keeps:
             variants.append((f"st-merge {keep:.0%}", groups, 4,
-                             keep_ratio_schedule(groups, keep, MergeConfig(stride=(2, 2, 2)), [layer])))
+                             keep_ratio_schedule(groups, keep, ST_MERGE, [layer])))
             variants.append((f"st-merge {keep:.0%}, single-token units", tokens, 1,
-                             keep_ratio_schedule(tokens, keep, MergeConfig(stride=(2, 2, 2)), [layer])))
+                             keep_ratio_schedule(tokens, keep, ST_MERGE, [layer])))
         for name, grid, per_unit, schedule in variants:
             f = vlm_prefill_flops(encoder, QWEN25_7B_LLM, grid, per_unit, text_tokens, schedule)
             rows.append({"frames": frames, "side": side, "method": name, "visual_tokens": f["visual_tokens"],
