@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import io
 import os
 import pathlib
 import shutil
 import tempfile
 from collections.abc import Callable
+
+import numpy as np
 
 
 def atomic_write(path: pathlib.Path, payload: bytes) -> None:
@@ -22,6 +25,13 @@ def atomic_write(path: pathlib.Path, payload: bytes) -> None:
     except BaseException:
         pathlib.Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
+    """The arrays as a compressed .npz file's bytes (for `atomic_write`)."""
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, **arrays)
+    return buffer.getvalue()
 
 
 def publish(final: pathlib.Path, save: Callable[[pathlib.Path], object]) -> None:

@@ -58,6 +58,7 @@ SMOKE = {
     "video make": {"size": "smoke", "test_seeds": 1, "clips_per_episode": 2},
     "video train": {"size": "smoke", "steps": 12, "batch_size": 4, "warmup": 2, "checkpoint_every": 6, "log_every": 2},
     "video evaluate": {"repeats": 3, "batch": 4},
+    "video sweep": {"grid": "smoke", "clips": 8, "batch": 4},
     "demos": {"tasks": ["0"], "episodes": 2, "resolution": 64, "batch": 2},
     "bench experts": {"episodes": 2, "batch": 2, "tasks": 1},
     "bench scenes": {"batches": [2], "resolutions": [64], "steps": 3, "tasks": 1},

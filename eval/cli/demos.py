@@ -10,6 +10,10 @@ two episodes at 64 px.
     stmerge-demos --rerender data/demos32 --resolution 128 --out data/demos128
 
 draws the same episodes again at another resolution from their recorded positions (no simulation).
+
+    stmerge-demos --suite libero_spatial --episodes 10 --first-seed 50 --resolution 32 --out data/demos32_val
+
+records each task's seeds 50..59: episodes no dataset of seeds 0..49 holds (a validation set).
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ runtime.configure()  # an entry point: XLA's flag and headless OpenGL before jax
 import argparse
 import sys
 
-from stmerge_eval.arguments import positive_int
+from stmerge_eval.arguments import nonnegative_int, positive_int
 from stmerge_eval.data import dataset, demos
 from stmerge_eval.presets import apply_smoke
 from stmerge_eval.sim import render, scenes
@@ -36,6 +40,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--suite", choices=scenes.COVERED_SUITES, default="libero_spatial")
     p.add_argument("--tasks", nargs="*", default=None, help="task names or indices in the suite (default: all covered)")
     p.add_argument("--episodes", type=positive_int, default=50, help="episodes per task")
+    p.add_argument("--first-seed", type=nonnegative_int, default=0,
+                   help="seed of each task's first episode (a validation set: seeds no other set has)")
     p.add_argument("--resolution", type=int, default=128, help="camera resolution in px")
     p.add_argument("--batch", type=positive_int, default=16, help="episodes simulated at once")
     p.add_argument("--noise", type=float, default=0.1, help="std of the expert's action noise")
@@ -62,7 +68,8 @@ def main(argv=None) -> int:
         added = demos.rerender(dataset.Dataset(args.rerender, successful_only=False), writer)
         print(f"dataset: {args.out} ({added} episodes added, {len(writer.meta['episodes'])} in all)")
         return 0
-    successes = demos.record(args.task_list, args.episodes, writer, args.batch, args.noise, desc=f"{args.suite} demos")
+    successes = demos.record(args.task_list, args.episodes, writer, args.batch, args.noise, desc=f"{args.suite} demos",
+                               first_seed=args.first_seed)
     for name, s in successes.items():
         print(f"{name}: {sum(s)}/{len(s)} successful")
     print(f"dataset: {args.out} ({len(writer.meta['episodes'])} episodes)")

@@ -1,6 +1,7 @@
 """Video QA with the RoPE ViT: clips from the demonstrations, training, and the paper's ablation table.
 
     stmerge-video make --demos data/demos32 --out data/videoqa       # clips and answers, train / test split
+    stmerge-video make --demos data/demos32 --validation-demos data/demos32_val --out data/videoqa  # + validation
     stmerge-video train --data data/videoqa --out runs/videoqa --steps 3000
     stmerge-video evaluate --model runs/videoqa/model --readme docs/video.md
     stmerge-video flops --out docs/results --readme docs/video.md      # Qwen2.5-VL-7B's FLOPs, by the model
@@ -33,7 +34,7 @@ from stmerge_eval.cli import devices
 from stmerge_eval.data import video_clips as video_data
 from stmerge_eval.data.dataset import Dataset, DatasetError
 from stmerge_eval.files import atomic_write
-from stmerge_eval.loops import video_qa
+from stmerge_eval.loops import video_qa, video_sweep
 from stmerge_eval.policy import train as train_lib
 from stmerge_eval.policy import video_model
 from stmerge_eval.policy.video_model import VideoModel, load_model
@@ -58,11 +59,20 @@ def make_command(args) -> int:
     manifest = out / "videoqa.json"
     if manifest.exists() and json.loads(manifest.read_text())["settings"] != settings:
         raise SystemExit(f"--out: {out} holds clips made with other settings; use a new folder")
-    for name, episodes, seed in (("train", train_eps, args.seed), ("test", test_eps, args.seed + 1)):
+    jobs = [("train", demos, train_eps, args.seed), ("test", demos, test_eps, args.seed + 1)]
+    if args.validation_demos:
+        try:
+            validation = Dataset(args.validation_demos)
+            video_data.check_disjoint(demos, validation)
+        except (DatasetError, ValueError) as e:
+            raise SystemExit(f"--validation-demos: {e}")
+        jobs.append(("validation", validation, list(range(len(validation.episodes))), args.seed + 2))
+    for name, source, episodes, seed in jobs:
         if manifest.exists() and name in json.loads(manifest.read_text())["splits"]:
             continue
-        split = video_data.make_split(demos, episodes, args.resolution, args.frames, args.clips_per_episode, seed)
-        video_data.write_split(out, name, split, settings)
+        split = video_data.make_split(source, episodes, args.resolution, args.frames, args.clips_per_episode, seed)
+        video_data.write_split(out, name, split, settings,
+                               str(pathlib.Path(args.validation_demos).resolve()) if name == "validation" else None)
         print(f"{name}: {len(split['video'])} clips from {len(episodes)} episodes")
     return 0
 
@@ -104,12 +114,39 @@ def evaluate_command(args) -> int:
     clips = test["video"][:args.clips] if args.clips else test["video"]
     truth = test["answers"][:len(clips)]
     layers = args.layers or [model.encoder.full_attention[0]]
+    _check_layers(model, layers)
+    result = video_qa.evaluate(model, clips, truth, args.keep, layers, args.sigma, args.sigma_t, args.batch, args.repeats,
+                               devices=args.devices, stride=args.stride, settings=args.settings_source)
+    write_outputs(result, pathlib.Path(args.out), args.stem, args.readme, args.plot)
+    return 0
+
+
+def _check_layers(model: VideoModel, layers) -> None:
     bad = [layer for layer in layers if layer not in model.encoder.full_attention]
     if bad:
         raise SystemExit(f"--layers {bad}: merging runs in the full-attention layers {list(model.encoder.full_attention)}")
-    result = video_qa.evaluate(model, clips, truth, args.keep, layers, args.sigma, args.sigma_t, args.batch, args.repeats,
-                               devices=args.devices)
-    write_outputs(result, pathlib.Path(args.out), args.stem, args.readme, args.plot)
+
+
+# -- sweep -------------------------------------------------------------------------------------------------------
+def sweep_command(args) -> int:
+    try:
+        model = load_model(args.model)
+    except ValueError as e:
+        raise SystemExit(f"--model: {e}")
+    try:
+        split = video_data.read_split(args.data, "validation")
+    except DatasetError as e:
+        raise SystemExit(f"--data: {e} (make it with `stmerge-video make --validation-demos`)")
+    if split["video"].shape[1:] != (model.frames, model.resolution, model.resolution, 3):
+        raise SystemExit(f"--data: validation clips are {split['video'].shape[1:]}, the model reads "
+                         f"{(model.frames, model.resolution, model.resolution, 3)}")
+    clips = split["video"][:args.clips] if args.clips else split["video"]
+    result = video_sweep.sweep(model, clips, split["answers"][:len(clips)], args.batch, pathlib.Path(args.work),
+                               args.max_keep, video_sweep.GRIDS[args.grid], devices=args.devices)
+    out = pathlib.Path(args.out)
+    write_results(out, args.stem, result, video_sweep.markdown(result), args.readme, "video_sweep")
+    plots.sweep_points(result, args.plot or out / f"{args.stem}.png",
+                       title="validation accuracy of each setting against the tokens kept")
     return 0
 
 
@@ -147,6 +184,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     m = sub.add_parser("make", help="clips and answers from a demonstration dataset")
     m.add_argument("--demos", required=True, help="dataset folder (stmerge_eval.data.demos)")
     m.add_argument("--out", required=True, help="video QA folder (created, or completed)")
+    m.add_argument("--validation-demos", help="dataset folder of other seeds whose episodes make the validation split "
+                                              "(stmerge-demos --first-seed), for `sweep`")
     m.add_argument("--size", choices=sorted(VIDEO_SIZES), default="cpu", help="the model size whose input the clips are")
     m.add_argument("--clips-per-episode", type=positive_int, default=6)
     m.add_argument("--test-seeds", type=positive_int, default=10, help="each task's highest seeds held out for testing")
@@ -172,11 +211,14 @@ def parse_args(argv=None) -> argparse.Namespace:
     e = sub.add_parser("evaluate", help="the ablation table on the held-out clips")
     e.add_argument("--model", required=True, help="model directory (train's <out>/model)")
     e.add_argument("--data", required=True)
-    e.add_argument("--keep", type=merged_share, default=0.3, help="share of the visual tokens kept")
+    e.add_argument("--settings", type=pathlib.Path,
+                   help="a sweep results file (`sweep`): its chosen keep, layers, sigma, sigma_t and stride")
+    e.add_argument("--keep", type=merged_share, help="share of the visual tokens kept (default 0.3)")
     e.add_argument("--layers", type=int, nargs="+", default=None,
                    help="encoder layers that merge (default: the first full-attention layer)")
-    e.add_argument("--sigma", type=positive_float, default=1.0, help="spatial prior scale in groups")
-    e.add_argument("--sigma-t", type=positive_float, default=1.0, help="temporal prior scale in slices")
+    e.add_argument("--sigma", type=positive_float, help="spatial prior scale in groups (default 1)")
+    e.add_argument("--sigma-t", type=positive_float, help="temporal prior scale in slices (default 1)")
+    e.add_argument("--stride", type=positive_int, nargs=3, help="ST-Merge's anchor stride t y x (default 2 2 2)")
     e.add_argument("--clips", type=nonnegative_int, default=0, help="only the first N test clips (0: all)")
     e.add_argument("--batch", type=positive_int, default=8)
     e.add_argument("--repeats", type=positive_int, default=20, help="timed batch-1 calls per row")
@@ -187,6 +229,22 @@ def parse_args(argv=None) -> argparse.Namespace:
     devices.add_arguments(e, hosts=False)
     e.add_argument("--smoke", action="store_true", help="three timed calls per row (CI)")
     e.set_defaults(run=evaluate_command)
+
+    w = sub.add_parser("sweep", help="choose ST-Merge's settings on the validation split")
+    w.add_argument("--model", required=True, help="model directory (train's <out>/model)")
+    w.add_argument("--data", required=True, help="video QA folder with a validation split")
+    w.add_argument("--max-keep", type=merged_share, default=0.3, help="the chosen setting keeps at most this share")
+    w.add_argument("--clips", type=nonnegative_int, default=0, help="only the first N validation clips (0: all)")
+    w.add_argument("--grid", choices=sorted(video_sweep.GRIDS), default="full", help="the values each stage tries")
+    w.add_argument("--batch", type=positive_int, default=8)
+    w.add_argument("--work", default="runs/video_sweep", help="folder of each scored setting's answers (resumes)")
+    w.add_argument("--out", default="results")
+    w.add_argument("--stem", default="video_sweep")
+    w.add_argument("--plot", type=pathlib.Path, help="where to save the picture (default <out>/<stem>.png)")
+    w.add_argument("--readme", type=pathlib.Path, help="markdown page whose video_sweep block to refresh")
+    devices.add_arguments(w, hosts=False)
+    w.add_argument("--smoke", action="store_true", help="the first 8 validation clips (CI)")
+    w.set_defaults(run=sweep_command)
 
     f = sub.add_parser("flops", help="Qwen2.5-VL-7B's FLOPs on standard video inputs, by the FLOPs model")
     f.add_argument("--keeps", type=merged_share, nargs="+", default=[0.5, 0.3], help="shares of visual tokens kept")
@@ -219,11 +277,38 @@ def _check(p: argparse.ArgumentParser, args) -> None:
     if args.command == "train":
         devices.start(p, args, args.batch_size)
     if args.command == "evaluate":
+        _settings(p, args)
+    if args.command in ("evaluate", "sweep"):
         devices.start(p, args, args.batch)
-    if args.command in ("evaluate", "tables"):
-        path = args.model if args.command == "evaluate" else args.results
-        if not pathlib.Path(path).exists():
-            p.error(f"--{'model' if args.command == 'evaluate' else 'results'} {path} does not exist")
+    if args.command in ("evaluate", "sweep", "tables"):
+        option = "results" if args.command == "tables" else "model"
+        if not pathlib.Path(getattr(args, option)).exists():
+            p.error(f"--{option} {getattr(args, option)} does not exist")
+
+
+def _settings(p: argparse.ArgumentParser, args) -> None:
+    """evaluate's ST-Merge settings: from --settings (a sweep's choice) or the options, never both."""
+    given = [k for k in ("keep", "layers", "sigma", "sigma_t", "stride") if getattr(args, k) is not None]
+    if args.settings is None:
+        defaults = {"keep": 0.3, "sigma": 1.0, "sigma_t": 1.0, "stride": (2, 2, 2)}
+        for k, v in defaults.items():
+            setattr(args, k, tuple(getattr(args, k)) if k == "stride" and getattr(args, k) else
+                    getattr(args, k) if getattr(args, k) is not None else v)
+        args.settings_source = "set by hand"
+        return
+    if given:
+        p.error(f"--settings gives keep, layers, sigma, sigma_t and stride: drop {['--' + k.replace('_', '-') for k in given]}")
+    try:
+        result = json.loads(args.settings.read_text())
+        chosen = video_sweep.settings_of(result.get("chosen") if isinstance(result, dict) else None)
+        if result.get("split") != "validation":
+            raise ValueError(f"it was measured on split {result.get('split')!r}, not on validation")
+    except (OSError, json.JSONDecodeError, ValueError) as e:
+        p.error(f"--settings {args.settings}: {e}")
+    for k, v in chosen.items():
+        setattr(args, k, list(v) if k == "layers" else v)
+    args.settings_source = (f"chosen on {result['clips']} validation clips by `stmerge-video sweep` "
+                            f"({args.settings.name})")
 
 
 def main(argv=None) -> int:

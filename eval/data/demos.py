@@ -52,9 +52,10 @@ def rerender(source: dataset.Dataset, writer: dataset.DatasetWriter) -> int:
 
 
 def record(tasks, episodes: int, writer: dataset.DatasetWriter, batch: int, noise: float,
-           desc: str = "demos") -> dict[str, list[bool]]:
-    """Add seeds 0..episodes-1 of each task that `writer` lacks; returns each task's successes."""
-    wanted = [(t, [s for s in range(episodes) if not writer.has(t.name, s)]) for t in tasks]
+           desc: str = "demos", first_seed: int = 0) -> dict[str, list[bool]]:
+    """Add seeds first_seed..first_seed+episodes-1 of each task that `writer` lacks; returns each task's successes."""
+    seeds = range(first_seed, first_seed + episodes)
+    wanted = [(t, [s for s in seeds if not writer.has(t.name, s)]) for t in tasks]
     successes: dict[str, list[bool]] = {}
     with tqdm(total=sum(len(s) for _, s in wanted), desc=desc, unit="ep") as bar:
         for task, seeds in wanted:

@@ -14,7 +14,7 @@ and played forwards or backwards (half of the clips each). Every clip asks every
 
 The answers are computed from the clip's own frames' simulated positions, so a reversed clip's answers
 are those of what it shows. Splits are by demonstration seed (the test split's episodes are never
-trained on). A split is one .npz written atomically (video uint8 [N, T, R, R, 3], answers int32
+trained on); a validation split, for choosing settings, comes from demonstrations of other seeds. A split is one .npz written atomically (video uint8 [N, T, R, R, 3], answers int32
 [N, Q], episode int32 [N], start, step, reversed) and a JSON manifest with its SHA-256.
 """
 
@@ -31,7 +31,7 @@ import numpy as np
 from tqdm import tqdm
 
 from stmerge_eval.data.dataset import Dataset, DatasetError
-from stmerge_eval.files import atomic_write
+from stmerge_eval.files import atomic_write, npz_bytes
 from stmerge_eval.sim import render, scenes
 
 FORMAT = 1
@@ -157,16 +157,27 @@ def split_episodes(demos: Dataset, test_seeds: int) -> tuple[list[int], list[int
     return train, test
 
 
-def write_split(root: pathlib.Path, name: str, arrays: dict[str, np.ndarray], settings: dict) -> None:
-    buffer = io.BytesIO()
-    np.savez_compressed(buffer, **arrays)
-    payload = buffer.getvalue()
+def check_disjoint(train_test: Dataset, validation: Dataset) -> None:
+    """ValueError naming the shared episodes if `validation` holds a (task, seed) that `train_test` holds."""
+    seen = {(e["task"], e["seed"]) for e in train_test.episodes}
+    shared = sorted((e["task"], e["seed"]) for e in validation.episodes if (e["task"], e["seed"]) in seen)
+    if shared:
+        raise ValueError(f"{len(shared)} validation episodes are also in the train / test demonstrations, e.g. "
+                         f"{shared[0][0]} seed {shared[0][1]}: record them with other seeds (stmerge-demos --first-seed)")
+
+
+def write_split(root: pathlib.Path, name: str, arrays: dict[str, np.ndarray], settings: dict,
+                source: str | None = None) -> None:
+    """Write one split and list it in the manifest (with `source`, the demonstrations it came from, where
+    that is not the settings' `demos`)."""
+    payload = npz_bytes(arrays)
     atomic_write(root / f"{name}.npz", payload)
     manifest = root / "videoqa.json"
     meta = json.loads(manifest.read_text()) if manifest.exists() else {"format": FORMAT, "settings": settings,
                                                                        "questions": questions_json(),
                                                                        "splits": {}}
-    meta["splits"][name] = {"clips": int(len(arrays["video"])), "sha256": hashlib.sha256(payload).hexdigest()}
+    meta["splits"][name] = {"clips": int(len(arrays["video"])), "sha256": hashlib.sha256(payload).hexdigest(),
+                            **({"demos": source} if source else {})}
     atomic_write(manifest, json.dumps(meta, indent=1).encode())
 
 

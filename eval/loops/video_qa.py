@@ -28,12 +28,13 @@ from stmerge_jax.schedule import (
 from stmerge_jax.tuner import mean_cosine
 
 
-def variants(model: VideoModel, keep: float, layers: list[int], sigma: float, sigma_t: float) -> dict[str, dict]:
+def variants(model: VideoModel, keep: float, layers: list[int], sigma: float | None, sigma_t: float | None,
+             stride: tuple[int, int, int] = (2, 2, 2)) -> dict[str, dict]:
     """The rows of the ablation and comparison: name -> schedule, merge unit, pruning, what it is."""
     shape = (1, model.frames, model.resolution, model.resolution, 3)
     groups, _ = qwen_vit.unit_grid(model.encoder, shape, "group")
     tokens, _ = qwen_vit.unit_grid(model.encoder, shape, "token")
-    stages = ablation_configs(stride=(2, 2, 2), sigma=sigma, sigma_t=sigma_t)
+    stages = ablation_configs(stride=stride, sigma=sigma, sigma_t=sigma_t)
 
     def on(config, grid=groups):
         return keep_ratio_schedule(grid, keep, config, layers)
@@ -58,7 +59,9 @@ def variants(model: VideoModel, keep: float, layers: list[int], sigma: float, si
                                                             "ST-Merge's encoder FLOPs"},
         "ToMe's split on a fixed lattice": {"schedule": on(stages["tome-lattice"]),
                                             "what": "ToMe's alternation frozen into a (1, 1, 2) lattice, no prior"},
-        "+ queue partitioning": {"schedule": on(stages["+queues"]), "what": "1 anchor + 7 candidate queues (2x2x2 cells)"},
+        "+ queue partitioning": {"schedule": on(stages["+queues"]),
+                                 "what": f"1 anchor + {math.prod(stride) - 1} candidate queues "
+                                         f"({'x'.join(map(str, stride))} cells)"},
         "+ spatio-temporal prior": {"schedule": on(stages["+prior"]),
                                     "what": f"Gaussian prior, sigma {sigma} groups, sigma_t {sigma_t} slices"},
         "+ positional correction (ST-Merge)": {"schedule": st_merge,
@@ -94,8 +97,9 @@ def answers_of(predict, params, clips: np.ndarray, batch: int, parallel: DataPar
                            for i in range(0, len(clips), batch)])
 
 
-def evaluate(model: VideoModel, clips: np.ndarray, truth: np.ndarray, keep: float, layers: list[int], sigma: float,
-             sigma_t: float, batch: int, repeats: int, devices: int = 1) -> VideoResults:
+def evaluate(model: VideoModel, clips: np.ndarray, truth: np.ndarray, keep: float, layers: list[int],
+             sigma: float | None, sigma_t: float | None, batch: int, repeats: int, devices: int = 1,
+             stride: tuple[int, int, int] = (2, 2, 2), settings: str = "set by hand") -> VideoResults:
     """Every row of `variants` on the clips (uint8 (N, T, R, R, 3)) against the answers `truth` (N, Q): accuracy,
     the paired difference to the baseline, XLA's FLOPs count, batch-1 latency (all rows timed in turn, after
     all are compiled), the encoder's per-layer fidelity to the baseline's. devices: the answers' batches split
@@ -105,7 +109,7 @@ def evaluate(model: VideoModel, clips: np.ndarray, truth: np.ndarray, keep: floa
     for size in sorted({len(clips[i:i + batch]) for i in range(0, len(clips), batch)}):
         parallel.check_batch(size, "number of clips in a batch (--batch, and the last one)")
     placed = parallel.replicate(model.params)
-    rows = variants(model, keep, layers, sigma, sigma_t)
+    rows = variants(model, keep, layers, sigma, sigma_t, stride)
     fns, results = {}, []
     base_blocks = None
     sample = jnp.asarray(clips[:1])
@@ -135,4 +139,4 @@ def evaluate(model: VideoModel, clips: np.ndarray, truth: np.ndarray, keep: floa
         rows=tuple(VideoRow(**r, ms=ms, speedup=times[0] / ms) for r, ms in zip(results, times)), clips=len(clips),
         questions=tuple(q.key for q in video_data.QUESTIONS), keep=keep, layers=tuple(layers), sigma=sigma,
         sigma_t=sigma_t, repeats=repeats, model=model.meta(), majority=majority(truth),
-        seconds=time.perf_counter() - start, machine=machine_info())
+        seconds=time.perf_counter() - start, machine=machine_info(), stride=tuple(stride), settings=settings)

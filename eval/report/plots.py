@@ -190,3 +190,24 @@ def predicted_measured(points: dict[str, tuple], path=None, title: str | None = 
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     return _finish(fig, path, title, ax)
+
+
+def sweep_points(result: dict, path=None, title: str | None = None) -> Figure:
+    """A validation sweep (`stmerge_eval.loops.video_sweep`): accuracy against the share of tokens kept, the
+    prior and layout stages' settings as points, the keep stage's settings as lines, the baseline dashed."""
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    rows = [r for r in result["rows"] if "out_of_reach" not in r]
+    for stage, marker in (("prior", "o"), ("layout", "s")):
+        points = [r for r in rows if r["stage"] == stage]
+        ax.plot([r["kept"] for r in points], [100 * r["accuracy"] for r in points], marker, ms=4, alpha=0.5,
+                label=f"{stage} stage (keep {points[0]['keep']:g})" if points else None)
+    for stage in dict.fromkeys(r["stage"] for r in rows if r["stage"].startswith("keep")):
+        line = sorted((r for r in rows if r["stage"] == stage), key=lambda r: r["kept"])
+        name = "chosen setting" if stage == "keep" else stage.removeprefix("keep, ")
+        ax.plot([r["kept"] for r in line], [100 * r["accuracy"] for r in line], marker="o", ms=4, lw=1.2, label=name)
+    ax.axhline(100 * result["baseline"]["accuracy"], color="gray", ls="--", lw=0.8, label="baseline (no merging)")
+    ax.set_xlabel("share of the visual tokens kept")
+    ax.set_ylabel("validation accuracy (%)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="lower right")
+    return _finish(fig, path, title, ax)

@@ -210,13 +210,15 @@ class VideoResults(_ResultsFile):
     questions: tuple[str, ...]
     keep: float
     layers: tuple[int, ...]
-    sigma: float
-    sigma_t: float
+    sigma: float | None  # None: no prior on that axis
+    sigma_t: float | None
     repeats: int
     model: dict  # `VideoModel.meta()`
     majority: dict  # accuracy of always giving each question's commonest answer
     seconds: float
     machine: dict
+    stride: tuple[int, int, int] = (2, 2, 2)  # ST-Merge's anchor stride (groups)
+    settings: str = "set by hand"  # where keep, layers, sigma, sigma_t and stride came from
 
     @classmethod
     def from_dict(cls, data: Any, source: str = "the results") -> VideoResults:
@@ -228,4 +230,4 @@ class VideoResults(_ResultsFile):
                                     "encoder_units": tuple(r["encoder_units"]), "ci": tuple(r["ci"]),
                                     "difference": tuple(r["difference"])}))
         return cls(**{**data, "rows": tuple(rows), "questions": tuple(data["questions"]),
-                      "layers": tuple(data["layers"])})
+                      "layers": tuple(data["layers"]), "stride": tuple(data.get("stride", (2, 2, 2)))})

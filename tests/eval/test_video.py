@@ -19,14 +19,14 @@ from stmerge_jax.models import qwen_vit
 TASK = scenes.covered_tasks()[0]
 
 
-def _write_demos(root, episodes=3, length=20):
+def _write_demos(root, episodes=3, length=20, first_seed=0):
     """Episodes whose object rises steadily while the gripper closes: every clip's answers are known."""
     scene = scenes.build_scene(TASK)
     m = scene.mj_model
     key = m.key("home")
     adr = int(m.jnt_qposadr[m.joint(f"{scene.dynamic[0]}/free").id])
     w = dataset.DatasetWriter(root, 32, render.CAMERAS, 20)
-    for seed in range(episodes):
+    for seed in range(first_seed, first_seed + episodes):
         qpos = np.repeat(key.qpos[None], length, 0)
         qpos[:, adr:adr + 3] = [0.0, 0.0, 0.9]
         qpos[:, adr + 2] += np.linspace(0.0, 0.3, length)
@@ -130,6 +130,35 @@ def test_commands_make_train_evaluate_and_tables(demos, tmp_path):
                        str(tmp_path / "again")]) == 0
     assert (tmp_path / "again" / "video_ablation.md").read_text() == md
 
+    # a validation split from other seeds, the sweep on it, and the test table with its choice
+    with pytest.raises(SystemExit, match="--validation-demos: 2 validation episodes are also in the train / test"):
+        video.main(["make", "--demos", str(root), "--validation-demos", str(_write_demos(tmp_path / "same", 2)[0]),
+                    "--out", str(clips), "--smoke"])
+    other, _ = _write_demos(tmp_path / "other", 2, first_seed=3)
+    assert video.main(["make", "--demos", str(root), "--validation-demos", str(other), "--out", str(clips),
+                       "--smoke"]) == 0
+    meta = json.loads((clips / "videoqa.json").read_text())
+    assert meta["splits"]["validation"]["clips"] == 4 and meta["splits"]["validation"]["demos"] == str(other.resolve())
+    work = tmp_path / "work"
+    assert video.main(["sweep", "--model", str(run / "model"), "--data", str(clips), "--smoke", "--work", str(work),
+                       "--out", str(tmp_path / "res")]) == 0
+    swept = json.loads((tmp_path / "res" / "video_sweep.json").read_text())
+    assert swept["split"] == "validation" and swept["clips"] == 4
+    assert [r["stage"] for r in swept["rows"]] == ["prior"] * 2 + ["layout"] * 3 + [
+        "keep", "keep, no prior", "keep, ToMe as published"]
+    layout = [r for r in swept["rows"] if r["stage"] == "layout"]
+    assert [r["layers"] for r in layout] == [[1], [3], [1, 3]] and all(r["kept"] <= 0.3 for r in layout)
+    best = max(layout, key=lambda r: r["accuracy"])
+    assert swept["chosen"] == {k: best[k] for k in ("sigma", "sigma_t", "stride", "layers", "keep")}
+    assert (tmp_path / "res" / "video_sweep.png").stat().st_size > 5000
+    scored = dict(np.load(work / "sweep_answers.npz"))
+    assert len(scored) == 1 + 8 - 2  # the baseline; layout's first is prior's best, keep's first layout's best
+    assert video.main(["evaluate", "--model", str(run / "model"), "--data", str(clips), "--smoke", "--out",
+                       str(tmp_path / "chosen"), "--settings", str(tmp_path / "res" / "video_sweep.json")]) == 0
+    chosen = json.loads((tmp_path / "chosen" / "video_ablation.json").read_text())
+    assert (chosen["sigma"], chosen["sigma_t"], chosen["layers"]) == (best["sigma"], best["sigma_t"], best["layers"])
+    assert chosen["settings"].startswith("chosen on 4 validation clips")
+
 
 def test_flops_at_the_papers_scale(tmp_path, capsys):
     readme = tmp_path / "video.md"
@@ -175,6 +204,8 @@ def test_pruning_keeps_each_questions_most_attended_tokens():
 
 def test_bad_command_lines_exit_with_a_message(demos, tmp_path, capsys):
     root, _ = demos
+    (tmp_path / "s.json").write_text(json.dumps({"split": "test", "chosen": {"sigma": 1.0, "sigma_t": 1.0, "stride": [2, 2, 2],
+                                                                             "layers": [2], "keep": 0.3}}))
     for argv, message in [
         (["make", "--demos", str(tmp_path), "--out", str(tmp_path / "c")], "--demos: "),
         (["train", "--data", str(tmp_path), "--out", str(tmp_path / "r")], "--data: .* no videoqa.json"),
@@ -185,6 +216,11 @@ def test_bad_command_lines_exit_with_a_message(demos, tmp_path, capsys):
         (["evaluate", "--model", str(tmp_path), "--data", str(tmp_path), "--keep", "1.5"],
          "argument --keep: must be a share of tokens kept in \\(0, 1\\), got '1.5'"),
         (["tables", "--results", str(tmp_path / "none.json")], "does not exist"),
+        (["evaluate", "--model", str(tmp_path), "--data", str(tmp_path), "--settings", str(tmp_path / "s.json"),
+          "--keep", "0.5"], "--settings gives keep, .*: drop \\['--keep'\\]"),
+        (["evaluate", "--model", str(tmp_path), "--data", str(tmp_path), "--settings", str(tmp_path / "s.json")],
+         "--settings .*s.json: it was measured on split 'test', not on validation"),
+        (["sweep", "--model", str(tmp_path), "--data", str(tmp_path)], "--model: .* \\(no model.json\\)"),
     ]:
         with pytest.raises(SystemExit) as e:
             video.main(argv)
