@@ -66,6 +66,17 @@ def variants(model: VideoModel, keep: float, layers: list[int], sigma: float | N
                                     "what": f"Gaussian prior, sigma {sigma} groups, sigma_t {sigma_t} slices"},
         "+ positional correction (ST-Merge)": {"schedule": st_merge,
                                                "what": "merged tokens' RoPE: renormalised mean of their sources'"},
+        "ST-Merge, encoder only": {"schedule": st_merge, "prefix": "unmerged",
+                                   "what": "diagnosis: ST-Merge's encoder, its tokens unmerged onto the grid before "
+                                           "the decoder (the encoder's share of the loss)"},
+        "ST-Merge, decoder only": {"schedule": st_merge, "prefix": "averaged",
+                                   "what": "diagnosis: the unmerged encoder's tokens averaged over ST-Merge's groups "
+                                           "(the decoder's share)"},
+        "ToMe (as published), encoder only": {"schedule": tome, "prefix": "unmerged",
+                                              "what": "diagnosis: ToMe's encoder, unmerged before the decoder"},
+        "ToMe (as published), decoder only": {"schedule": tome, "prefix": "averaged",
+                                              "what": "diagnosis: the unmerged encoder's tokens averaged over "
+                                                      "ToMe's groups"},
         "ST-Merge, single-token units": {"schedule": on(stages["+poscorr"], tokens), "merge_unit": "token",
                                          "what": "patches merged one by one, unmerged before the 2x2 merger"},
         "FastV-style pruning": {"schedule": MergeSchedule(), "prune": (1, max(1, round(keep * visual))),
@@ -114,7 +125,8 @@ def evaluate(model: VideoModel, clips: np.ndarray, truth: np.ndarray, keep: floa
     base_blocks = None
     sample = jnp.asarray(clips[:1])
     for name, row in tqdm(rows.items(), desc="evaluate", unit="row"):
-        module = model.module(row["schedule"], row.get("merge_unit", "group"), row.get("prune"))
+        module = model.module(row["schedule"], row.get("merge_unit", "group"), row.get("prune"),
+                              row.get("prefix", "merged"))
         predict = predict_fn(module)
         correct = answers_of(predict, placed, clips, batch, parallel) == truth
         _, extras = predict_fn(module, extras=True)(model.params, jnp.asarray(clips[:batch]))
@@ -128,7 +140,7 @@ def evaluate(model: VideoModel, clips: np.ndarray, truth: np.ndarray, keep: floa
         score = accuracy(correct)
         results.append(dict(
             name=name, what=row["what"], schedule=row["schedule"].to_dict(), merge_unit=row.get("merge_unit", "group"),
-            prune=row.get("prune"),
+            prune=row.get("prune"), prefix=row.get("prefix", "merged"),
             visual_tokens=int(extras["tokens"].shape[1]) if not row.get("prune") else row["prune"][1],
             encoder_units=tuple(n for n, _ in tokens) + (tokens[-1][1],), gflops=flops / 1e9,
             accuracy=score["accuracy"], ci=tuple(score["ci"]), per_question=score["per_question"],

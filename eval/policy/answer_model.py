@@ -12,6 +12,12 @@ Visual tokens carry where they are: Fourier features of their centroid (t, y, x)
 (the merge state's, so a merged token sits at the mean of its patches), and merged tokens weigh their
 size in attention (proportional attention, log size in the logits).
 
+Two diagnostic prefixes split merging's loss between the encoder and the decoder (as `Pi05Config.prefix` does
+for pi0.5): "unmerged", the encoder merged, its tokens unmerged onto the groups' grid before the decoder (the
+encoder's share: the decoder reads every group at its place); "averaged", the unmerged encoder's tokens
+averaged over the groups the merge forms (the decoder's share: clean features, fewer tokens; the encoder runs
+twice). "merged" (the default) is the method.
+
 FastV-style pruning (`prune=(layer, keep)`, the paper's comparison inside the answer model): after
 `layer` layers of the decoder, each question keeps the `keep` visual tokens that it attended to most in
 the layer before (averaged over heads); the later layers see only those.
@@ -26,8 +32,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from stmerge_jax.merge import init_state, pool, unmerge
 from stmerge_jax.models import qwen_vit
 from stmerge_jax.schedule import MergeSchedule
+
+PREFIXES = ("merged", "unmerged", "averaged")  # `AnswerModel.prefix`
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,11 +94,17 @@ class AnswerModel(nn.Module):
     schedule: MergeSchedule = MergeSchedule()
     merge_unit: str = "group"
     prune: tuple[int, int] | None = None
+    prefix: str = "merged"
 
     def check(self, video_shape, questions_shape) -> None:
         if len(tuple(questions_shape)) != 2 or tuple(questions_shape)[0] != tuple(video_shape)[0]:
             raise ValueError(f"questions must be (B, Q) for a video batch of {tuple(video_shape)[0]}, got "
                              f"{tuple(questions_shape)}")
+        if self.prefix not in PREFIXES:
+            raise ValueError(f"prefix must be one of {PREFIXES}, got {self.prefix!r}")
+        if self.prefix != "merged" and self.merge_unit != "group":
+            raise ValueError(f"prefix {self.prefix!r} splits the merging of 2 x 2 groups; merge_unit is "
+                             f"{self.merge_unit!r}")
         if self.prune is not None:
             layer, keep = self.prune
             if not (isinstance(layer, int) and isinstance(keep, int) and 1 <= layer < self.decoder.depth and keep >= 1):
@@ -101,6 +116,11 @@ class AnswerModel(nn.Module):
         self.check(jnp.shape(video), jnp.shape(questions))
         encoder = qwen_vit.QwenViT(self.encoder, self.schedule, self.merge_unit, name="encoder")
         tokens, state, extras = encoder(video)
+        if self.prefix == "unmerged":
+            tokens, state = unmerge(tokens, state), init_state(tokens.shape[0], state.grid)
+        elif self.prefix == "averaged":
+            clean = encoder.clone(parent=None, schedule=MergeSchedule())
+            tokens = pool(clean.apply({"params": self.variables["params"]["encoder"]}, video)[0], state)
         c = self.decoder
         b, m, _ = tokens.shape
         q = questions.shape[1]

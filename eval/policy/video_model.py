@@ -39,9 +39,9 @@ class VideoModel:
     params: dict | None = None
 
     def module(self, schedule: MergeSchedule = MergeSchedule(), merge_unit: str = "group",
-               prune: tuple[int, int] | None = None) -> answer_model.AnswerModel:
+               prune: tuple[int, int] | None = None, prefix: str = "merged") -> answer_model.AnswerModel:
         return answer_model.AnswerModel(self.encoder, self.decoder, len(video_data.QUESTIONS), video_data.NUM_ANSWERS,
-                                        schedule, merge_unit, prune)
+                                        schedule, merge_unit, prune, prefix)
 
     def meta(self) -> dict:
         return {"encoder": dataclasses.asdict(self.encoder), "decoder": dataclasses.asdict(self.decoder),

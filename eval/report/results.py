@@ -199,6 +199,7 @@ class VideoRow:
     fidelity: dict[str, float]  # per encoder layer: mean cosine to the baseline's tokens
     ms: float
     speedup: float
+    prefix: str = "merged"  # `AnswerModel.prefix`: what the decoder reads ("unmerged", "averaged": diagnoses)
 
 
 @dataclasses.dataclass(frozen=True)

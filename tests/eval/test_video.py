@@ -1,6 +1,7 @@
 """stmerge_eval.data.video_clips, stmerge_eval.policy.answer_model and the stmerge_eval.cli.video commands, on the smoke size and synthetic episodes."""
 
 import json
+import math
 import re
 
 import jax
@@ -14,7 +15,9 @@ from stmerge_eval.data import video_clips as video_data
 from stmerge_eval.policy import answer_model
 from stmerge_eval.report.files import markers
 from stmerge_eval.sim import render, scenes
+from stmerge_jax.merge import pool, unmerge
 from stmerge_jax.models import qwen_vit
+from stmerge_jax.schedule import MergeSchedule, ablation_configs, keep_ratio_schedule
 
 TASK = scenes.covered_tasks()[0]
 
@@ -111,7 +114,7 @@ def test_commands_make_train_evaluate_and_tables(demos, tmp_path):
                        str(tmp_path / "res"), "--readme", str(readme)]) == 0
     result = json.loads((tmp_path / "res" / "video_ablation.json").read_text())
     names = [r["name"] for r in result["rows"]]
-    assert names[0] == "baseline" and "+ positional correction (ST-Merge)" in names and len(names) == 10
+    assert names[0] == "baseline" and "+ positional correction (ST-Merge)" in names and len(names) == 14
     tome = next(r for r in result["rows"] if r["name"] == "ToMe (as published)")
     assert len(tome["schedule"]["steps"]) == 2 and tome["visual_tokens"] == round(0.3 * result["rows"][0]["visual_tokens"])
     own = next(r for r in result["rows"] if r["name"] == "ToMe, its own schedule")  # r in every full-attention layer
@@ -124,6 +127,9 @@ def test_commands_make_train_evaluate_and_tables(demos, tmp_path):
     assert base["difference"][0] == 0 and all(abs(c - 1) < 1e-6 for c in base["fidelity"].values())
     merged = next(r for r in result["rows"] if r["name"].startswith("+ positional"))
     assert merged["visual_tokens"] == round(0.3 * base["visual_tokens"]) and merged["gflops"] < base["gflops"]
+    split = {r["name"]: r for r in result["rows"] if r["prefix"] != "merged"}
+    assert split["ST-Merge, encoder only"]["visual_tokens"] == base["visual_tokens"]
+    assert split["ST-Merge, decoder only"]["visual_tokens"] == merged["visual_tokens"]
     md = (tmp_path / "res" / "video_ablation.md").read_text()
     assert md in readme.read_text()
     assert video.main(["tables", "--results", str(tmp_path / "res" / "video_ablation.json"), "--out",
@@ -177,6 +183,35 @@ def test_flops_at_the_papers_scale(tmp_path, capsys):
         video.main(["flops", "--text-tokens", "-3"])
     err = capsys.readouterr().err
     assert "must be a share of tokens kept in (0, 1), got '1.5'" in err and "must be an integer >= 0, got '-3'" in err
+
+
+def test_diagnostic_prefixes_split_merging_between_encoder_and_decoder():
+    enc = qwen_vit.VARIANTS["smoke"]
+    dec = answer_model.DecoderConfig(width=32, depth=2, num_heads=2, mlp_dim=64, fourier=4)
+    video = jax.random.uniform(jax.random.key(0), (2, 8, 32, 32, 3), minval=-1, maxval=1)
+    questions = jnp.broadcast_to(jnp.arange(4), (2, 4))
+    params = answer_model.AnswerModel(enc, dec, 4, 14).init(jax.random.key(1), video, questions)["params"]
+
+    def run(schedule=MergeSchedule(), prefix="merged"):
+        return answer_model.AnswerModel(enc, dec, 4, 14, schedule, prefix=prefix).apply({"params": params}, video,
+                                                                                         questions)
+    base, base_extras = run()
+    for prefix in ("unmerged", "averaged"):  # nothing merged: both are the baseline
+        np.testing.assert_array_equal(run(prefix=prefix)[0], base)
+    grid, _ = qwen_vit.unit_grid(enc, video.shape, "group")
+    schedule = keep_ratio_schedule(grid, 0.3, ablation_configs((2, 2, 2), 1.0, 1.0)["+poscorr"], [1])
+    merged, extras = run(schedule)
+    unmerged, unmerged_extras = run(schedule, "unmerged")
+    averaged, averaged_extras = run(schedule, "averaged")
+    n = round(0.3 * math.prod(grid))
+    assert extras["tokens"].shape[1] == averaged_extras["tokens"].shape[1] == n
+    np.testing.assert_allclose(unmerged_extras["tokens"], unmerge(extras["tokens"], extras["merge_state"]))
+    np.testing.assert_allclose(averaged_extras["tokens"], pool(base_extras["tokens"], extras["merge_state"]),
+                               rtol=1e-5, atol=1e-6)
+    assert not np.allclose(merged, unmerged) and not np.allclose(merged, averaged)
+    with pytest.raises(ValueError, match="prefix 'averaged' splits the merging of 2 x 2 groups"):
+        answer_model.AnswerModel(enc, dec, 4, 14, schedule, "token", prefix="averaged").apply(
+            {"params": params}, video, questions)
 
 
 def test_pruning_keeps_each_questions_most_attended_tokens():
