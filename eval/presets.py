@@ -59,6 +59,7 @@ SMOKE = {
     "video train": {"size": "smoke", "steps": 12, "batch_size": 4, "warmup": 2, "checkpoint_every": 6, "log_every": 2},
     "video evaluate": {"repeats": 3, "batch": 4},
     "video sweep": {"grid": "smoke", "clips": 8, "batch": 4},
+    "video mechanism": {"clips": 4, "batch": 4},
     "demos": {"tasks": ["0"], "episodes": 2, "resolution": 64, "batch": 2},
     "bench experts": {"episodes": 2, "batch": 2, "tasks": 1},
     "bench scenes": {"batches": [2], "resolutions": [64], "steps": 3, "tasks": 1},
@@ -78,5 +79,7 @@ def apply_smoke(args, command: str) -> None:
 
 VIDEO_SIZES = {  # encoder variant, decoder, resolution (px), frames
     "cpu": ("cpu", DecoderConfig(), 112, 16),
+    # the decoder deep enough for FastV-style pruning after its second layer to save compute (issue 29)
+    "cpu-deep": ("cpu", DecoderConfig(depth=8), 112, 16),
     "smoke": ("smoke", DecoderConfig(width=32, depth=2, num_heads=2, mlp_dim=64, fourier=4), 32, 8),
 }

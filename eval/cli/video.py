@@ -3,6 +3,7 @@
     stmerge-video make --demos data/demos32 --out data/videoqa       # clips and answers, train / test split
     stmerge-video make --demos data/demos32 --validation-demos data/demos32_val --out data/videoqa  # + validation
     stmerge-video train --data data/videoqa --out runs/videoqa --steps 3000
+    stmerge-video train ... --every-budget 0.5 0.3 0.1      # one model for every budget (random schedules)
     stmerge-video evaluate --model runs/videoqa/model --readme docs/video.md
     stmerge-video flops --out docs/results --readme docs/video.md      # Qwen2.5-VL-7B's FLOPs, by the model
 
@@ -29,12 +30,14 @@ import json
 import pathlib
 import sys
 
+import numpy as np
+
 from stmerge_eval.arguments import merged_share, nonnegative_int, positive_float, positive_int
 from stmerge_eval.cli import devices
 from stmerge_eval.data import video_clips as video_data
 from stmerge_eval.data.dataset import Dataset, DatasetError
 from stmerge_eval.files import atomic_write
-from stmerge_eval.loops import video_qa, video_sweep
+from stmerge_eval.loops import video_mechanism, video_qa, video_sweep
 from stmerge_eval.policy import train as train_lib
 from stmerge_eval.policy import video_model
 from stmerge_eval.policy.video_model import VideoModel, load_model
@@ -44,6 +47,7 @@ from stmerge_eval.report.files import replace_block, write_results
 from stmerge_eval.report.results import VideoResults
 from stmerge_eval.report.tables import video_table
 from stmerge_jax.models import qwen_vit
+from stmerge_jax.schedule import MergeSchedule, ablation_configs, keep_ratio_schedule, method_schedule
 
 
 # -- make --------------------------------------------------------------------------------------------------------
@@ -92,10 +96,27 @@ def train_command(args) -> int:
                                    warmup_steps=args.warmup, decay_lr=args.lr * 0.05, shift=0.0, seed=args.seed,
                                    checkpoint_every=args.checkpoint_every, log_every=args.log_every)
     model = VideoModel(qwen_vit.VARIANTS[variant], decoder, resolution, frames)
+    schedules = every_budget(model, args.every_budget, args.chosen) if args.every_budget else ()
     workdir = pathlib.Path(args.out)
-    final = video_model.train(model, data, config, workdir, args.data, devices=args.devices)
+    final = video_model.train(model, data, config, workdir, args.data, devices=args.devices, schedules=schedules)
     print(f"model: {final}; curve: {workdir / 'loss.png'}")
     return 0
+
+
+def every_budget(model: VideoModel, keeps: list[float], chosen: dict | None) -> list[MergeSchedule]:
+    """No merging, and ToMe (as published) and ST-Merge keeping each share: ST-Merge with a sweep's `chosen`
+    stride, layers and prior, or the defaults (stride 2 2 2, the first full-attention layer, sigma 1, sigma_t 1)."""
+    groups = qwen_vit.unit_grid(model.encoder, (1, model.frames, model.resolution, model.resolution, 3), "group")[0]
+    c = chosen or {"stride": (2, 2, 2), "layers": (model.encoder.full_attention[0],), "sigma": 1.0, "sigma_t": 1.0}
+    config = ablation_configs(stride=tuple(c["stride"]), sigma=c["sigma"], sigma_t=c["sigma_t"])["+poscorr"]
+    _check_layers(model, c["layers"])
+    try:
+        return [MergeSchedule()] + [s for keep in keeps for s in (
+            method_schedule("tome", groups, keep, c["layers"], depth=model.encoder.depth,
+                            mergeable=model.encoder.full_attention),
+            keep_ratio_schedule(groups, keep, config, c["layers"]))]
+    except ValueError as e:
+        raise SystemExit(f"--every-budget: {e}")
 
 
 # -- evaluate ----------------------------------------------------------------------------------------------------
@@ -127,6 +148,35 @@ def _check_layers(model: VideoModel, layers) -> None:
         raise SystemExit(f"--layers {bad}: merging runs in the full-attention layers {list(model.encoder.full_attention)}")
 
 
+# -- mechanism ---------------------------------------------------------------------------------------------------
+def mechanism_command(args) -> int:
+    try:
+        model = load_model(args.model)
+    except ValueError as e:
+        raise SystemExit(f"--model: {e}")
+    try:
+        split = video_data.read_split(args.data, "validation")
+        source = json.loads((pathlib.Path(args.data) / "videoqa.json").read_text())["splits"]["validation"]["demos"]
+        demos = Dataset(source)
+    except (DatasetError, KeyError) as e:
+        raise SystemExit(f"--data: {e} (make the validation split with `stmerge-video make --validation-demos`)")
+    nothing = video_data.QUESTIONS[0].answers.index("nothing")
+    moving = video_data.spread(np.flatnonzero(split["answers"][:, 0] != nothing).tolist(), args.clips)
+    stride, layers, keep, chosen = (2, 2, 2), [model.encoder.full_attention[0]], 0.3, None
+    if args.chosen:
+        c = args.chosen
+        stride, layers, keep, chosen = c["stride"], list(c["layers"]), c["keep"], (c["sigma"], c["sigma_t"])
+    _check_layers(model, layers)
+    segments = video_data.clip_segments(demos, split, moving, model.resolution)
+    result = video_mechanism.mechanism(model, split["video"][moving], split["answers"][moving], segments,
+                                       video_mechanism.schedules(model, stride, layers, keep, chosen), args.batch)
+    out = pathlib.Path(args.out)
+    write_results(out, args.stem, result, video_mechanism.markdown(result), args.readme, "video_mechanism")
+    plots.fates(result, args.plot or out / f"{args.stem}.png",
+                title="what the moving object's groups were merged with, and the accuracy")
+    return 0
+
+
 # -- sweep -------------------------------------------------------------------------------------------------------
 def sweep_command(args) -> int:
     try:
@@ -140,8 +190,8 @@ def sweep_command(args) -> int:
     if split["video"].shape[1:] != (model.frames, model.resolution, model.resolution, 3):
         raise SystemExit(f"--data: validation clips are {split['video'].shape[1:]}, the model reads "
                          f"{(model.frames, model.resolution, model.resolution, 3)}")
-    clips = split["video"][:args.clips] if args.clips else split["video"]
-    result = video_sweep.sweep(model, clips, split["answers"][:len(clips)], args.batch, pathlib.Path(args.work),
+    chosen = video_data.spread(range(len(split["video"])), args.clips)
+    result = video_sweep.sweep(model, split["video"][chosen], split["answers"][chosen], args.batch, pathlib.Path(args.work),
                                args.max_keep, video_sweep.GRIDS[args.grid], devices=args.devices)
     out = pathlib.Path(args.out)
     write_results(out, args.stem, result, video_sweep.markdown(result), args.readme, "video_sweep")
@@ -204,6 +254,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--checkpoint-every", type=positive_int, default=200)
     t.add_argument("--log-every", type=positive_int, default=20)
+    t.add_argument("--every-budget", type=merged_share, nargs="+", metavar="KEEP",
+                   help="one model for every budget: each batch unmerged, or ToMe or ST-Merge keeping one of these "
+                        "shares, drawn at random")
+    t.add_argument("--settings", type=pathlib.Path, help="a sweep results file: ST-Merge's stride, layers and prior "
+                                                        "for --every-budget")
     devices.add_arguments(t, hosts=True)
     t.add_argument("--smoke", action="store_true", help="the smoke size for 12 steps (CI)")
     t.set_defaults(run=train_command)
@@ -234,7 +289,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     w.add_argument("--model", required=True, help="model directory (train's <out>/model)")
     w.add_argument("--data", required=True, help="video QA folder with a validation split")
     w.add_argument("--max-keep", type=merged_share, default=0.3, help="the chosen setting keeps at most this share")
-    w.add_argument("--clips", type=nonnegative_int, default=0, help="only the first N validation clips (0: all)")
+    w.add_argument("--clips", type=nonnegative_int, default=0,
+                   help="N validation clips evenly spread over the split (0: all)")
     w.add_argument("--grid", choices=sorted(video_sweep.GRIDS), default="full", help="the values each stage tries")
     w.add_argument("--batch", type=positive_int, default=8)
     w.add_argument("--work", default="runs/video_sweep", help="folder of each scored setting's answers (resumes)")
@@ -245,6 +301,20 @@ def parse_args(argv=None) -> argparse.Namespace:
     devices.add_arguments(w, hosts=False)
     w.add_argument("--smoke", action="store_true", help="the first 8 validation clips (CI)")
     w.set_defaults(run=sweep_command)
+
+    h = sub.add_parser("mechanism", help="where the moving object's groups go when tokens merge (validation)")
+    h.add_argument("--model", required=True, help="model directory (train's <out>/model)")
+    h.add_argument("--data", required=True, help="video QA folder with a validation split")
+    h.add_argument("--settings", type=pathlib.Path, help="a sweep results file: its stride, layers, keep and prior")
+    h.add_argument("--clips", type=positive_int, default=300,
+                   help="N validation clips with a moving object, evenly spread over the split")
+    h.add_argument("--batch", type=positive_int, default=8)
+    h.add_argument("--out", default="results")
+    h.add_argument("--stem", default="video_mechanism")
+    h.add_argument("--plot", type=pathlib.Path, help="where to save the picture (default <out>/<stem>.png)")
+    h.add_argument("--readme", type=pathlib.Path, help="markdown page whose video_mechanism block to refresh")
+    h.add_argument("--smoke", action="store_true", help="the first 4 clips (CI)")
+    h.set_defaults(run=mechanism_command)
 
     f = sub.add_parser("flops", help="Qwen2.5-VL-7B's FLOPs on standard video inputs, by the FLOPs model")
     f.add_argument("--keeps", type=merged_share, nargs="+", default=[0.5, 0.3], help="shares of visual tokens kept")
@@ -276,6 +346,10 @@ def _check(p: argparse.ArgumentParser, args) -> None:
         p.error(f"--warmup must be in [0, --steps), got {args.warmup}")
     if args.command == "train":
         devices.start(p, args, args.batch_size)
+    if args.command in ("mechanism", "train"):
+        if args.command == "train" and args.settings and not args.every_budget:
+            p.error("--settings is for --every-budget's ST-Merge schedules; give --every-budget too")
+        args.chosen = _read_settings(p, args.settings)[0] if args.settings else None
     if args.command == "evaluate":
         _settings(p, args)
     if args.command in ("evaluate", "sweep"):
@@ -298,17 +372,22 @@ def _settings(p: argparse.ArgumentParser, args) -> None:
         return
     if given:
         p.error(f"--settings gives keep, layers, sigma, sigma_t and stride: drop {['--' + k.replace('_', '-') for k in given]}")
-    try:
-        result = json.loads(args.settings.read_text())
-        chosen = video_sweep.settings_of(result.get("chosen") if isinstance(result, dict) else None)
-        if result.get("split") != "validation":
-            raise ValueError(f"it was measured on split {result.get('split')!r}, not on validation")
-    except (OSError, json.JSONDecodeError, ValueError) as e:
-        p.error(f"--settings {args.settings}: {e}")
+    chosen, args.settings_source = _read_settings(p, args.settings)
     for k, v in chosen.items():
         setattr(args, k, list(v) if k == "layers" else v)
-    args.settings_source = (f"chosen on {result['clips']} validation clips by `stmerge-video sweep` "
-                            f"({args.settings.name})")
+
+
+def _read_settings(p: argparse.ArgumentParser, path: pathlib.Path) -> tuple[dict, str]:
+    """The chosen settings of a sweep results file and where they came from, or exit naming the fault."""
+    try:
+        result = json.loads(path.read_text())
+        if not isinstance(result, dict) or result.get("split") != "validation":
+            raise ValueError(f"it was measured on split {result.get('split') if isinstance(result, dict) else None!r}, "
+                             "not on validation")
+        chosen = video_sweep.settings_of(result.get("chosen"))
+    except (OSError, json.JSONDecodeError, ValueError) as e:
+        p.error(f"--settings {path}: {e}")
+    return chosen, f"chosen on {result['clips']} validation clips by `stmerge-video sweep` ({path.name})"
 
 
 def main(argv=None) -> int:

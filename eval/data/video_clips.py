@@ -70,14 +70,19 @@ def questions_json() -> list[dict]:
     return json.loads(json.dumps([dataclasses.asdict(q) for q in QUESTIONS]))
 
 
+def moving_object(object_pos: dict[str, np.ndarray]) -> str | None:
+    """The object that gets farthest from where the clip starts (name -> [T, 3]), if it gets MOVE_M away."""
+    moved = {n: float(np.linalg.norm(p - p[0], axis=-1).max()) for n, p in object_pos.items()}
+    return max(moved, key=moved.get) if moved and max(moved.values()) > MOVE_M else None
+
+
 def answers(object_pos: dict[str, np.ndarray], fingers: np.ndarray, category: dict[str, str], reversed_: bool) -> list[int]:
     """The answer index of every question for one clip, from the positions of its frames in display order.
 
     object_pos: name -> [T, 3] of each object with a free joint; fingers: [T] gripper opening (m);
     category: name -> category; reversed_: the clip is played backwards.
     """
-    moved = {n: float(np.linalg.norm(p - p[0], axis=-1).max()) for n, p in object_pos.items()}
-    mover = max(moved, key=moved.get) if moved and max(moved.values()) > MOVE_M else None
+    mover = moving_object(object_pos)
     obj = QUESTIONS[0].answers.index(category[mover] if mover else "nothing")
     change = fingers[-1] - fingers[0]
     gripper = 0 if change < -FINGERS_M else 1 if change > FINGERS_M else 2
@@ -140,6 +145,55 @@ def make_split(demos: Dataset, episodes: list[int], resolution: int, frames: int
         for renderer, _, _ in renderers.values():
             renderer.close()
     return {**out, **meta}
+
+
+def spread(indices, n: int) -> list[int]:
+    """At most n of the indices, evenly spaced over them (a split lists its clips task by task, so the first n
+    would cover only the first tasks); all of them where n is 0 or at least their number."""
+    indices = list(indices)
+    if not n or n >= len(indices):
+        return indices
+    return [indices[i] for i in np.linspace(0, len(indices) - 1, n).round().astype(int)]
+
+
+BACKGROUND, MOVER, ROBOT, OTHER = range(4)  # what a pixel of `clip_segments` shows
+
+
+def clip_segments(demos: Dataset, split: dict[str, np.ndarray], clips: list[int], resolution: int,
+                  progress: bool = True) -> np.ndarray:
+    """What each pixel of some clips of a split shows, drawn again from the simulator: uint8 [N, T, R, R] of
+    MOVER (the object the clip's answers say moves), ROBOT (the gripper), OTHER (any other object) or
+    BACKGROUND (the table, the room, fixtures). `demos` is the dataset the split was made from."""
+    tasks = {t["name"]: t for t in demos.meta["tasks"]}
+    frames = split["video"].shape[1]
+    out = np.empty((len(clips), frames, resolution, resolution), np.uint8)
+    scenes_of: dict[str, tuple] = {}
+    try:
+        for c, i in enumerate(tqdm(clips, desc="segments", unit="clip", disable=not progress)):
+            entry = demos.episodes[int(split["episode"][i])]
+            if entry["task"] not in scenes_of:
+                task = tasks[entry["task"]]
+                scene = scenes.build_scene(scenes.get_task(task["suite"], task["name"]))
+                m = scene.mj_model
+                qadr = {n: int(m.jnt_qposadr[m.joint(f"{n}/free").id]) for n in scene.dynamic}
+                robot = np.flatnonzero(m.body_rootid == m.body("gripper").id)
+                scenes_of[entry["task"]] = (render.Renderer(m, resolution, cameras=("agentview",)), m, qadr, robot)
+            renderer, m, qadr, robot = scenes_of[entry["task"]]
+            episode = demos.episode(int(split["episode"][i]))
+            idx = int(split["start"][i]) + int(split["step"][i]) * np.arange(frames)
+            idx = idx[::-1] if split["reversed"][i] else idx
+            bodies = renderer.bodies(episode["qpos"][idx], episode["mocap_pos"][idx],
+                                     episode["mocap_quat"][idx])["agentview"]
+            mover = moving_object({n: episode["qpos"][idx, a:a + 3] for n, a in qadr.items()})
+            label = np.where(bodies > 0, OTHER, BACKGROUND)  # body 0: the world's own geoms
+            label = np.where(np.isin(bodies, robot), ROBOT, label)
+            if mover is not None:
+                label = np.where(bodies == m.body(mover).id, MOVER, label)
+            out[c] = label
+    finally:
+        for renderer, *_ in scenes_of.values():
+            renderer.close()
+    return out
 
 
 def split_episodes(demos: Dataset, test_seeds: int) -> tuple[list[int], list[int]]:

@@ -40,6 +40,7 @@ def variants(model: VideoModel, keep: float, layers: list[int], sigma: float | N
         return keep_ratio_schedule(grid, keep, config, layers)
 
     visual = math.prod(groups)
+    prune_at = min(2, model.decoder.depth - 1)  # FastV's K = 2, where the decoder is deep enough
     rows = {"baseline": {"schedule": MergeSchedule(), "what": "Qwen2.5-VL-style encoder, no merging"}}
     tome = method_schedule("tome", groups, keep, layers, depth=model.encoder.depth,
                            mergeable=model.encoder.full_attention)
@@ -79,8 +80,8 @@ def variants(model: VideoModel, keep: float, layers: list[int], sigma: float | N
                                                       "ToMe's groups"},
         "ST-Merge, single-token units": {"schedule": on(stages["+poscorr"], tokens), "merge_unit": "token",
                                          "what": "patches merged one by one, unmerged before the 2x2 merger"},
-        "FastV-style pruning": {"schedule": MergeSchedule(), "prune": (1, max(1, round(keep * visual))),
-                                "what": "decoder layer 1 on: each question's most attended visual tokens"},
+        "FastV-style pruning": {"schedule": MergeSchedule(), "prune": (prune_at, max(1, round(keep * visual))),
+                                "what": f"decoder layer {prune_at} on: each question's most attended visual tokens"},
         "temporal-only merge (TempMe-style)": {"schedule": on(MergeConfig(stride=(2, 1, 1), positional_correction=False)),
                                                "what": "neighbouring slices' groups at one place, no prior"},
     })

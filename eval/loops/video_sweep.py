@@ -17,6 +17,7 @@ it as its own row). Accuracy and the encoder's FLOPs (the FLOPs model) only; the
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 import pathlib
@@ -100,7 +101,7 @@ def _score(model: VideoModel, schedule: MergeSchedule, clips, truth, batch, para
 def sweep(model: VideoModel, clips: np.ndarray, truth: np.ndarray, batch: int, work: pathlib.Path,
           max_keep: float = 0.3, grid: Grid = Grid(), devices: int = 1) -> dict:
     """The three stages on the validation clips (uint8 (N, T, R, R, 3), answers (N, Q)); every scored setting's
-    correct answers are kept in `work` (a rerun scores only what is missing), the results returned."""
+    correct answers are kept in `work` (a rerun on the same clips scores only what is missing), the results returned."""
     if not 0.0 < max_keep <= 1.0:
         raise ValueError(f"max_keep must be a fraction in (0, 1], got {max_keep!r}")
     start = time.perf_counter()
@@ -110,7 +111,9 @@ def sweep(model: VideoModel, clips: np.ndarray, truth: np.ndarray, batch: int, w
     placed = parallel.replicate(model.params)
     groups = _groups(model)
     work.mkdir(parents=True, exist_ok=True)
-    cache_path = work / "sweep_answers.npz"
+    # one cache per set of clips: the answers of other clips never stand in for these
+    fingerprint = hashlib.sha256(clips[:, :, ::7, ::7].tobytes() + truth.tobytes()).hexdigest()[:16]
+    cache_path = work / f"sweep_answers_{fingerprint}.npz"
     cache = dict(np.load(cache_path)) if cache_path.exists() else {}
     bar = tqdm(desc="sweep", unit="setting")
 

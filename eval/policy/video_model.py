@@ -11,6 +11,7 @@ import dataclasses
 import json
 import os
 import pathlib
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -90,13 +91,20 @@ def predict_fn(module: answer_model.AnswerModel, extras: bool = False):
 
 
 def train(model: VideoModel, data: dict, config: train_lib.TrainConfig, workdir: pathlib.Path,
-          data_root: str, devices: int = 1) -> pathlib.Path:
+          data_root: str, devices: int = 1, schedules: Sequence[MergeSchedule] = ()) -> pathlib.Path:
     """Fit `model` (its params ignored: initialised from config.seed) on the clips `data` ({"video", "answers"})
     in `workdir`, resuming what is there, each batch split over `devices` devices; returns the finished model's
-    directory."""
+    directory. schedules: with two or more, each batch is trained under one of them, uniformly at random from
+    the step's key (one set of weights for every budget); with none, unmerged."""
+    schedules = tuple(schedules)
+    if len(schedules) == 1 or not all(isinstance(s, MergeSchedule) for s in schedules):
+        raise ValueError(f"schedules must be none, or two or more MergeSchedules, got {schedules!r}")
     module = model.module()
-    train_lib.start_run(workdir, {"train": dataclasses.asdict(config), "model": model.meta(),
-                                  "data": {"root": os.path.normpath(data_root), "clips": len(data["video"])}})
+    meta = {"train": dataclasses.asdict(config), "model": model.meta(),
+            "data": {"root": os.path.normpath(data_root), "clips": len(data["video"])}}
+    if schedules:
+        meta["random_schedules"] = [s.to_dict() for s in schedules]
+    train_lib.start_run(workdir, meta)
     final = workdir / "model"
     if (final / "model.json").exists():
         return final
@@ -104,10 +112,20 @@ def train(model: VideoModel, data: dict, config: train_lib.TrainConfig, workdir:
     sample = jnp.zeros((1, model.frames, model.resolution, model.resolution, 3), jnp.float32)
     params = module.init(jax.random.key(config.seed), sample, questions[None])["params"]
 
+    modules = tuple(model.module(s) for s in schedules)
+
     def loss_fn(params, inputs, rng):
         video, answers = inputs
-        logits, _ = module.apply({"params": params}, to_float(video),
-                                 jnp.broadcast_to(questions, (video.shape[0], len(questions))))
+        asked = jnp.broadcast_to(questions, (video.shape[0], len(questions)))
+
+        def logits_under(m):
+            return lambda: m.apply({"params": params}, to_float(video), asked)[0]
+
+        if modules:  # the draw's key is apart from the others: without schedules, batches train as before
+            pick = jax.random.randint(jax.random.fold_in(rng, 1), (), 0, len(modules))
+            logits = jax.lax.switch(pick, [logits_under(m) for m in modules])
+        else:
+            logits = logits_under(module)()
         logp = jax.nn.log_softmax(masked_logits(logits), axis=-1)
         return -jnp.mean(jnp.take_along_axis(logp, answers[..., None], axis=-1))
 

@@ -211,3 +211,27 @@ def sweep_points(result: dict, path=None, title: str | None = None) -> Figure:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="lower right")
     return _finish(fig, path, title, ax)
+
+
+def fates(result: dict, path=None, title: str | None = None) -> Figure:
+    """`stmerge_eval.loops.video_mechanism`: per schedule, the shares of the moving object's groups by what they
+    were merged with (stacked bars) and the accuracy on the same clips (points, right axis)."""
+    rows = [r for r in result["rows"] if r["name"] != "baseline"]
+    fates_ = list(rows[0]["shares"]) if rows else []
+    fig, ax = plt.subplots(figsize=(7.2, 4.2))
+    x = np.arange(len(rows))
+    bottom = np.zeros(len(rows))
+    for fate in fates_:
+        share = np.array([100 * r["shares"][fate] for r in rows])
+        ax.bar(x, share, bottom=bottom, label=fate, width=0.7)
+        bottom += share
+    ax.set_xticks(x, [r["name"].replace("ST-Merge, ", "") for r in rows], rotation=35, ha="right", fontsize=7)
+    ax.set_ylabel("moving object's groups (%)")
+    right = ax.twinx()
+    right.plot(x, [100 * r["accuracy"] for r in rows], "ko", ms=4, label="accuracy")
+    right.plot(x, [100 * r["per_question"]["object"] for r in rows], "k^", ms=4, mfc="none",
+               label="'which object moves?'")
+    right.set_ylabel("accuracy on these clips (%)")
+    handles = ax.get_legend_handles_labels()[0] + right.get_legend_handles_labels()[0]
+    ax.legend(handles, [h.get_label() for h in handles], fontsize=7, loc="lower left", ncol=2)
+    return _finish(fig, path, title, ax)

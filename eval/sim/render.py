@@ -33,7 +33,7 @@ class Renderer:
         self._data = mujoco.MjData(mj_model)
         self._gl = mujoco.Renderer(mj_model, self.resolution, self.resolution)
 
-    def render(self, qpos, mocap_pos, mocap_quat) -> dict[str, np.ndarray]:
+    def render(self, qpos, mocap_pos, mocap_quat, _segment: bool = False) -> dict[str, np.ndarray]:
         """qpos [B, nq], mocap_pos [B, nmocap, 3], mocap_quat [B, nmocap, 4] -> camera -> uint8 [B, R, R, 3]."""
         qpos, mocap_pos, mocap_quat = (np.asarray(a, np.float64) for a in (qpos, mocap_pos, mocap_quat))
         m = self.model
@@ -41,7 +41,8 @@ class Renderer:
                 or mocap_quat.shape != (len(qpos), m.nmocap, 4):
             raise ValueError(f"expected qpos [B, {m.nq}], mocap_pos [B, {m.nmocap}, 3], mocap_quat [B, {m.nmocap}, 4]; "
                              f"got {qpos.shape}, {mocap_pos.shape}, {mocap_quat.shape}")
-        out = {c: np.empty((len(qpos), self.resolution, self.resolution, 3), np.uint8) for c in self.cameras}
+        shape, dtype = ((), np.int32) if _segment else ((3,), np.uint8)
+        out = {c: np.empty((len(qpos), self.resolution, self.resolution) + shape, dtype) for c in self.cameras}
         d = self._data
         for i in range(len(qpos)):
             d.qpos[:], d.mocap_pos[:], d.mocap_quat[:] = qpos[i], mocap_pos[i], mocap_quat[i]
@@ -49,8 +50,22 @@ class Renderer:
             mujoco.mj_camlight(m, d)
             for camera in self.cameras:
                 self._gl.update_scene(d, camera)
-                out[camera][i] = self._gl.render()
+                drawn = self._gl.render()
+                if _segment:  # (object id, object type) per pixel: geoms to their bodies
+                    geom = (drawn[..., 1] == mujoco.mjtObj.mjOBJ_GEOM) & (drawn[..., 0] >= 0)
+                    out[camera][i] = np.where(geom, m.geom_bodyid[np.maximum(drawn[..., 0], 0)], -1)
+                else:
+                    out[camera][i] = drawn
         return out
+
+    def bodies(self, qpos, mocap_pos, mocap_quat) -> dict[str, np.ndarray]:
+        """The body each pixel shows (segmentation; -1: none), camera -> int32 [B, R, R], same inputs as `render`."""
+        self._gl.enable_segmentation_rendering()
+        try:
+            drawn = self.render(qpos, mocap_pos, mocap_quat, _segment=True)
+        finally:
+            self._gl.disable_segmentation_rendering()
+        return drawn
 
     def render_state(self, state) -> dict[str, np.ndarray]:
         """Frames of a batched EnvState."""

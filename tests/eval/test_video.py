@@ -12,6 +12,7 @@ import pytest
 from stmerge_eval.cli import video
 from stmerge_eval.data import dataset
 from stmerge_eval.data import video_clips as video_data
+from stmerge_eval.loops import video_mechanism
 from stmerge_eval.policy import answer_model
 from stmerge_eval.report.files import markers
 from stmerge_eval.sim import render, scenes
@@ -107,6 +108,13 @@ def test_commands_make_train_evaluate_and_tables(demos, tmp_path):
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == list(range(2, 13, 2)) and rows[-1]["loss"] < rows[0]["loss"]
     assert (run / "loss.png").stat().st_size > 5000
+    every = tmp_path / "every"  # one model for every budget: the same steps, each batch under a random schedule
+    assert video.main(["train", "--data", str(clips), "--out", str(every), "--smoke", "--every-budget", "0.5", "0.3"]) == 0
+    drawn = json.loads((every / "run.json").read_text())["random_schedules"]
+    assert len(drawn) == 5 and drawn[0] == {"steps": []}
+    plain_rows = [json.loads(line)["loss"] for line in (run / "metrics.jsonl").read_text().splitlines()]
+    every_rows = [json.loads(line)["loss"] for line in (every / "metrics.jsonl").read_text().splitlines()]
+    assert plain_rows != every_rows  # the same seed and batches: only the schedules differ
     readme = tmp_path / "README.md"
     start, end = markers("video_ablation")
     readme.write_text(f"# x\n{start}\n{end}\n")
@@ -157,13 +165,22 @@ def test_commands_make_train_evaluate_and_tables(demos, tmp_path):
     best = max(layout, key=lambda r: r["accuracy"])
     assert swept["chosen"] == {k: best[k] for k in ("sigma", "sigma_t", "stride", "layers", "keep")}
     assert (tmp_path / "res" / "video_sweep.png").stat().st_size > 5000
-    scored = dict(np.load(work / "sweep_answers.npz"))
+    scored = dict(np.load(next(work.glob("sweep_answers_*.npz"))))
     assert len(scored) == 1 + 8 - 2  # the baseline; layout's first is prior's best, keep's first layout's best
     assert video.main(["evaluate", "--model", str(run / "model"), "--data", str(clips), "--smoke", "--out",
                        str(tmp_path / "chosen"), "--settings", str(tmp_path / "res" / "video_sweep.json")]) == 0
     chosen = json.loads((tmp_path / "chosen" / "video_ablation.json").read_text())
     assert (chosen["sigma"], chosen["sigma_t"], chosen["layers"]) == (best["sigma"], best["sigma_t"], best["layers"])
     assert chosen["settings"].startswith("chosen on 4 validation clips")
+    assert video.main(["mechanism", "--model", str(run / "model"), "--data", str(clips), "--smoke", "--out",
+                       str(tmp_path / "res"), "--settings", str(tmp_path / "res" / "video_sweep.json")]) == 0
+    why = json.loads((tmp_path / "res" / "video_mechanism.json").read_text())
+    assert why["clips"] == 4 and why["rows"][0]["name"] == "baseline" and why["rows"][0]["tokens"] == 64
+    assert len(why["rows"]) == 2 + len(video_mechanism.PRIORS) + (tuple(swept["chosen"].values())[:2] not in
+                                                                   video_mechanism.PRIORS)
+    for r in why["rows"]:
+        assert sum(r["fates"].values()) == r["mover_groups"] and 0 <= r["accuracy"] <= 1
+    assert (tmp_path / "res" / "video_mechanism.png").stat().st_size > 5000
 
 
 def test_flops_at_the_papers_scale(tmp_path, capsys):
@@ -214,6 +231,24 @@ def test_diagnostic_prefixes_split_merging_between_encoder_and_decoder():
             {"params": params}, video, questions)
 
 
+def test_mechanism_says_what_the_moving_objects_groups_were_merged_with():
+    segments = np.zeros((1, 2, 4, 4), np.uint8)  # 2 frames at 4 px: one slice of 2 x 2 groups of 2 x 2 px
+    segments[0, 1, 0, 3] = video_data.MOVER  # group (0, 0, 1), in the slice's second frame
+    segments[0, 0, 3, 0] = video_data.ROBOT  # group (0, 1, 0)
+    mover, background = video_mechanism.group_labels(segments, (1, 2, 2), 2)
+    np.testing.assert_array_equal(mover, [[False, True, False, False]])
+    np.testing.assert_array_equal(background, [[True, False, False, True]])
+    with pytest.raises(ValueError, match="do not tile the groups' grid"):
+        video_mechanism.group_labels(segments, (2, 2, 2), 2)
+    fates = video_mechanism.fates
+    assert fates(np.array([[1, 1, 0, 2]]), mover, background)["background"] == 1  # merged with group 0 only
+    assert fates(np.array([[0, 1, 1, 2]]), mover, background)["mixed"] == 1  # with the robot's group
+    assert fates(np.array([[0, 1, 2, 3]]), mover, background)["alone"] == 1
+    two = np.array([[False, True, True, False]])
+    assert fates(np.array([[0, 1, 1, 2]]), two, background) == {"alone": 0, "with mover": 2, "background": 0,
+                                                                  "mixed": 0}
+
+
 def test_pruning_keeps_each_questions_most_attended_tokens():
     enc = qwen_vit.VARIANTS["smoke"]
     dec = answer_model.DecoderConfig(width=32, depth=2, num_heads=2, mlp_dim=64, fourier=4)
@@ -256,6 +291,8 @@ def test_bad_command_lines_exit_with_a_message(demos, tmp_path, capsys):
         (["evaluate", "--model", str(tmp_path), "--data", str(tmp_path), "--settings", str(tmp_path / "s.json")],
          "--settings .*s.json: it was measured on split 'test', not on validation"),
         (["sweep", "--model", str(tmp_path), "--data", str(tmp_path)], "--model: .* \\(no model.json\\)"),
+        (["train", "--data", str(tmp_path), "--out", str(tmp_path / "r"), "--settings", str(tmp_path / "s.json")],
+         "--settings is for --every-budget's ST-Merge schedules"),
     ]:
         with pytest.raises(SystemExit) as e:
             video.main(argv)
