@@ -120,18 +120,25 @@ def every_budget(model: VideoModel, keeps: list[float], chosen: dict | None) -> 
 
 
 # -- evaluate ----------------------------------------------------------------------------------------------------
-def evaluate_command(args) -> int:
+def _model_and_split(args, name: str) -> tuple[VideoModel, dict]:
+    """--model and the split `name` of --data, checked against each other, or exit naming the fault."""
     try:
         model = load_model(args.model)
     except ValueError as e:
         raise SystemExit(f"--model: {e}")
     try:
-        test = video_data.read_split(args.data, "test")
+        split = video_data.read_split(args.data, name)
     except DatasetError as e:
-        raise SystemExit(f"--data: {e}")
-    if test["video"].shape[1:] != (model.frames, model.resolution, model.resolution, 3):
-        raise SystemExit(f"--data: test clips are {test['video'].shape[1:]}, the model reads "
+        hint = " (make it with `stmerge-video make --validation-demos`)" if name == "validation" else ""
+        raise SystemExit(f"--data: {e}{hint}")
+    if split["video"].shape[1:] != (model.frames, model.resolution, model.resolution, 3):
+        raise SystemExit(f"--data: {name} clips are {split['video'].shape[1:]}, the model reads "
                          f"{(model.frames, model.resolution, model.resolution, 3)}")
+    return model, split
+
+
+def evaluate_command(args) -> int:
+    model, test = _model_and_split(args, "test")
     clips = test["video"][:args.clips] if args.clips else test["video"]
     truth = test["answers"][:len(clips)]
     layers = args.layers or [model.encoder.full_attention[0]]
@@ -150,16 +157,11 @@ def _check_layers(model: VideoModel, layers) -> None:
 
 # -- mechanism ---------------------------------------------------------------------------------------------------
 def mechanism_command(args) -> int:
+    model, split = _model_and_split(args, "validation")
     try:
-        model = load_model(args.model)
-    except ValueError as e:
-        raise SystemExit(f"--model: {e}")
-    try:
-        split = video_data.read_split(args.data, "validation")
-        source = json.loads((pathlib.Path(args.data) / "videoqa.json").read_text())["splits"]["validation"]["demos"]
-        demos = Dataset(source)
-    except (DatasetError, KeyError) as e:
-        raise SystemExit(f"--data: {e} (make the validation split with `stmerge-video make --validation-demos`)")
+        demos = Dataset(json.loads((pathlib.Path(args.data) / "videoqa.json").read_text())["splits"]["validation"]["demos"])
+    except DatasetError as e:
+        raise SystemExit(f"--data: the validation split's demonstrations: {e}")
     nothing = video_data.QUESTIONS[0].answers.index("nothing")
     moving = video_data.spread(np.flatnonzero(split["answers"][:, 0] != nothing).tolist(), args.clips)
     stride, layers, keep, chosen = (2, 2, 2), [model.encoder.full_attention[0]], 0.3, None
@@ -179,17 +181,7 @@ def mechanism_command(args) -> int:
 
 # -- sweep -------------------------------------------------------------------------------------------------------
 def sweep_command(args) -> int:
-    try:
-        model = load_model(args.model)
-    except ValueError as e:
-        raise SystemExit(f"--model: {e}")
-    try:
-        split = video_data.read_split(args.data, "validation")
-    except DatasetError as e:
-        raise SystemExit(f"--data: {e} (make it with `stmerge-video make --validation-demos`)")
-    if split["video"].shape[1:] != (model.frames, model.resolution, model.resolution, 3):
-        raise SystemExit(f"--data: validation clips are {split['video'].shape[1:]}, the model reads "
-                         f"{(model.frames, model.resolution, model.resolution, 3)}")
+    model, split = _model_and_split(args, "validation")
     chosen = video_data.spread(range(len(split["video"])), args.clips)
     result = video_sweep.sweep(model, split["video"][chosen], split["answers"][chosen], args.batch, pathlib.Path(args.work),
                                args.max_keep, video_sweep.GRIDS[args.grid], devices=args.devices)
