@@ -55,7 +55,8 @@ from stmerge_eval.report.results import ClosedLoopResults, combine
 from stmerge_eval.report.tables import client_table, describe_schedule, tables, task_table
 from stmerge_eval.report.timing import machine_info
 from stmerge_eval.sim import scenes
-from stmerge_jax.schedule import METHODS, MergeSchedule, keep_ratio_schedule, method_config
+from stmerge_jax.flops import constant_r_schedule
+from stmerge_jax.schedule import METHODS, MergeSchedule, keep_ratio_schedule, method_config, tome_config
 
 
 # -- train -------------------------------------------------------------------------------------------------------
@@ -101,7 +102,8 @@ def every_budget(agent: agent_lib.Agent, keeps, starts) -> list[MergeSchedule]:
 def entries(agents: list[agent_lib.Agent], keeps: list[float], methods: list[str], ablation: bool,
             merge_trained: list[agent_lib.Agent], size_bias: bool = False) -> list[closed_loop.Entry]:
     """What to evaluate: per agent (one per resolution) the baseline and each method keeping its `keep`
-    (and, with `size_bias`, each method again with proportional attention in the language model); the
+    (and, with `size_bias`, each method again with proportional attention in the language model), ToMe with its
+    own schedule at ST-Merge's policy FLOPs (with both methods); the
     ablation's "+queues" stage (ST-Merge's config without its prior) at the highest resolution; agents
     fine-tuned with merging under their own schedule."""
     out = []
@@ -115,6 +117,9 @@ def entries(agents: list[agent_lib.Agent], keeps: list[float], methods: list[str
             if size_bias:
                 out.append(closed_loop.Entry(f"{method} {keep:.0%} + LM size bias",
                                              base.with_config(schedule=schedule, size_bias=True), "no merging"))
+        if {"tome", "st-merge"} <= set(methods):  # the ToMe a user tries first: r in every layer, ST-Merge's FLOPs
+            r, own = own_tome_schedule(base, keep)
+            out.append(closed_loop.Entry(f"tome own r={r}", base.with_config(schedule=own), "no merging"))
         if ablation and agent.resolution == top:
             grid = base.policy.config.grid
             queues = dataclasses.replace(method_config("st-merge", grid), sigma=None, window=None)
@@ -124,6 +129,17 @@ def entries(agents: list[agent_lib.Agent], keeps: list[float], methods: list[str
         label = describe_schedule(agent.policy.config)
         out.append(closed_loop.Entry(f"{label} (fine-tuned with it)", agent, label))
     return out
+
+
+def own_tome_schedule(agent: agent_lib.Agent, keep: float) -> tuple[int, MergeSchedule]:
+    """ToMe's `model.r` in every SigLIP layer, the r whose policy FLOPs come closest to ST-Merge's keeping `keep`."""
+    config = agent.policy.config
+
+    def cost(schedule):
+        return dataclasses.replace(config, schedule=schedule).flops(agent.num_steps)["total"]
+
+    return constant_r_schedule(config.grid, range(config.vision_size.depth),
+                               cost(merge_schedule("st-merge", keep, config)), tome_config(), cost)
 
 
 def write_outputs(result: ClosedLoopResults, out: pathlib.Path, stem: str, readme: pathlib.Path | None,
@@ -224,8 +240,13 @@ def curve_command(args: argparse.Namespace) -> int:
 def probe_command(args: argparse.Namespace) -> int:
     agent = agent_lib.load_agent(args.agent)
     tasks = [t for t in scenes.covered_tasks() if t.suite in args.suites][:args.tasks]
-    schedules = {f"{method} {keep:.0%}": merge_schedule(method, keep, agent.policy.config)
-                 for method in args.methods for keep in args.keeps}
+    depth, span = agent.policy.config.vision_size.depth, len(MERGE_LAYERS)
+    if max(args.layers) + span > depth:
+        raise SystemExit(f"--layers: merging in {span} layers from {max(args.layers)} needs more than the agent's "
+                         f"{depth} SigLIP layers (first layers up to {depth - span})")
+    schedules = {f"{method} {keep:.0%}" + (f" @{start}-{start + span - 1}" if args.layers != [MERGE_LAYERS[0]] else ""):
+                 merge_schedule(method, keep, agent.policy.config, range(start, start + span))
+                 for start in args.layers for method in args.methods for keep in args.keeps}
     result = probe.action_change(agent, schedules, probe.observations(agent, tasks, args.episodes))
     result = {"agent": str(args.agent), "tasks": [t.name for t in tasks], "episodes": args.episodes,
               "split": "validation", "first_seed": SPLITS["validation"], **result, "machine": machine_info()}
@@ -370,6 +391,9 @@ def parser() -> argparse.ArgumentParser:
     pr.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
     pr.add_argument("--keeps", type=keep_ratio, nargs="+", default=[0.5, 0.25, 0.1],
                     help="shares of each camera's tokens kept")
+    pr.add_argument("--layers", type=nonnegative_int, nargs="+", default=[MERGE_LAYERS[0]], metavar="L",
+                    help=f"the first of the {len(MERGE_LAYERS)} SigLIP layers each schedule merges in, one grid row "
+                         "per value (default %(default)s)")
     task_arguments(pr, episodes=2, what="first-step observations per task")
     pr.add_argument("--out", default="results")
     pr.add_argument("--stem", default="probe")

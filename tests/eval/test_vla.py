@@ -250,14 +250,17 @@ def test_commands_train_evaluate_and_tables(data, tmp_path, capsys):
                      "--readme", str(readme)]) == 0
     result = json.loads((tmp_path / "res" / "vla_smoke.json").read_text())
     names = [r["name"] for r in result["rows"]]
-    assert names == ["baseline", "tome 25%", "tome 25% + LM size bias", "st-merge 25%", "st-merge 25% + LM size bias",
-                     "+queues 25%", "st-merge 25% (fine-tuned with it)"]
+    assert names[:5] + names[6:] == ["baseline", "tome 25%", "tome 25% + LM size bias", "st-merge 25%",
+                                     "st-merge 25% + LM size bias", "+queues 25%", "st-merge 25% (fine-tuned with it)"]
+    own = result["rows"][5]  # ToMe's own schedule (r in every SigLIP layer) at ST-Merge's policy FLOPs
+    assert re.fullmatch(r"tome own r=\d+", own["name"]) and len(own["schedule"]["steps"]) >= 2
+    assert abs(own["gflops"] - result["rows"][3]["gflops"]) < 0.2 * result["rows"][3]["gflops"]
     for r in result["rows"]:
         s = r["suites"]["all"]
         assert s["episodes"] == 2 and 0 <= s["ci95"][0] <= s["rate"] <= s["ci95"][1] <= 1
         assert r["latency_ms"] > 0 and r["calls"] > 0 and r["invalid_actions"] == 0
         assert r["tasks"][TASK.name]["episodes"] == 2 and 0 <= r["clipped_share"] <= 1
-    assert [r["tokens_per_camera"] for r in result["rows"]] == [16, 4, 4, 4, 4, 4, 4]
+    assert [r["tokens_per_camera"] for i, r in enumerate(result["rows"]) if i != 5] == [16, 4, 4, 4, 4, 4, 4]
     assert result["rows"][-1]["trained"] == "st-merge 25%"
     md = (tmp_path / "res" / "vla_smoke.md").read_text()
     record = results.ClosedLoopResults.from_dict(result)
@@ -344,6 +347,15 @@ def test_probe_scores_each_schedule_and_its_two_sides(tmp_path, capsys):
     assert all(0 < v < 2 for v in row["rms"].values())
     assert row["gflops"]["merged"] < result["baseline_gflops"] < row["gflops"]["pooled"]
     assert "| st-merge 50% | 8 |" in (tmp_path / "p.md").read_text()
+    # the layer grid: the same schedule in deeper layers, one row per first layer
+    vla.main(["probe", "--agent", str(ROOT / "agents" / "base32"), "--tasks", "1", "--episodes", "2",
+              "--methods", "st-merge", "--keeps", "0.5", "--layers", "0", "2", "--out", str(tmp_path), "--stem", "g"])
+    rows = json.loads((tmp_path / "g.json").read_text())["rows"]
+    assert [r["name"] for r in rows] == ["st-merge 50% @0-1", "st-merge 50% @2-3"]
+    assert rows[0]["rms"]["merged"] == pytest.approx(row["rms"]["merged"], rel=1e-5)
+    assert rows[1]["gflops"]["merged"] > rows[0]["gflops"]["merged"]  # merging later saves less
+    with pytest.raises(SystemExit, match="--layers: merging in 2 layers from 3 needs more than the agent's 4"):
+        vla.main(["probe", "--agent", str(ROOT / "agents" / "base32"), "--layers", "3"])
 
 
 def test_bad_command_lines_exit_with_a_message(data, tmp_path, capsys):
