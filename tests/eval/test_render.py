@@ -28,6 +28,21 @@ def test_frames_shape_dtype_and_content(env):
         after = r.render(moved, mpos, mquat)["agentview"][0]
     changed = np.abs(after.astype(int) - frames["agentview"][0].astype(int)).sum(-1) > 30
     assert 20 < changed.sum() < 0.2 * changed.size
+
+
+def test_bodies_say_which_body_each_pixel_shows(env):
+    qpos, mpos, mquat = (np.asarray(a)[None] for a in env.initial_positions(jax.random.key(0)))
+    m = env.mj_model
+    with render.Renderer(m, 96, cameras=("agentview",)) as r:
+        rgb = r.render(qpos, mpos, mquat)["agentview"][0]
+        bodies = r.bodies(qpos, mpos, mquat)["agentview"][0]
+        again = r.render(qpos, mpos, mquat)["agentview"][0]
+    np.testing.assert_array_equal(rgb, again)  # segmentation is switched off again after
+    assert bodies.shape == (96, 96) and bodies.dtype == np.int32 and bodies.min() >= -1 and bodies.max() < m.nbody
+    milk = bodies == m.body("milk_1").id
+    assert 10 < milk.sum() < 0.1 * milk.size
+    # the carton's pixels are the carton's colour: white, brighter than the table around it
+    assert rgb[milk].mean() > rgb[bodies == 0].mean()
     rows, cols = np.nonzero(changed)
     assert np.ptp(rows) < 60 and np.ptp(cols) < 70  # one local region, not a global shift
 

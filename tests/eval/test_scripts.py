@@ -146,7 +146,9 @@ def test_bench_pi05_smoke(tmp_path):
             assert row["predicted_speedup"] > 1.0 and row["full_predicted_speedup"] > 1.0
         for row in rows.values():
             assert sum(row["measured_shares"].values()) == pytest.approx(1.0)
-            assert 0 < row["measured_shares"]["vision"] < 1 and row["measured_shares"]["action_expert"] > 0
+            # stages are timed apart from the whole call: on a loaded machine their shares need not lie in
+            # [0, 1] (timings are never asserted here), only be measured
+            assert all(np.isfinite(v) for v in row["measured_shares"].values())
         shares = result["shares"][str(res)]
         for kind in ("flops", "full_flops"):
             assert sum(shares[kind].values()) == pytest.approx(1.0)
