@@ -28,6 +28,8 @@ def test_frames_shape_dtype_and_content(env):
         after = r.render(moved, mpos, mquat)["agentview"][0]
     changed = np.abs(after.astype(int) - frames["agentview"][0].astype(int)).sum(-1) > 30
     assert 20 < changed.sum() < 0.2 * changed.size
+    rows, cols = np.nonzero(changed)
+    assert np.ptp(rows) < 60 and np.ptp(cols) < 70  # one local region, not a global shift
 
 
 def test_bodies_say_which_body_each_pixel_shows(env):
@@ -43,8 +45,6 @@ def test_bodies_say_which_body_each_pixel_shows(env):
     assert 10 < milk.sum() < 0.1 * milk.size
     # the carton's pixels are the carton's colour: white, brighter than the table around it
     assert rgb[milk].mean() > rgb[bodies == 0].mean()
-    rows, cols = np.nonzero(changed)
-    assert np.ptp(rows) < 60 and np.ptp(cols) < 70  # one local region, not a global shift
 
 
 def test_bad_requests(env):
