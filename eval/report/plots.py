@@ -218,7 +218,7 @@ def fates(result: dict, path=None, title: str | None = None) -> Figure:
     were merged with (stacked bars) and the accuracy on the same clips (points, right axis)."""
     rows = [r for r in result["rows"] if r["name"] != "baseline"]
     fates_ = list(rows[0]["shares"]) if rows else []
-    fig, ax = plt.subplots(figsize=(7.2, 4.2))
+    fig, ax = plt.subplots(figsize=(8.4, 4.2))
     x = np.arange(len(rows))
     bottom = np.zeros(len(rows))
     for fate in fates_:
@@ -233,5 +233,5 @@ def fates(result: dict, path=None, title: str | None = None) -> Figure:
                label="'which object moves?'")
     right.set_ylabel("accuracy on these clips (%)")
     handles = ax.get_legend_handles_labels()[0] + right.get_legend_handles_labels()[0]
-    ax.legend(handles, [h.get_label() for h in handles], fontsize=7, loc="lower left", ncol=2)
+    right.legend(handles, [h.get_label() for h in handles], fontsize=7, loc="upper left", bbox_to_anchor=(1.1, 1.0))
     return _finish(fig, path, title, ax)
