@@ -3,6 +3,8 @@ through openpi's client) and the video QA ablation."""
 
 from __future__ import annotations
 
+import re
+
 from stmerge_eval.presets import MERGE_LAYERS
 from stmerge_eval.report.results import ClosedLoopResults, Summary, TunerRow, VideoResults
 from stmerge_jax.models import pi05
@@ -43,7 +45,8 @@ def tables(result: ClosedLoopResults) -> str:
                      + f" | {_pct(r.success)} | {r.latency_ms:.1f} | {b.latency_ms / r.latency_ms:.2f}x | "
                      f"{r.gflops / b.gflops:.2f} |")
     top = max(base) if base else None
-    ablation = {r.name.split(" ")[0]: r for r in rows if r.resolution == top and "fine-tuned" not in r.name}
+    # the stages' rows are "<method> <keep>%" (not ToMe's own schedule, size-bias or fine-tuned variants)
+    ablation = {r.name.split(" ")[0]: r for r in rows if r.resolution == top and (r.name == "baseline" or re.fullmatch(r"\S+ \d+%", r.name))}
     if top is not None and "+queues" in ablation:
         b = base[top]
         lines += ["", f"Ablation at {top} px (weights trained without merging):", "",

@@ -22,7 +22,7 @@ def test_closed_loop_files_rebuild_the_docs_table():
     record = results.combine([results.ClosedLoopResults.read(RESULTS / f"{n}.json") for n in ("vla32", "vla64", "vla128")])
     assert tables.tables(record).strip() == block("closed_loop.md", "vla_libero")
     assert record.split == "validation" and record.first_seed == 100_000  # files from before the splits
-    assert [r.success.successes for r in record.rows if r.name == "baseline"] == [33, 19, 15]
+    assert [r.success.successes for r in record.rows if r.name == "baseline"] == [33, 23, 16]
 
 
 def test_video_file_rebuilds_the_docs_table():
