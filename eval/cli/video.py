@@ -278,33 +278,21 @@ def parse_args(argv=None) -> argparse.Namespace:
     e.set_defaults(run=evaluate_command)
 
     w = sub.add_parser("sweep", help="choose ST-Merge's settings on the validation split")
-    w.add_argument("--model", required=True, help="model directory (train's <out>/model)")
-    w.add_argument("--data", required=True, help="video QA folder with a validation split")
+    _validation_arguments(w, "video_sweep")
     w.add_argument("--max-keep", type=merged_share, default=0.3, help="the chosen setting keeps at most this share")
     w.add_argument("--clips", type=nonnegative_int, default=0,
                    help="N validation clips evenly spread over the split (0: all)")
     w.add_argument("--grid", choices=sorted(video_sweep.GRIDS), default="full", help="the values each stage tries")
-    w.add_argument("--batch", type=positive_int, default=8)
     w.add_argument("--work", default="runs/video_sweep", help="folder of each scored setting's answers (resumes)")
-    w.add_argument("--out", default="results")
-    w.add_argument("--stem", default="video_sweep")
-    w.add_argument("--plot", type=pathlib.Path, help="where to save the picture (default <out>/<stem>.png)")
-    w.add_argument("--readme", type=pathlib.Path, help="markdown page whose video_sweep block to refresh")
     devices.add_arguments(w, hosts=False)
     w.add_argument("--smoke", action="store_true", help="the first 8 validation clips (CI)")
     w.set_defaults(run=sweep_command)
 
     h = sub.add_parser("mechanism", help="where the moving object's groups go when tokens merge (validation)")
-    h.add_argument("--model", required=True, help="model directory (train's <out>/model)")
-    h.add_argument("--data", required=True, help="video QA folder with a validation split")
+    _validation_arguments(h, "video_mechanism")
     h.add_argument("--settings", type=pathlib.Path, help="a sweep results file: its stride, layers, keep and prior")
     h.add_argument("--clips", type=positive_int, default=300,
                    help="N validation clips with a moving object, evenly spread over the split")
-    h.add_argument("--batch", type=positive_int, default=8)
-    h.add_argument("--out", default="results")
-    h.add_argument("--stem", default="video_mechanism")
-    h.add_argument("--plot", type=pathlib.Path, help="where to save the picture (default <out>/<stem>.png)")
-    h.add_argument("--readme", type=pathlib.Path, help="markdown page whose video_mechanism block to refresh")
     h.add_argument("--smoke", action="store_true", help="the first 4 clips (CI)")
     h.set_defaults(run=mechanism_command)
 
@@ -326,6 +314,17 @@ def parse_args(argv=None) -> argparse.Namespace:
     args = p.parse_args(argv)
     _check(p, args)
     return args
+
+
+def _validation_arguments(p: argparse.ArgumentParser, stem: str) -> None:
+    """The options `sweep` and `mechanism` share: the model, the folder with a validation split, the outputs."""
+    p.add_argument("--model", required=True, help="model directory (train's <out>/model)")
+    p.add_argument("--data", required=True, help="video QA folder with a validation split")
+    p.add_argument("--batch", type=positive_int, default=8)
+    p.add_argument("--out", default="results")
+    p.add_argument("--stem", default=stem)
+    p.add_argument("--plot", type=pathlib.Path, help="where to save the picture (default <out>/<stem>.png)")
+    p.add_argument("--readme", type=pathlib.Path, help=f"markdown page whose {stem} block to refresh")
 
 
 def _check(p: argparse.ArgumentParser, args) -> None:
