@@ -158,8 +158,12 @@ def _check_layers(model: VideoModel, layers) -> None:
 # -- mechanism ---------------------------------------------------------------------------------------------------
 def mechanism_command(args) -> int:
     model, split = _model_and_split(args, "validation")
+    entry = json.loads((pathlib.Path(args.data) / "videoqa.json").read_text())["splits"]["validation"]
+    if "demos" not in entry:
+        raise SystemExit(f"--data: the manifest does not say which demonstrations its validation split came from "
+                         f"(make it again with `stmerge-video make --validation-demos`)")
     try:
-        demos = Dataset(json.loads((pathlib.Path(args.data) / "videoqa.json").read_text())["splits"]["validation"]["demos"])
+        demos = Dataset(entry["demos"])
     except DatasetError as e:
         raise SystemExit(f"--data: the validation split's demonstrations: {e}")
     nothing = video_data.QUESTIONS[0].answers.index("nothing")
