@@ -160,8 +160,8 @@ def mechanism_command(args) -> int:
     model, split = _model_and_split(args, "validation")
     entry = json.loads((pathlib.Path(args.data) / "videoqa.json").read_text())["splits"]["validation"]
     if "demos" not in entry:
-        raise SystemExit(f"--data: the manifest does not say which demonstrations its validation split came from "
-                         f"(make it again with `stmerge-video make --validation-demos`)")
+        raise SystemExit("--data: the manifest does not say which demonstrations its validation split came from "
+                         "(make it again with `stmerge-video make --validation-demos`)")
     try:
         demos = Dataset(entry["demos"])
     except DatasetError as e:
