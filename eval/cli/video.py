@@ -47,7 +47,7 @@ from stmerge_eval.report.files import replace_block, write_results
 from stmerge_eval.report.results import VideoResults
 from stmerge_eval.report.tables import video_table
 from stmerge_jax.models import qwen_vit
-from stmerge_jax.schedule import MergeSchedule, ablation_configs, keep_ratio_schedule, method_schedule
+from stmerge_jax.schedule import MergeSchedule, ablation_configs, keep_ratio_schedule
 
 
 # -- make --------------------------------------------------------------------------------------------------------
@@ -106,15 +106,12 @@ def train_command(args) -> int:
 def every_budget(model: VideoModel, keeps: list[float], chosen: dict | None) -> list[MergeSchedule]:
     """No merging, and ToMe (as published) and ST-Merge keeping each share: ST-Merge with a sweep's `chosen`
     stride, layers and prior, or the defaults (stride 2 2 2, the first full-attention layer, sigma 1, sigma_t 1)."""
-    groups = qwen_vit.unit_grid(model.encoder, (1, model.frames, model.resolution, model.resolution, 3), "group")[0]
     c = chosen or {"stride": (2, 2, 2), "layers": (model.encoder.full_attention[0],), "sigma": 1.0, "sigma_t": 1.0}
     config = ablation_configs(stride=tuple(c["stride"]), sigma=c["sigma"], sigma_t=c["sigma_t"])["+poscorr"]
     _check_layers(model, c["layers"])
     try:
         return [MergeSchedule()] + [s for keep in keeps for s in (
-            method_schedule("tome", groups, keep, c["layers"], depth=model.encoder.depth,
-                            mergeable=model.encoder.full_attention),
-            keep_ratio_schedule(groups, keep, config, c["layers"]))]
+            model.tome_schedule(keep, c["layers"]), keep_ratio_schedule(model.grid(), keep, config, c["layers"]))]
     except ValueError as e:
         raise SystemExit(f"--every-budget: {e}")
 

@@ -25,8 +25,7 @@ from stmerge_eval.data import video_clips as video_data
 from stmerge_eval.loops.video_qa import accuracy
 from stmerge_eval.policy.video_model import VideoModel, predict_fn
 from stmerge_eval.report.timing import machine_info
-from stmerge_jax.models import qwen_vit
-from stmerge_jax.schedule import MergeSchedule, ablation_configs, keep_ratio_schedule, method_schedule
+from stmerge_jax.schedule import MergeSchedule, ablation_configs, keep_ratio_schedule
 
 FATES = ("alone", "with mover", "background", "mixed")
 # (sigma, sigma_t) of the prior rows: none, equal scales, one axis only, and a prior that lets tokens follow
@@ -39,12 +38,10 @@ def schedules(model: VideoModel, stride, layers, keep: float, chosen: tuple | No
               ) -> dict[str, tuple[MergeSchedule, dict]]:
     """The rows: the baseline, ToMe as published, and ST-Merge with each prior of PRIORS (and `chosen`, a sweep's
     (sigma, sigma_t)) at one stride, layers and keep."""
-    groups, _ = qwen_vit.unit_grid(model.encoder, (1, model.frames, model.resolution, model.resolution, 3), "group")
+    groups = model.grid()
     base = {"stride": list(stride), "layers": list(layers), "keep": keep}
     out = {"baseline": (MergeSchedule(), {"sigma": None, "sigma_t": None, **base, "keep": 1.0}),
-           "ToMe (as published)": (method_schedule("tome", groups, keep, layers, depth=model.encoder.depth,
-                                                   mergeable=model.encoder.full_attention),
-                                   {"sigma": None, "sigma_t": None, **base})}
+           "ToMe (as published)": (model.tome_schedule(keep, layers), {"sigma": None, "sigma_t": None, **base})}
     priors = list(PRIORS) + ([tuple(chosen)] if chosen and tuple(chosen) not in PRIORS else [])
     for sigma, sigma_t in priors:
         config = ablation_configs(stride=tuple(stride), sigma=sigma, sigma_t=sigma_t)["+poscorr"]
@@ -86,8 +83,7 @@ def mechanism(model: VideoModel, clips: np.ndarray, truth: np.ndarray, segments:
     """Each named schedule's fates of the mover's groups and its accuracy on the clips (uint8 (N, T, R, R, 3),
     answers (N, Q), `segments` of `video_data.clip_segments`). schedules: name -> (schedule, settings to report)."""
     start = time.perf_counter()
-    grid, _ = qwen_vit.unit_grid(model.encoder, (1,) + clips.shape[1:], "group")
-    mover, background = group_labels(segments, grid, model.encoder.temporal_patch)
+    mover, background = group_labels(segments, model.grid(), model.encoder.temporal_patch)
     rows = []
     for name, (schedule, settings) in tqdm(schedules.items(), desc="mechanism", unit="schedule"):
         predict = predict_fn(model.module(schedule, "group"), extras=True)
@@ -98,7 +94,7 @@ def mechanism(model: VideoModel, clips: np.ndarray, truth: np.ndarray, segments:
             sources.append(np.asarray(extras["merge_state"].source))
         counts = fates(np.concatenate(sources), mover, background)
         total = sum(counts.values())
-        rows.append({"name": name, **settings, "tokens": int(np.concatenate(sources).max(initial=-1) + 1),
+        rows.append({"name": name, **settings, "tokens": int(extras["merge_state"].num_tokens),
                      "mover_groups": total, "fates": counts,
                      "shares": {k: v / total if total else 0.0 for k, v in counts.items()},
                      **accuracy(np.concatenate(answers) == truth)})

@@ -16,14 +16,12 @@ from stmerge_eval.report.results import VideoResults, VideoRow
 from stmerge_eval.report.stats import paired_difference, wilson
 from stmerge_eval.report.timing import machine_info, time_interleaved
 from stmerge_jax.flops import constant_r_schedule, rope_vit_flops
-from stmerge_jax.models import qwen_vit
 from stmerge_jax.schedule import (
     MergeConfig,
     MergeSchedule,
     ablation_configs,
     keep_ratio_schedule,
     method_config,
-    method_schedule,
 )
 from stmerge_jax.tuner import mean_cosine
 
@@ -31,9 +29,7 @@ from stmerge_jax.tuner import mean_cosine
 def variants(model: VideoModel, keep: float, layers: list[int], sigma: float | None, sigma_t: float | None,
              stride: tuple[int, int, int] = (2, 2, 2)) -> dict[str, dict]:
     """The rows of the ablation and comparison: name -> schedule, merge unit, pruning, what it is."""
-    shape = (1, model.frames, model.resolution, model.resolution, 3)
-    groups, _ = qwen_vit.unit_grid(model.encoder, shape, "group")
-    tokens, _ = qwen_vit.unit_grid(model.encoder, shape, "token")
+    groups, tokens = model.grid("group"), model.grid("token")
     stages = ablation_configs(stride=stride, sigma=sigma, sigma_t=sigma_t)
 
     def on(config, grid=groups):
@@ -42,8 +38,7 @@ def variants(model: VideoModel, keep: float, layers: list[int], sigma: float | N
     visual = math.prod(groups)
     prune_at = min(2, model.decoder.depth - 1)  # FastV's K = 2, where the decoder is deep enough
     rows = {"baseline": {"schedule": MergeSchedule(), "what": "Qwen2.5-VL-style encoder, no merging"}}
-    tome = method_schedule("tome", groups, keep, layers, depth=model.encoder.depth,
-                           mergeable=model.encoder.full_attention)
+    tome = model.tome_schedule(keep, layers)
     st_merge = on(stages["+poscorr"])
 
     def encoder_flops(schedule):

@@ -33,8 +33,7 @@ from stmerge_eval.policy.video_model import VideoModel, predict_fn
 from stmerge_eval.report.stats import paired_difference
 from stmerge_eval.report.timing import machine_info
 from stmerge_jax.flops import rope_vit_flops
-from stmerge_jax.models import qwen_vit
-from stmerge_jax.schedule import MergeSchedule, ablation_configs, keep_ratio_schedule, method_schedule
+from stmerge_jax.schedule import MergeSchedule, ablation_configs, keep_ratio_schedule
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,12 +73,10 @@ class Setting:
 
     def schedule(self, model: VideoModel) -> MergeSchedule:
         """ValueError where the keep is out of reach of the stride in these layers."""
-        groups = _groups(model)
         if self.method == "tome":
-            return method_schedule("tome", groups, self.keep, self.layers, depth=model.encoder.depth,
-                                   mergeable=model.encoder.full_attention)
+            return model.tome_schedule(self.keep, self.layers)
         config = ablation_configs(stride=self.stride, sigma=self.sigma, sigma_t=self.sigma_t)["+poscorr"]
-        return keep_ratio_schedule(groups, self.keep, config, self.layers)
+        return keep_ratio_schedule(model.grid(), self.keep, config, self.layers)
 
 
 def settings_of(chosen: dict) -> dict:
@@ -87,10 +84,6 @@ def settings_of(chosen: dict) -> dict:
     if not isinstance(chosen, dict) or sorted(chosen) != sorted(SETTING_KEYS):
         raise ValueError(f"chosen settings must have exactly the keys {sorted(SETTING_KEYS)}, got {chosen!r}")
     return {**chosen, "stride": tuple(chosen["stride"]), "layers": tuple(chosen["layers"])}
-
-
-def _groups(model: VideoModel):
-    return qwen_vit.unit_grid(model.encoder, (1, model.frames, model.resolution, model.resolution, 3), "group")[0]
 
 
 def _score(model: VideoModel, schedule: MergeSchedule, clips, truth, batch, parallel, placed) -> np.ndarray:
@@ -109,7 +102,7 @@ def sweep(model: VideoModel, clips: np.ndarray, truth: np.ndarray, batch: int, w
     for size in sorted({len(clips[i:i + batch]) for i in range(0, len(clips), batch)}):
         parallel.check_batch(size, "number of clips in a batch (--batch, and the last one)")
     placed = parallel.replicate(model.params)
-    groups = _groups(model)
+    groups = model.grid()
     work.mkdir(parents=True, exist_ok=True)
     # one cache per set of clips: the answers of other clips never stand in for these
     fingerprint = hashlib.sha256(clips[:, :, ::7, ::7].tobytes() + truth.tobytes()).hexdigest()[:16]

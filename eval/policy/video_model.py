@@ -23,7 +23,7 @@ from stmerge_eval.policy import answer_model
 from stmerge_eval.policy import train as train_lib
 from stmerge_jax import checkpoints
 from stmerge_jax.models import qwen_vit
-from stmerge_jax.schedule import MergeSchedule
+from stmerge_jax.schedule import MergeSchedule, method_schedule
 
 QUESTION_IDS = np.arange(len(video_data.QUESTIONS), dtype=np.int32)
 VALID = np.array([[a < len(q.answers) for a in range(video_data.NUM_ANSWERS)] for q in video_data.QUESTIONS])
@@ -43,6 +43,16 @@ class VideoModel:
                prune: tuple[int, int] | None = None, prefix: str = "merged") -> answer_model.AnswerModel:
         return answer_model.AnswerModel(self.encoder, self.decoder, len(video_data.QUESTIONS), video_data.NUM_ANSWERS,
                                         schedule, merge_unit, prune, prefix)
+
+    def grid(self, merge_unit: str = "group") -> tuple[int, int, int]:
+        """The merge units' grid (slices, rows, cols) of one clip."""
+        return qwen_vit.unit_grid(self.encoder, (1, self.frames, self.resolution, self.resolution, 3), merge_unit)[0]
+
+    def tome_schedule(self, keep: float, layers) -> MergeSchedule:
+        """ToMe as published keeping `keep` of the groups after `layers` (on into the next full-attention layers
+        where it must: it removes at most half a layer's tokens)."""
+        return method_schedule("tome", self.grid(), keep, layers, depth=self.encoder.depth,
+                               mergeable=self.encoder.full_attention)
 
     def meta(self) -> dict:
         return {"encoder": dataclasses.asdict(self.encoder), "decoder": dataclasses.asdict(self.decoder),
