@@ -175,8 +175,13 @@ def evaluate_command(args: argparse.Namespace) -> int:
         tasks = tasks[:args.tasks]
     todo = entries(agents, keeps, args.methods, args.ablation, merge_trained, args.size_bias)
     start = time.perf_counter()
-    rows = closed_loop.evaluate(todo, tasks, args.episodes, args.replan, args.repeats, batch=args.batch,
-                                max_steps=args.max_steps, split=args.split, devices=args.devices)
+    progress = pathlib.Path(args.out) / f"{args.stem}.progress.json"  # a killed run, started again, resumes
+    try:
+        rows = closed_loop.evaluate(todo, tasks, args.episodes, args.replan, args.repeats, batch=args.batch,
+                                    max_steps=args.max_steps, split=args.split, devices=args.devices,
+                                    resume=progress)
+    except ValueError as e:
+        raise SystemExit(f"evaluate: {e}")
     first = agents[0]
     suites = list(dict.fromkeys(t.suite for t in tasks))
     result = ClosedLoopResults(
@@ -187,6 +192,7 @@ def evaluate_command(args: argparse.Namespace) -> int:
         agents=tuple(str(a) for a in args.agents), merge_trained=tuple(str(a) for a in args.merge_trained),
         seconds=time.perf_counter() - start, machine=machine_info())
     write_outputs(result, pathlib.Path(args.out), args.stem, args.readme, args.plot)
+    progress.unlink()
     return 0
 
 
@@ -352,7 +358,8 @@ def parser() -> argparse.ArgumentParser:
     e.add_argument("--repeats", type=positive_int, default=20, help="timed batch-1 calls per policy")
     e.add_argument("--demo-seeds", type=positive_int, default=50,
                    help="episodes per task in the training data (for the table's note)")
-    e.add_argument("--out", default="results", help="folder for the results JSON, markdown and plot")
+    e.add_argument("--out", default="results", help="folder for the results JSON, markdown and plot (and, while it "
+                   "runs, <stem>.progress.json: a killed evaluation started again resumes from it)")
     e.add_argument("--stem", default="vla", help="results file names")
     e.add_argument("--plot", type=pathlib.Path, help="where to save the success-vs-latency plot")
     e.add_argument("--readme", type=pathlib.Path, help="markdown page whose vla_libero block to refresh (docs/closed_loop.md)")

@@ -17,6 +17,8 @@ what validation chose. Every row of one evaluation runs the same seeds, and so t
 from __future__ import annotations
 
 import dataclasses
+import json
+import pathlib
 import time
 
 import jax
@@ -24,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
+from stmerge_eval.files import atomic_write
 from stmerge_eval.parallel import DataParallel
 from stmerge_eval.policy.agent import Agent
 from stmerge_eval.presets import SPLITS
@@ -107,6 +110,28 @@ class Entry:
     trained: str  # how its weights were trained, e.g. "no merging" or "st-merge 10%"
 
 
+class Progress:
+    """The finished (entry, task) runs of one evaluation, written to a JSON file after each: an evaluation
+    killed and started again with the same arguments runs only what is missing (a run's seeds fix its
+    episodes and noise, so the rows are those of an uninterrupted evaluation; only the latency is timed anew)."""
+
+    def __init__(self, path: pathlib.Path, key: dict):
+        self.path, self.key = path, json.loads(json.dumps(key))
+        self.done: dict[str, dict] = {}
+        if path.exists():
+            saved = json.loads(path.read_text())
+            if saved.get("key") != self.key:
+                changed = sorted(k for k in {**self.key, **saved.get("key", {})}
+                                 if saved.get("key", {}).get(k) != self.key.get(k))
+                raise ValueError(f"{path} holds the progress of another evaluation (it differs in {changed}): "
+                                 f"remove it to start afresh, or write this one elsewhere")
+            self.done = saved["done"]
+
+    def record(self, run: str, result: dict) -> None:
+        self.done[run] = result
+        atomic_write(self.path, json.dumps({"key": self.key, "done": self.done}).encode())
+
+
 def first_inputs(env: Env, renderer: Renderer, seed: int) -> tuple[dict, np.ndarray, list[str]]:
     """(frames, robot state [1, 8], [prompt]) of an episode's first step: a real observation to time a policy on."""
     state = env.reset(episode_keys(env.task.name, [seed])[0])
@@ -124,15 +149,29 @@ def latencies_ms(calls: list[tuple[Agent, object]], repeats: int) -> list[float]
     return time_interleaved([lambda a=a, o=o: a.sample(rng, o) for a, o in calls], repeats)
 
 
+def task_run(agent: Agent, env: Env, renderer: Renderer, seeds: list[int], batch: int, replan: int,
+             max_steps: int | None, parallel: DataParallel) -> dict:
+    """All of one task's episodes for one agent, `batch` at a time: successes and the calls' counts (plain JSON)."""
+    start = time.perf_counter()
+    done = {"successes": 0, "calls": 0, "clipped": 0, "action_entries": 0, "invalid_actions": 0, "call_ms": []}
+    for b in range(0, len(seeds), batch):
+        out = run_episodes(agent, env, renderer, seeds[b:b + batch], replan, max_steps, parallel)
+        done["successes"] += int(out["success"].sum())
+        for k in ("calls", "clipped", "action_entries", "invalid_actions", "call_ms"):
+            done[k] += out[k]
+    return {**done, "seconds": time.perf_counter() - start}
+
+
 def evaluate(entries: list[Entry], tasks: list[Task], episodes: int, replan: int, repeats: int,
              batch: int | None = None, max_steps: int | None = None, progress: bool = True,
-             split: str = "validation", devices: int = 1) -> list[Row]:
+             split: str = "validation", devices: int = 1, resume: pathlib.Path | None = None) -> list[Row]:
     """Every entry on `episodes` episodes of every task (the first seeds of `split`), `batch` at a time
     (default: all of a task's episodes at once); then each entry's latency at batch 1, all entries timed in
     this run, interleaved. Returns one row per entry (`report.tables` makes the tables).
 
     devices: the policy's calls split over the first `devices` of this host's devices (every batch a
     multiple of them); the same episodes and noise as on one device. The latency is timed on one device.
+    resume: a progress file (`Progress`): the runs it holds are taken from it, each new one is added to it.
     """
     if not entries or not tasks or episodes < 1 or repeats < 1:
         raise ValueError(f"need entries, tasks, episodes >= 1 and repeats >= 1; got {len(entries)}, {len(tasks)}, "
@@ -155,6 +194,11 @@ def evaluate(entries: list[Entry], tasks: list[Task], episodes: int, replan: int
     for size in sorted({len(seeds[b:b + batch]) for b in range(0, episodes, batch)}):
         parallel.check_batch(size, "number of episodes in a batch (--batch, or --episodes without it)")
     placed = [replicated(e.agent, parallel) for e in entries]
+    key = {"entries": [[e.name, e.agent.resolution, e.trained, e.agent.policy.config.schedule.to_dict()]
+                       for e in entries],
+           "tasks": [t.name for t in tasks], "episodes": episodes, "replan": replan, "max_steps": max_steps,
+           "split": split}
+    progress_file = Progress(resume, key) if resume is not None else None
     results = [{"tasks": {}, "seconds": 0.0, "calls": 0, "call_ms": [], "clipped": 0, "action_entries": 0,
                 "invalid_actions": 0} for _ in entries]
     samples = {}  # resolution -> one real observation (the first task's first frame), for the latency timing
@@ -167,16 +211,16 @@ def evaluate(entries: list[Entry], tasks: list[Task], episodes: int, replan: int
                     for entry, agent, result in zip(entries, placed, results):
                         if entry.agent.resolution != res:
                             continue
-                        start, success = time.perf_counter(), []
-                        for b in range(0, episodes, batch):
-                            out = run_episodes(agent, env, renderer, seeds[b:b + batch], replan, max_steps, parallel)
-                            success += out["success"].tolist()
-                            for k in ("calls", "clipped", "action_entries", "invalid_actions"):
-                                result[k] += out[k]
-                            result["call_ms"] += out["call_ms"]
-                        result["seconds"] += time.perf_counter() - start
-                        result["tasks"][task.name] = TaskResult(task.suite, int(sum(success)), len(success))
-                        bar.set_postfix(entry=f"{entry.name}@{res}", success=f"{np.mean(success):.2f}")
+                        run = f"{entry.name}@{res}|{task.name}"
+                        done = progress_file.done.get(run) if progress_file else None
+                        if done is None:
+                            done = task_run(agent, env, renderer, seeds, batch, replan, max_steps, parallel)
+                            if progress_file:
+                                progress_file.record(run, done)
+                        for k in ("calls", "clipped", "action_entries", "invalid_actions", "call_ms", "seconds"):
+                            result[k] += done[k]
+                        result["tasks"][task.name] = TaskResult(task.suite, done["successes"], episodes)
+                        bar.set_postfix(entry=f"{entry.name}@{res}", success=f"{done['successes'] / episodes:.2f}")
                         bar.update()
                     if res not in samples:
                         samples[res] = first_inputs(env, renderer, seeds[0])

@@ -249,6 +249,7 @@ def test_commands_train_evaluate_and_tables(data, tmp_path, capsys):
                      "--size-bias", "--merge-trained", str(merged / "agent"), "--out", str(tmp_path / "res"),
                      "--readme", str(readme)]) == 0
     result = json.loads((tmp_path / "res" / "vla_smoke.json").read_text())
+    assert not (tmp_path / "res" / "vla_smoke.progress.json").exists()  # kept only while the evaluation runs
     names = [r["name"] for r in result["rows"]]
     assert names[:5] + names[6:] == ["baseline", "tome 25%", "tome 25% + LM size bias", "st-merge 25%",
                                      "st-merge 25% + LM size bias", "+queues 25%", "st-merge 25% (fine-tuned with it)"]
@@ -314,6 +315,23 @@ def test_tuner_table_gives_each_schedule_its_speed_up_over_the_baseline():
     assert lines[3] == "| tuned | 0: 100, 2: 20 | 136 | 0.80 | 0.980 | 0.200 | 2/10, 20.0% (6%-51%) | 20.0 | 2.00x |"
     with pytest.raises(ValueError, match="need a 'baseline' row"):
         tables.tuner_table(rows[1:])
+
+
+def test_a_killed_evaluation_resumes_from_its_progress_file(data, tmp_path, monkeypatch):
+    agent, progress = _fresh(data), tmp_path / "vla.progress.json"
+    entries = [closed_loop.Entry("x", agent, "no merging")]
+    rows = closed_loop.evaluate(entries, [TASK], 2, 5, 1, max_steps=12, progress=False, resume=progress)
+    assert list(json.loads(progress.read_text())["done"]) == [f"x@{RES}|{TASK.name}"]
+
+    def no_episodes(*args, **kwargs):
+        raise AssertionError("a run the progress file holds was run again")
+
+    monkeypatch.setattr(closed_loop, "run_episodes", no_episodes)
+    again = closed_loop.evaluate(entries, [TASK], 2, 5, 1, max_steps=12, progress=False, resume=progress)
+    untimed = [dataclasses.replace(r, latency_ms=0.0) for r in rows]  # only the latency is timed anew
+    assert [dataclasses.replace(r, latency_ms=0.0) for r in again] == untimed
+    with pytest.raises(ValueError, match="progress of another evaluation \(it differs in \['episodes'\]\)"):
+        closed_loop.evaluate(entries, [TASK], 1, 5, 1, max_steps=12, progress=False, resume=progress)
 
 
 def test_evaluation_is_independent_of_batch_companions(data, tmp_path):
