@@ -210,17 +210,30 @@ def describe(agent: Agent, config: TrainConfig, data: Dataset, init: str | None,
     return out
 
 
+# How often a run saves itself, not what it computes: a resumed run may change them.
+SAVING = ("train.checkpoint_every", "train.keep_checkpoints")
+
+
+def _differences(before: dict, now: dict, prefix: str = "") -> list[str]:
+    """The dotted names of the settings that differ (one level into each section)."""
+    out = []
+    for k in sorted(set(before) | set(now)):
+        a, b = before.get(k), now.get(k)
+        if a != b:
+            nested = not prefix and isinstance(a, dict) and isinstance(b, dict)
+            out += _differences(a, b, f"{k}.") if nested else [prefix + k]
+    return out
+
+
 def _check_run(workdir: pathlib.Path, description: dict) -> None:
     path = workdir / "run.json"
     description = json.loads(json.dumps(description))  # compared as JSON reads it back (tuples are lists)
     if path.exists():
-        before = json.loads(path.read_text())
-        if before != description:
-            diff = sorted(k for k in set(before) | set(description) if before.get(k) != description.get(k))
+        diff = [d for d in _differences(json.loads(path.read_text()), description) if d not in SAVING]
+        if diff:
             raise ValueError(f"{workdir} holds a run with other settings ({', '.join(diff)} differ); "
                              "use a new directory or the same settings")
-    else:
-        files.atomic_write(path, json.dumps(description, indent=1).encode())
+    files.atomic_write(path, json.dumps(description, indent=1).encode())
 
 
 def read_metrics(workdir: str | pathlib.Path) -> list[dict]:

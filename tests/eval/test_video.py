@@ -109,42 +109,14 @@ def test_commands_make_train_evaluate_and_tables(demos, tmp_path):
     assert [r["step"] for r in rows] == list(range(2, 13, 2)) and rows[-1]["loss"] < rows[0]["loss"]
     assert (run / "loss.png").stat().st_size > 5000
     every = tmp_path / "every"  # one model for every budget: the same steps, each batch under a random schedule
-    assert video.main(["train", "--data", str(clips), "--out", str(every), "--smoke", "--every-budget", "0.5", "0.3"]) == 0
+    assert video.main(["train", "--data", str(clips), "--out", str(every), "--smoke", "--every-budget", "0.3"]) == 0
     drawn = json.loads((every / "run.json").read_text())["random_schedules"]
-    assert len(drawn) == 5 and drawn[0] == {"steps": []}
+    assert len(drawn) == 3 and drawn[0] == {"steps": []}  # unmerged, ToMe, ST-Merge
     plain_rows = [json.loads(line)["loss"] for line in (run / "metrics.jsonl").read_text().splitlines()]
     every_rows = [json.loads(line)["loss"] for line in (every / "metrics.jsonl").read_text().splitlines()]
     assert plain_rows != every_rows  # the same seed and batches: only the schedules differ
-    readme = tmp_path / "README.md"
-    start, end = markers("video_ablation")
-    readme.write_text(f"# x\n{start}\n{end}\n")
-    assert video.main(["evaluate", "--model", str(run / "model"), "--data", str(clips), "--smoke", "--out",
-                       str(tmp_path / "res"), "--readme", str(readme)]) == 0
-    result = json.loads((tmp_path / "res" / "video_ablation.json").read_text())
-    names = [r["name"] for r in result["rows"]]
-    assert names[0] == "baseline" and "+ positional correction (ST-Merge)" in names and len(names) == 14
-    tome = next(r for r in result["rows"] if r["name"] == "ToMe (as published)")
-    assert len(tome["schedule"]["steps"]) == 2 and tome["visual_tokens"] == round(0.3 * result["rows"][0]["visual_tokens"])
-    own = next(r for r in result["rows"] if r["name"] == "ToMe, its own schedule")  # r in every full-attention layer
-    assert [s["layer"] for s in own["schedule"]["steps"]] == [1, 3] and own["schedule"]["steps"][0]["r"] > 0
-    for r in result["rows"]:
-        assert 0 <= r["accuracy"] <= 1 and r["ms"] > 0 and r["gflops"] > 0 and set(r["per_question"]) == set(
-            result["questions"])
-        assert all(-1.0 <= c <= 1.0 + 1e-6 for c in r["fidelity"].values())
-    base = result["rows"][0]
-    assert base["difference"][0] == 0 and all(abs(c - 1) < 1e-6 for c in base["fidelity"].values())
-    merged = next(r for r in result["rows"] if r["name"].startswith("+ positional"))
-    assert merged["visual_tokens"] == round(0.3 * base["visual_tokens"]) and merged["gflops"] < base["gflops"]
-    split = {r["name"]: r for r in result["rows"] if r["prefix"] != "merged"}
-    assert split["ST-Merge, encoder only"]["visual_tokens"] == base["visual_tokens"]
-    assert split["ST-Merge, decoder only"]["visual_tokens"] == merged["visual_tokens"]
-    md = (tmp_path / "res" / "video_ablation.md").read_text()
-    assert md in readme.read_text()
-    assert video.main(["tables", "--results", str(tmp_path / "res" / "video_ablation.json"), "--out",
-                       str(tmp_path / "again")]) == 0
-    assert (tmp_path / "again" / "video_ablation.md").read_text() == md
 
-    # a validation split from other seeds, the sweep on it, and the test table with its choice
+    # a validation split from other seeds, the sweep on it, the test table with its choice, the mechanism
     with pytest.raises(SystemExit, match="--validation-demos: 2 validation episodes are also in the train / test"):
         video.main(["make", "--demos", str(root), "--validation-demos", str(_write_demos(tmp_path / "same", 2)[0]),
                     "--out", str(clips), "--smoke"])
@@ -167,11 +139,38 @@ def test_commands_make_train_evaluate_and_tables(demos, tmp_path):
     assert (tmp_path / "res" / "video_sweep.png").stat().st_size > 5000
     scored = dict(np.load(next(work.glob("sweep_answers_*.npz"))))
     assert len(scored) == 1 + 8 - 2  # the baseline; layout's first is prior's best, keep's first layout's best
+    readme = tmp_path / "README.md"
+    start, end = markers("video_ablation")
+    readme.write_text(f"# x\n{start}\n{end}\n")
     assert video.main(["evaluate", "--model", str(run / "model"), "--data", str(clips), "--smoke", "--out",
-                       str(tmp_path / "chosen"), "--settings", str(tmp_path / "res" / "video_sweep.json")]) == 0
-    chosen = json.loads((tmp_path / "chosen" / "video_ablation.json").read_text())
-    assert (chosen["sigma"], chosen["sigma_t"], chosen["layers"]) == (best["sigma"], best["sigma_t"], best["layers"])
-    assert chosen["settings"].startswith("chosen on 4 validation clips")
+                       str(tmp_path / "res"), "--readme", str(readme), "--settings",
+                       str(tmp_path / "res" / "video_sweep.json")]) == 0
+    result = json.loads((tmp_path / "res" / "video_ablation.json").read_text())
+    assert (result["sigma"], result["sigma_t"], result["layers"]) == (best["sigma"], best["sigma_t"], best["layers"])
+    assert result["settings"].startswith("chosen on 4 validation clips")
+    names = [r["name"] for r in result["rows"]]
+    assert names[0] == "baseline" and "+ positional correction (ST-Merge)" in names and len(names) == 14
+    tome = next(r for r in result["rows"] if r["name"] == "ToMe (as published)")
+    assert len(tome["schedule"]["steps"]) == len(best["layers"])
+    assert tome["visual_tokens"] == round(0.3 * result["rows"][0]["visual_tokens"])
+    own = next(r for r in result["rows"] if r["name"] == "ToMe, its own schedule")  # r in every full-attention layer
+    assert [s["layer"] for s in own["schedule"]["steps"]] == [1, 3] and own["schedule"]["steps"][0]["r"] > 0
+    for r in result["rows"]:
+        assert 0 <= r["accuracy"] <= 1 and r["ms"] > 0 and r["gflops"] > 0 and set(r["per_question"]) == set(
+            result["questions"])
+        assert all(-1.0 <= c <= 1.0 + 1e-6 for c in r["fidelity"].values())
+    base = result["rows"][0]
+    assert base["difference"][0] == 0 and all(abs(c - 1) < 1e-6 for c in base["fidelity"].values())
+    merged = next(r for r in result["rows"] if r["name"].startswith("+ positional"))
+    assert merged["visual_tokens"] == round(0.3 * base["visual_tokens"]) and merged["gflops"] < base["gflops"]
+    split = {r["name"]: r for r in result["rows"] if r["prefix"] != "merged"}
+    assert split["ST-Merge, encoder only"]["visual_tokens"] == base["visual_tokens"]
+    assert split["ST-Merge, decoder only"]["visual_tokens"] == merged["visual_tokens"]
+    md = (tmp_path / "res" / "video_ablation.md").read_text()
+    assert md in readme.read_text()
+    assert video.main(["tables", "--results", str(tmp_path / "res" / "video_ablation.json"), "--out",
+                       str(tmp_path / "again")]) == 0
+    assert (tmp_path / "again" / "video_ablation.md").read_text() == md
     assert video.main(["mechanism", "--model", str(run / "model"), "--data", str(clips), "--smoke", "--out",
                        str(tmp_path / "res"), "--settings", str(tmp_path / "res" / "video_sweep.json")]) == 0
     why = json.loads((tmp_path / "res" / "video_mechanism.json").read_text())

@@ -129,12 +129,15 @@ def test_a_killed_run_resumes_to_identical_parameters(data, tmp_path):
     with pytest.raises(KeyboardInterrupt):
         train.train(_fresh(data), data, CONFIG, tmp_path / "resumed", on_step=crash, progress=False)
     assert not (tmp_path / "resumed" / "agent").exists()
-    resumed = train.train(_fresh(data), data, CONFIG, tmp_path / "resumed", progress=False)
+    # how often a run saves is none of its settings: resumed with checkpoints every 3 steps, it ends the same
+    resumed = train.train(_fresh(data), data, dataclasses.replace(CONFIG, checkpoint_every=3), tmp_path / "resumed",
+                          progress=False)
     jax.tree.map(np.testing.assert_array_equal, resumed.params, straight.params)
+    assert json.loads((tmp_path / "resumed" / "run.json").read_text())["train"]["checkpoint_every"] == 3
     rows = [json.loads(line)["step"] for line in (tmp_path / "resumed" / "metrics.jsonl").read_text().splitlines()]
     assert rows == [1, 2, 3, 4, 5, 6]  # the lost step's log line was dropped and written again
-    with pytest.raises(ValueError, match="holds a run with other settings \\(train differ"):
-        train.train(_fresh(data), data, train.TrainConfig(steps=7, warmup_steps=1), tmp_path / "resumed")
+    with pytest.raises(ValueError, match="holds a run with other settings \\(train.steps differ"):
+        train.train(_fresh(data), data, dataclasses.replace(CONFIG, steps=7), tmp_path / "resumed")
 
 
 def test_augmentation_shifts_the_agent_view_and_never_the_wrist():
