@@ -140,6 +140,32 @@ def test_merging_shrinks_the_prefix_and_runs_for_any_batch(fixture, merging):
     assert not np.allclose(both, data["sample/actions"], atol=1e-3)  # merging changes the tokens the LM sees
 
 
+def test_image_keys_are_each_layers_attention_keys(fixture, merging):
+    _, config, params, obs = fixture
+    policy, v = pi05.Pi05(config), config.vision_size
+    keys = policy.image_keys(params, obs)
+    shape = (2, len(config.prefix_cameras), 256, v.num_heads, v.width // v.num_heads)
+    assert len(keys) == v.depth and all(k.shape == shape for k in keys)
+    # layer 0's by hand: its key projection of its first LayerNorm of the patches plus their position embedding
+    checked = policy.check_observation(obs)
+    views = jnp.stack([checked.images[k] for k in config.prefix_cameras], axis=1)
+    img = params["PaliGemma"]["img"]
+    _, out = policy.img.apply({"params": img}, views)
+    block = jax.tree.map(lambda p: p[0], img["Transformer"]["encoderblock"])
+    x = out["with_posemb"]
+    mean, var = x.mean(-1, keepdims=True), x.var(-1, keepdims=True)
+    normed = (x - mean) / jnp.sqrt(var + 1e-6) * block["LayerNorm_0"]["scale"] + block["LayerNorm_0"]["bias"]
+    key = block["MultiHeadDotProductAttention_0"]["key"]
+    by_hand = jnp.einsum("bnd,dhk->bnhk", normed, key["kernel"]) + key["bias"]
+    np.testing.assert_allclose(keys[0].reshape(by_hand.shape), by_hand, atol=1e-4)
+    # merging in layers 0 and 1: each layer's keys are over the tokens it sees
+    merged = merging.image_keys(params, obs)
+    first = merging.config.schedule.steps[0]
+    assert first.layer == 0 and [k.shape[2] for k in merged] == [256, 256 - first.r] + [
+        merging.config.tokens_per_camera] * (v.depth - 2)
+    np.testing.assert_allclose(merged[0], keys[0], atol=1e-6)
+
+
 def test_loss_and_gradients_with_merging(fixture, merging):
     data, _, params, obs = fixture
     loss_fn = jax.jit(lambda p: merging.compute_loss(p, jax.random.key(1), obs, data["sample/actions"],

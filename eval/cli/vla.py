@@ -35,7 +35,7 @@ from stmerge_eval.arguments import keep_ratio, merged_share, nonnegative_int, po
 from stmerge_eval.cli import devices
 from stmerge_eval.data.dataset import Dataset, DatasetError
 from stmerge_eval.files import atomic_write
-from stmerge_eval.loops import closed_loop, probe
+from stmerge_eval.loops import closed_loop, object_keys, probe
 from stmerge_eval.loops.client import run_client
 from stmerge_eval.policy import agent as agent_lib
 from stmerge_eval.policy import train as train_lib
@@ -267,6 +267,23 @@ def probe_command(args: argparse.Namespace) -> int:
     return 0
 
 
+def keys_command(args: argparse.Namespace) -> int:
+    agents = [agent_lib.load_agent(a) for a in args.agents]
+    tasks = [t for t in scenes.covered_tasks() if t.suite in args.suites][:args.tasks]
+    measured = [{"agent": str(path), "resolution": agent.resolution, **object_keys.measure(agent, tasks, args.episodes)}
+                for path, agent in zip(args.agents, agents)]
+    result = {"agents": measured, "tasks": [t.name for t in tasks], "episodes": args.episodes, "split": "validation",
+              "first_seed": SPLITS["validation"], "machine": machine_info()}
+    out = pathlib.Path(args.out)
+    text = object_keys.table(result)
+    atomic_write(out / f"{args.stem}.json", json.dumps(result, indent=1).encode())
+    atomic_write(out / f"{args.stem}.md", text.encode())
+    if args.readme:
+        replace_block(args.readme, args.stem, text)
+    print(text)
+    return 0
+
+
 # -- through openpi's client ----------------------------------------------------------------------------------
 def client_command(args: argparse.Namespace) -> int:
     try:
@@ -406,6 +423,14 @@ def parser() -> argparse.ArgumentParser:
     pr.add_argument("--stem", default="probe")
     pr.add_argument("--readme", type=pathlib.Path, help="markdown page whose <stem> block to refresh")
     pr.set_defaults(run=probe_command)
+
+    k = sub.add_parser("keys", help="offline: do SigLIP's keys group patches by object (the simulator's segmentation)")
+    k.add_argument("--agents", required=True, nargs="+", help="agent directories")
+    task_arguments(k, episodes=5, what="first-step observations per task")
+    k.add_argument("--out", default="results")
+    k.add_argument("--stem", default="object_keys")
+    k.add_argument("--readme", type=pathlib.Path, help="markdown page whose <stem> block to refresh")
+    k.set_defaults(run=keys_command)
 
     r = sub.add_parser("tables", help="the tables and the plot again, from results files")
     r.add_argument("--results", required=True, nargs="+",

@@ -426,6 +426,20 @@ class Pi05:
         """
         return self._embed_prefix(params, self.check_observation(obs), self._merge_rng(rng), False)[:3]
 
+    def image_keys(self, params, obs, rng=None) -> list[jax.Array]:
+        """SigLIP's attention keys in each layer, under the config's schedule: per layer (B, C, N, heads, head_dim)
+        for the prefix's C cameras in turn (N: the tokens that layer sees). What merging compares."""
+        if not self.config.prefix_cameras:
+            raise ValueError("the config has no prefix cameras: there are no image keys")
+        return self._image_keys(params, self.check_observation(obs), self._merge_rng(rng))
+
+    @functools.partial(jax.jit, static_argnums=(0,))
+    def _image_keys(self, params, obs, rng):
+        views = jnp.stack([obs.images[k] for k in self.config.prefix_cameras], axis=1)  # (B, C, H, W, 3)
+        _, out = self.img.apply({"params": params["PaliGemma"]["img"]}, views, rngs={"merge": rng})
+        keys = [out["encoder"][f"block{i:02d}"]["keys"] for i in range(len(out["encoder"]))]
+        return [k.reshape(views.shape[:2] + k.shape[1:]) for k in keys]
+
     def _merge_rng(self, rng):
         if rng is None and any(s.config.random_anchor for s in self.config.schedule.steps):
             raise ValueError("the merge schedule draws random anchors: pass an rng")

@@ -193,9 +193,9 @@ class Encoder1DBlock(nn.Module):
         return x + self.drop(self.MlpBlock_0(self.LayerNorm_1(x), deterministic), deterministic)
 
     def __call__(self, x, bias=None, deterministic=True):
-        x, _ = self.attend(x, bias, deterministic)
-        x = self.feed_forward(x, deterministic)
-        return x, x
+        """(B, N, D) -> the layer's output (B, N, D) and its attention keys (B, N, H, D/H)."""
+        x, keys = self.attend(x, bias, deterministic)
+        return self.feed_forward(x, deterministic), keys
 
 
 class Encoder(nn.Module):
@@ -239,18 +239,19 @@ class Encoder(nn.Module):
                 key = self.make_rng("merge") if step.config.random_anchor else None
                 x, state = merge(x, keys, state, step.r, step.config, rng=key)
                 x = call(layer, "feed_forward", x)
-                out[f"block{layer:02d}"] = {"+mlp": x}
+                out[f"block{layer:02d}"] = {"+mlp": x, "keys": keys}
                 bias = attention_bias(state).astype(self.dtype_mm) if step.config.proportional_attention else None
                 layer += 1
                 continue
             end = next((s.layer for s in self.schedule.steps if s.layer > layer and s.r > 0), self.depth)
             if self.scan:
-                x, stream = self._scan_segment(call, x, bias, layer, end, deterministic)
-                out.update({f"block{i:02d}": {"+mlp": stream[i - layer]} for i in range(layer, end)})
+                x, (xs, keys) = self._scan_segment(call, x, bias, layer, end, deterministic)
+                out.update({f"block{i:02d}": {"+mlp": xs[i - layer], "keys": keys[i - layer]}
+                            for i in range(layer, end)})
             else:
                 for i in range(layer, end):
-                    x, _ = call(i, "__call__", x, bias)
-                    out[f"block{i:02d}"] = {"+mlp": x}
+                    x, keys = call(i, "__call__", x, bias)
+                    out[f"block{i:02d}"] = {"+mlp": x, "keys": keys}
             layer = end
         return nn.LayerNorm(name="encoder_norm", dtype=self.dtype_mm)(x), state, out
 
@@ -258,8 +259,8 @@ class Encoder(nn.Module):
         """Layers [start, end) without merges as one lax.scan over their stacked parameters."""
 
         def body(x, layer):
-            x, _ = call(layer, "__call__", x, bias)
-            return x, x
+            x, keys = call(layer, "__call__", x, bias)
+            return x, (x, keys)
 
         if not deterministic:  # as openpi's nn.remat: recompute activations in the backward pass
             body = jax.checkpoint(body, prevent_cse=False, policy=getattr(jax.checkpoint_policies, self.remat_policy, None))
@@ -267,7 +268,11 @@ class Encoder(nn.Module):
 
 
 class _Module(nn.Module):
-    """ViT with ST-Merge; fields as openpi's `siglip._Module` plus `schedule`, `temporal`, `posemb_grid`."""
+    """ViT with ST-Merge; fields as openpi's `siglip._Module` plus `schedule`, `temporal`, `posemb_grid`.
+
+    Returns (tokens, out) as openpi's; `out["encoder"]["block<i>"]` holds layer i's output ("+mlp") and its
+    attention keys ("keys", (B, N, heads, head_dim): the merge metric's input, over the tokens the layer sees).
+    """
 
     num_classes: int | None = None
     patch_size: Sequence[int] = (16, 16)
