@@ -256,9 +256,12 @@ def probe_command(args: argparse.Namespace) -> int:
     result = probe.action_change(agent, schedules, probe.observations(agent, tasks, args.episodes))
     result = {"agent": str(args.agent), "tasks": [t.name for t in tasks], "episodes": args.episodes,
               "split": "validation", "first_seed": SPLITS["validation"], **result, "machine": machine_info()}
+    return write_offline(result, probe.table(result), args)
+
+
+def write_offline(result: dict, text: str, args: argparse.Namespace) -> int:
+    """An offline measurement's results file and table (<out>/<stem>.json, .md; the --readme block), printed."""
     out = pathlib.Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    text = probe.table(result)
     atomic_write(out / f"{args.stem}.json", json.dumps(result, indent=1).encode())
     atomic_write(out / f"{args.stem}.md", text.encode())
     if args.readme:
@@ -274,14 +277,7 @@ def keys_command(args: argparse.Namespace) -> int:
                 for path, agent in zip(args.agents, agents)]
     result = {"agents": measured, "tasks": [t.name for t in tasks], "episodes": args.episodes, "split": "validation",
               "first_seed": SPLITS["validation"], "machine": machine_info()}
-    out = pathlib.Path(args.out)
-    text = object_keys.table(result)
-    atomic_write(out / f"{args.stem}.json", json.dumps(result, indent=1).encode())
-    atomic_write(out / f"{args.stem}.md", text.encode())
-    if args.readme:
-        replace_block(args.readme, args.stem, text)
-    print(text)
-    return 0
+    return write_offline(result, object_keys.table(result), args)
 
 
 # -- through openpi's client ----------------------------------------------------------------------------------
