@@ -20,6 +20,7 @@ uniformly from the view's other patches would give. Keys that group by object be
 from __future__ import annotations
 
 import dataclasses
+import pathlib
 
 import jax
 import numpy as np
@@ -146,12 +147,12 @@ def measure(agent: Agent, tasks: list[Task], episodes: int, progress: bool = Tru
 
 def table(result: dict) -> str:
     """Markdown: per agent and feature, where the nearest patch of a patch on a thing lies (shares)."""
-    lines = ["| px | patches on a thing | nearest patch by | same thing | background | another thing |",
-             "|---|---|---|---|---|---|"]
+    lines = ["| agent | px | patches on a thing | nearest patch by | same thing | background | another thing |",
+             "|---|---|---|---|---|---|---|"]
     for agent in result["agents"]:
         for r in agent["rows"]:
-            lines.append(f"| {agent['resolution']} | {agent['patches']} | {r['name']} | {r['same']:.1%} | "
-                         f"{r['background']:.1%} | {r['other']:.1%} |")
+            lines.append(f"| {pathlib.PurePath(agent['agent']).name} | {agent['resolution']} | {agent['patches']} | "
+                         f"{r['name']} | {r['same']:.1%} | {r['background']:.1%} | {r['other']:.1%} |")
     return "\n".join(lines) + (
         f"\n\nFirst steps of {result['episodes']} validation episodes (seeds from {result['first_seed']}) of each of "
         f"{len(result['tasks'])} tasks, both cameras; a patch shows the body under most of its pixels (the simulator's "

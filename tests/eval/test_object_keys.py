@@ -43,4 +43,4 @@ def test_keys_command_measures_each_layer_beside_pixels_and_chance(tmp_path):
         f"keys, layer {i} (untrained)" for i in range(4)]
     for r in agent["rows"]:
         assert sum(r[f] for f in object_keys.FATES) == pytest.approx(1)
-    assert "| 32 |" in (tmp_path / "k.md").read_text()
+    assert "| base32 | 32 |" in (tmp_path / "k.md").read_text()
