@@ -474,6 +474,8 @@ def main(argv=None) -> int:
         devices.start(p, args, args.batch or args.episodes)
     if args.command in ("client", "probe"):
         agent_dirs("--agent", [args.agent])
+    if args.command == "keys":
+        agent_dirs("--agents", args.agents)
     if args.command == "curve" and not args.run_dir.is_dir():
         p.error(f"--run {args.run_dir} is not a directory")
     if args.command == "tables":

@@ -120,9 +120,9 @@ class Progress:
         self.done: dict[str, dict] = {}
         if path.exists():
             saved = json.loads(path.read_text())
-            if saved.get("key") != self.key:
-                changed = sorted(k for k in {**self.key, **saved.get("key", {})}
-                                 if saved.get("key", {}).get(k) != self.key.get(k))
+            before = saved.get("key", {})
+            if before != self.key:
+                changed = sorted(k for k in set(before) | set(self.key) if before.get(k) != self.key.get(k))
                 raise ValueError(f"{path} holds the progress of another evaluation (it differs in {changed}): "
                                  f"remove it to start afresh, or write this one elsewhere")
             self.done = saved["done"]
