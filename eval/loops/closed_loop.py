@@ -17,6 +17,7 @@ what validation chose. Every row of one evaluation runs the same seeds, and so t
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import pathlib
 import time
@@ -132,6 +133,14 @@ class Progress:
         atomic_write(self.path, json.dumps({"key": self.key, "done": self.done}).encode())
 
 
+def weights_digest(params) -> str:
+    """A digest of parameter values: a progress file is taken only for the very weights it was made with."""
+    digest = hashlib.sha1()
+    for leaf in jax.tree.leaves(jax.device_get(params)):
+        digest.update(np.ascontiguousarray(leaf).tobytes())
+    return digest.hexdigest()
+
+
 def first_inputs(env: Env, renderer: Renderer, seed: int) -> tuple[dict, np.ndarray, list[str]]:
     """(frames, robot state [1, 8], [prompt]) of an episode's first step: a real observation to time a policy on."""
     state = env.reset(episode_keys(env.task.name, [seed])[0])
@@ -194,8 +203,8 @@ def evaluate(entries: list[Entry], tasks: list[Task], episodes: int, replan: int
     for size in sorted({len(seeds[b:b + batch]) for b in range(0, episodes, batch)}):
         parallel.check_batch(size, "number of episodes in a batch (--batch, or --episodes without it)")
     placed = [replicated(e.agent, parallel) for e in entries]
-    key = {"entries": [[e.name, e.agent.resolution, e.trained, e.agent.policy.config.schedule.to_dict()]
-                       for e in entries],
+    key = {"entries": [[e.name, e.agent.resolution, e.trained, e.agent.policy.config.schedule.to_dict(),
+                        weights_digest(e.agent.params) if resume is not None else None] for e in entries],
            "tasks": [t.name for t in tasks], "episodes": episodes, "replan": replan, "max_steps": max_steps,
            "split": split}
     progress_file = Progress(resume, key) if resume is not None else None
