@@ -228,12 +228,14 @@ def _differences(before: dict, now: dict, prefix: str = "") -> list[str]:
 def _check_run(workdir: pathlib.Path, description: dict) -> None:
     path = workdir / "run.json"
     description = json.loads(json.dumps(description))  # compared as JSON reads it back (tuples are lists)
-    if path.exists():
-        diff = [d for d in _differences(json.loads(path.read_text()), description) if d not in SAVING]
+    before = json.loads(path.read_text()) if path.exists() else None
+    if before is not None:
+        diff = [d for d in _differences(before, description) if d not in SAVING]
         if diff:
             raise ValueError(f"{workdir} holds a run with other settings ({', '.join(diff)} differ); "
                              "use a new directory or the same settings")
-    files.atomic_write(path, json.dumps(description, indent=1).encode())
+    if before != description and is_main():  # new, or resumed saving at another interval
+        files.atomic_write(path, json.dumps(description, indent=1).encode())
 
 
 def read_metrics(workdir: str | pathlib.Path) -> list[dict]:
