@@ -47,11 +47,18 @@ def patch_labels(bodies: np.ndarray, patch: int, robot: np.ndarray) -> np.ndarra
     label = np.where(bodies <= 0, BACKGROUND, bodies)
     if len(robot):
         label = np.where(np.isin(label, robot), robot[0], label)
-    b, r, _ = label.shape
-    h = r // patch
-    cells = label.reshape(b, h, patch, h, patch).transpose(0, 1, 3, 2, 4).reshape(b * h * h, patch * patch)
-    majority = [v[np.argmax(c)] for v, c in (np.unique(cell, return_counts=True) for cell in cells)]  # ties: lowest
-    return np.asarray(majority, np.int64).reshape(b, h * h)
+    cells = _cells(label, patch)
+    flat = cells.reshape(-1, cells.shape[-1])
+    majority = [v[np.argmax(c)] for v, c in (np.unique(cell, return_counts=True) for cell in flat)]  # ties: lowest
+    return np.asarray(majority, np.int64).reshape(cells.shape[:2])
+
+
+def _cells(x: np.ndarray, patch: int) -> np.ndarray:
+    """[B, R, R, ...] -> [B, h * w, p * p, ...]: each patch's pixels, patches row-major (whole patches only)."""
+    b, h, w = x.shape[0], x.shape[1] // patch, x.shape[2] // patch
+    x = x[:, :h * patch, :w * patch].reshape((b, h, patch, w, patch) + x.shape[3:])
+    x = np.moveaxis(x, 3, 2)  # (B, h, w, p, p, ...)
+    return x.reshape((b, h * w, patch * patch) + x.shape[5:])
 
 
 def nearest_fates(features: np.ndarray, labels: np.ndarray) -> dict[str, int]:
@@ -106,13 +113,11 @@ def observations(agent: Agent, tasks: list[Task], episodes: int, progress: bool 
 
 
 def _patches(frames: np.ndarray, patch: int) -> np.ndarray:
-    """uint8 [B, R, R, 3] -> float [B, h * w, p * p * 3], each patch's pixels centred on their mean colour."""
-    b, r = frames.shape[:2]
-    h = r // patch
-    x = frames[:, :h * patch, :h * patch].astype(np.float32).reshape(b, h, patch, h, patch, 3)
-    x = x.transpose(0, 1, 3, 2, 4, 5).reshape(b, h * h, patch * patch, 3)
-    x = x - x.mean(axis=(1, 2), keepdims=True)  # the view's mean colour off, so that cosine compares colours
-    return x.reshape(b, h * h, -1)
+    """uint8 [B, R, R, 3] -> float [B, h * w, p * p * 3], each patch's pixels less the view's mean colour (so that
+    cosine compares colours, not brightness over the view)."""
+    x = _cells(frames.astype(np.float32), patch)
+    x = x - x.mean(axis=(1, 2), keepdims=True)
+    return x.reshape(x.shape[:2] + (-1,))
 
 
 def measure(agent: Agent, tasks: list[Task], episodes: int, progress: bool = True) -> dict:
