@@ -54,3 +54,40 @@ def rope_2d(coords: jax.Array, head_dim: int, theta: float = 10000.0) -> tuple[j
     inv_freq = 1.0 / theta ** (jnp.arange(quarter, dtype=jnp.float32) / quarter)
     angles = jnp.concatenate([coords[..., 1:2] * inv_freq, coords[..., 2:3] * inv_freq], axis=-1)
     return jnp.cos(angles), jnp.sin(angles)
+
+
+SEQUENCE_MODES = ("sequential", "anchor", "centroid", "sorted")
+
+
+def sequence_index(root: jax.Array, pos: jax.Array, grid: tuple[int, int, int], mode: str) -> tuple[jax.Array, int]:
+    """Where each merged token sits in a 1-D sequence of its image (a decoder's RoPE positions), and the
+    image's span there.
+
+    Args:
+      root: int (B, N) raster index of each token's anchor patch.
+      pos: float (B, N, 3) each token's size-weighted centroid (t, y, x).
+      grid: the image's (T, H, W) patch grid before merging.
+      mode: "sequential", tokens numbered in the order they come (span N); "anchor", each token at its
+        anchor patch's raster index (span T*H*W: what follows keeps the place it has unmerged); "centroid",
+        at the raster index of the patch nearest its centroid (span T*H*W; tokens may share a place);
+        "sorted", numbered in the raster order of their centroids (span N).
+    Returns:
+      int32 (B, N) indices in [0, span) and the span.
+    """
+    t, h, w = check_grid(grid)
+    if mode not in SEQUENCE_MODES:
+        raise ValueError(f"mode must be one of {SEQUENCE_MODES}, got {mode!r}")
+    if root.ndim != 2 or pos.shape != (*root.shape, 3):
+        raise ValueError(f"expected root (B, N) and pos (B, N, 3), got {root.shape} and {pos.shape}")
+    n = root.shape[1]
+    if mode == "sequential":
+        return jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32), root.shape), n
+    if mode == "anchor":
+        return root.astype(jnp.int32), t * h * w
+    cell = jnp.round(pos).astype(jnp.int32)
+    raster = (jnp.clip(cell[..., 0], 0, t - 1) * h + jnp.clip(cell[..., 1], 0, h - 1)) * w + jnp.clip(
+        cell[..., 2], 0, w - 1)  # a centroid lies inside the grid; the clip only guards rounding at its edge
+    if mode == "centroid":
+        return raster, t * h * w
+    # ties (equal raster cells) keep the tokens' order: a stable sort
+    return jnp.argsort(jnp.argsort(raster, axis=1, stable=True), axis=1).astype(jnp.int32), n

@@ -303,7 +303,7 @@ def test_size_bias_is_proportional_attention_in_the_language_model(fixture, merg
     np.testing.assert_allclose(plain.sample_actions(params, jax.random.key(0), obs, noise=data["sample/noise"]),
                                data["sample/actions"], atol=1e-4, rtol=0)
     biased = pi05.Pi05(dataclasses.replace(merging.config, size_bias=True))
-    kv, mask, bias = biased.prefill(params, obs)
+    kv, mask, bias, _ = biased.prefill(params, obs)
     n = merging.config.tokens_per_camera
     assert bias.shape == mask.shape == (2, 3 * n + 16) and np.all(np.asarray(bias)[:, 3 * n:] == 0)
     assert np.exp(np.asarray(bias)[:, :n]).sum(axis=1) == pytest.approx([256, 256])  # a camera's patches
@@ -318,6 +318,39 @@ def test_size_bias_is_proportional_attention_in_the_language_model(fixture, merg
     assert pi05.Pi05Config.from_dict(json.loads(json.dumps(biased.config.to_dict()))).size_bias is True
     with pytest.raises(ValueError, match="size_bias must be a bool, got 1"):
         dataclasses.replace(config, size_bias=1)
+
+
+def test_lm_positions_keep_the_unmerged_places(fixture, merging):
+    """Without merging every mode is openpi's model; under merging "anchor" and "centroid" give the prompt and the
+    actions the positions they have unmerged (a masked camera takes none), "sequential" moves them up."""
+    data, config, params, obs = fixture
+    for mode in ("anchor", "centroid", "sorted"):
+        plain = pi05.Pi05(dataclasses.replace(config, lm_positions=mode))
+        np.testing.assert_allclose(plain.sample_actions(params, jax.random.key(0), obs, noise=data["sample/noise"]),
+                                   data["sample/actions"], atol=1e-4, rtol=0)
+    prompt = np.asarray(obs.tokenized_prompt_mask).sum(axis=1)
+    n = merging.config.tokens_per_camera
+    masked = obs.replace(image_masks={**obs.image_masks, WRIST: jnp.array([True, False])})
+    np.testing.assert_array_equal(merging.prefill(params, masked)[3], [3 * n + prompt[0], 2 * n + prompt[1]])
+    actions = {}
+    for mode in ("anchor", "centroid", "sorted"):
+        placed = pi05.Pi05(dataclasses.replace(merging.config, lm_positions=mode))
+        width = 256 if mode != "sorted" else n
+        np.testing.assert_array_equal(placed.prefill(params, masked)[3],
+                                      [3 * width + prompt[0], 2 * width + prompt[1]])
+        actions[mode] = np.asarray(placed.sample_actions(params, jax.random.key(0), obs, noise=data["sample/noise"]))
+        assert np.isfinite(actions[mode]).all()
+        loss = placed.compute_loss(params, jax.random.key(2), obs, jnp.asarray(data["sample/actions"]), noise_samples=2)
+        assert loss.shape == (2, 10) and np.isfinite(loss).all()
+    sequential = np.asarray(merging.sample_actions(params, jax.random.key(0), obs, noise=data["sample/noise"]))
+    for mode, a in actions.items():
+        assert not np.allclose(a, sequential, atol=1e-4), mode
+    assert pi05.Pi05Config.from_dict(json.loads(json.dumps(
+        dataclasses.replace(merging.config, lm_positions="anchor").to_dict()))).lm_positions == "anchor"
+    with pytest.raises(ValueError, match="lm_positions must be one of"):
+        dataclasses.replace(config, lm_positions="grid")
+    with pytest.raises(ValueError, match="the 'unmerged' prefix has every patch's token"):
+        dataclasses.replace(merging.config, prefix="unmerged", lm_positions="anchor")
 
 
 def test_policy_flops_add_up(fixture, merging):

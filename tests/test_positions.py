@@ -99,3 +99,28 @@ def test_merged_rope_bad_input():
         sm.merged_rope(table.astype(jnp.int32), table.astype(jnp.int32), state)
     with pytest.raises(ValueError, match="eps"):
         sm.merged_rope(table, table, state, eps=0.0)
+
+
+def test_sequence_index_of_merged_tokens():
+    """A 1 x 2 x 3 grid merged to 3 tokens: {0, 1} anchored at 1, {2, 5} at 5, {3, 4} at 3 (centroids between)."""
+    from stmerge_jax.positions import sequence_index
+
+    root = jnp.array([[1, 5, 3]])
+    pos = jnp.array([[[0, 0, 0.5], [0, 0.5, 2.0], [0, 1.0, 0.5]]])
+    grid = (1, 2, 3)
+    np.testing.assert_array_equal(sequence_index(root, pos, grid, "sequential")[0], [[0, 1, 2]])
+    index, span = sequence_index(root, pos, grid, "anchor")
+    np.testing.assert_array_equal(index, [[1, 5, 3]])
+    assert span == 6
+    index, span = sequence_index(root, pos, grid, "centroid")  # round half to even: x 0.5 -> 0, y 0.5 -> 0
+    np.testing.assert_array_equal(index, [[0, 2, 3]])
+    assert span == 6
+    index, span = sequence_index(root, pos, grid, "sorted")
+    np.testing.assert_array_equal(index, [[0, 1, 2]])
+    assert span == 3
+    index, _ = sequence_index(root[:, ::-1], pos[:, ::-1], grid, "sorted")  # order follows the centroids
+    np.testing.assert_array_equal(index, [[2, 1, 0]])
+    with pytest.raises(ValueError, match="mode must be one of"):
+        sequence_index(root, pos, grid, "grid")
+    with pytest.raises(ValueError, match="expected root \\(B, N\\) and pos \\(B, N, 3\\)"):
+        sequence_index(root, pos[:, :2], grid, "anchor")

@@ -8,9 +8,12 @@ runs), "unmerged" (merged inside SigLIP, unmerged before the language model: the
 "averaged" (the clean encoder's tokens averaged over the same groups: the language model's share) and
 "pooled" (those averages broadcast back onto the grid: what the averaging itself loses, the sequence the
 language model reads left as it was trained on; "averaged" minus "pooled" is the shorter sequence's part).
-A fifth variant runs the method with proportional attention in the language model (`Pi05Config.size_bias`:
-each image token's key weighted by the patches it stands for), a training-free fix aimed at that part. No
-episode is run: the score is cheap, and a few closed-loop points check that it ranks schedules as success does.
+Four more variants run the method with training-free fixes aimed at that part: proportional attention in the
+language model (`Pi05Config.size_bias`: each image token's key weighted by the patches it stands for), and the
+language model's RoPE positions of the merged tokens (`Pi05Config.lm_positions`): at their anchor patch's or their
+centroid's raster index in the full grid (the prompt and the actions stay where the unmerged model has them), or
+numbered in their centroids' raster order. No episode is run: the score is cheap, and a few closed-loop points
+check that it ranks schedules as success does.
 """
 
 from __future__ import annotations
@@ -29,8 +32,16 @@ from stmerge_jax.models.pi05 import PREFIX_MODES
 from stmerge_jax.schedule import MergeSchedule
 
 # variant name -> the Pi05Config fields it sets beside the schedule
-VARIANTS = {**{mode: {"prefix": mode, "size_bias": False} for mode in PREFIX_MODES},
-            "size_bias": {"prefix": "merged", "size_bias": True}}
+PLAIN = {"prefix": "merged", "size_bias": False, "lm_positions": "sequential"}
+VARIANTS = {**{mode: {**PLAIN, "prefix": mode} for mode in PREFIX_MODES}, "size_bias": {**PLAIN, "size_bias": True},
+            **{f"{mode}_positions": {**PLAIN, "lm_positions": mode} for mode in ("anchor", "centroid", "sorted")}}
+COLUMNS = {"merged": "merged prefix (as run)", "unmerged": "encoder only (unmerged before the LM)",
+           "averaged": "LM only (clean tokens averaged over the groups)",
+           "pooled": "averaging only (those averages on the full grid)",
+           "size_bias": "method + proportional attention in the LM",
+           "anchor_positions": "method, LM positions at the anchor patches",
+           "centroid_positions": "method, LM positions at the centroids",
+           "sorted_positions": "method, tokens in their centroids' raster order"}
 
 
 def observations(agent: Agent, tasks: list[Task], episodes: int) -> list[tuple[object, jax.Array]]:
@@ -61,7 +72,7 @@ def action_change(agent: Agent, schedules: dict[str, MergeSchedule], inputs: lis
     "gflops": {variant: ...}, "rms": {variant: ...}}]}."""
     if not schedules:
         raise ValueError("need at least one schedule")
-    base = agent.with_config(schedule=MergeSchedule(), prefix="merged", size_bias=False)
+    base = agent.with_config(schedule=MergeSchedule(), **PLAIN)
     rng = jax.random.key(0)
 
     def chunks(policy_agent):
@@ -88,13 +99,11 @@ def action_change(agent: Agent, schedules: dict[str, MergeSchedule], inputs: lis
 
 def table(result: dict) -> str:
     """The probe as markdown: one row per schedule, the RMS change per prefix mode and the LM's share."""
-    lines = ["| schedule | tokens per camera | merged prefix (as run) | encoder only (unmerged before the LM) | "
-             "LM only (clean tokens averaged over the groups) | averaging only (those averages on the full grid) | "
-             "method + proportional attention in the LM |", "|---|---|---|---|---|---|---|"]
+    lines = ["| schedule | tokens per camera | " + " | ".join(COLUMNS.values()) + " |",
+             "|---|---|" + "---|" * len(COLUMNS)]
     for r in result["rows"]:
-        rms = r["rms"]
-        lines.append(f"| {r['name']} | {r['tokens_per_camera']} | {rms['merged']:.3f} | {rms['unmerged']:.3f} | "
-                     f"{rms['averaged']:.3f} | {rms['pooled']:.3f} | {rms['size_bias']:.3f} |")
+        lines.append(f"| {r['name']} | {r['tokens_per_camera']} | "
+                     + " | ".join(f"{r['rms'][k]:.3f}" for k in COLUMNS) + " |")
     lines += ["", f"RMS change of the normalised action chunk against the unmerged agent "
               f"({result['baseline_tokens_per_camera']} tokens per camera), same flow noise, over "
               f"{result['examples']} first-step observations; the unmerged chunk's own RMS is "

@@ -37,6 +37,7 @@ import numpy as np
 from stmerge_jax.flops import ViTSize, policy_flops
 from stmerge_jax.merge import pool, unmerge
 from stmerge_jax.models import gemma, siglip
+from stmerge_jax.positions import SEQUENCE_MODES, sequence_index
 from stmerge_jax.schedule import MergeSchedule
 
 IMAGE_KEYS = ("base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb")
@@ -108,6 +109,14 @@ class Pi05Config:
         tokens averaged over the groups the merge forms (the LM's share: clean features, fewer
         tokens; SigLIP runs twice); "pooled", those averages broadcast back onto the grid (what the
         groups' averaging loses, with the LM reading every position as it was trained to).
+      size_bias: proportional attention in the LM: each image token's key is weighted by log(patches it
+        stands for), in the prefix pass and where the action expert reads it.
+      lm_positions: the LM's RoPE positions of a merged camera's tokens (`positions.sequence_index`).
+        "sequential": openpi's cumsum(mask) - 1 over the prefix as it is, so under merging every later image
+        token, the prompt and the actions move to positions the LM never saw them at. "anchor" / "centroid":
+        each token at its anchor patch's / its centroid's raster index in the camera's full grid, which keeps
+        every camera's span, the prompt and the actions where the unmerged model has them; "sorted": the
+        tokens numbered in the raster order of their centroids. Only with the "merged" and "averaged" prefixes.
     """
 
     vision: str | ViTSize = "So400m/14"
@@ -125,6 +134,7 @@ class Pi05Config:
     query_chunk: int | None = 2048
     prefix: str = "merged"
     size_bias: bool = False
+    lm_positions: str = "sequential"
 
     def __post_init__(self):
         for name in ("action_dim", "action_horizon", "max_token_len", "vocab_size", "query_chunk"):
@@ -152,6 +162,11 @@ class Pi05Config:
             raise ValueError(f"prefix must be one of {PREFIX_MODES}, got {self.prefix!r}")
         if not isinstance(self.size_bias, bool):
             raise ValueError(f"size_bias must be a bool, got {self.size_bias!r}")
+        if self.lm_positions not in SEQUENCE_MODES:
+            raise ValueError(f"lm_positions must be one of {SEQUENCE_MODES}, got {self.lm_positions!r}")
+        if self.lm_positions != "sequential" and self.prefix not in ("merged", "averaged"):
+            raise ValueError(f"lm_positions={self.lm_positions!r} places merged tokens; the {self.prefix!r} prefix "
+                             f"has every patch's token: use 'sequential'")
         if not isinstance(self.vision, (str, ViTSize)):
             raise ValueError(f"vision must be a SigLIP variant name or a ViTSize, got {self.vision!r}")
         lm, expert = self.lm, self.expert  # resolves and checks the variants
@@ -449,6 +464,9 @@ class Pi05:
     def _embed_prefix(self, params, obs, rng, train):
         c = self.config
         tokens, masks, biases = [], [], []
+        batch = obs.state.shape[0]
+        span = jnp.zeros((batch,), jnp.int32)  # the positions the cameras take, before the prompt
+        image_positions = None
         if c.prefix_cameras:
             views = jnp.stack([obs.images[k] for k in c.prefix_cameras], axis=1)  # (B, C, H, W, 3)
             # train=True checkpoints SigLIP's layer activations for the backward pass (pi0.5 has no dropout)
@@ -463,6 +481,13 @@ class Pi05:
                 sizes = out["merge_state"].size if c.prefix in ("merged", "averaged") else \
                     jnp.ones((views.shape[0] * views.shape[1], n), jnp.float32)
                 biases.append(jnp.log(sizes).reshape(views.shape[0], -1))
+            if c.lm_positions != "sequential":
+                state = out["merge_state"]
+                index, width = sequence_index(state.root, state.pos, state.grid, c.lm_positions)
+                valid = jnp.stack([obs.image_masks[k] for k in c.prefix_cameras], axis=1).astype(jnp.int32) * width
+                offsets = jnp.cumsum(valid, axis=1) - valid  # (B, C): a masked camera takes no positions
+                image_positions = (offsets[:, :, None] + index.reshape(batch, len(c.prefix_cameras), n)).reshape(batch, -1)
+                span = jnp.sum(valid, axis=1)
         if obs.tokenized_prompt is not None:
             tokens.append(self.llm.apply({"params": params["PaliGemma"]["llm"]}, obs.tokenized_prompt, method="embed"))
             masks.append(obs.tokenized_prompt_mask)
@@ -471,7 +496,13 @@ class Pi05:
         bias = None
         if biases:
             bias = jnp.concatenate(biases + [jnp.zeros((mask.shape[0], mask.shape[1] - biases[0].shape[1]))], axis=1)
-        return tokens, mask, jnp.zeros(mask.shape[1], bool), bias
+        if image_positions is None:  # openpi's
+            positions, next_position = jnp.cumsum(mask, axis=1) - 1, jnp.sum(mask, axis=1)
+        else:
+            prompt = masks[-1] if obs.tokenized_prompt is not None else jnp.zeros((batch, 0), bool)
+            positions = jnp.concatenate([image_positions, span[:, None] + jnp.cumsum(prompt, axis=1) - 1], axis=1)
+            next_position = span + jnp.sum(prompt, axis=1)
+        return tokens, mask, jnp.zeros(mask.shape[1], bool), bias, positions, next_position
 
     def _diagnostic_prefix(self, params, views, merged, state, train):
         """The image tokens (B, C * n, D) of a diagnostic prefix (see `Pi05Config.prefix`)."""
@@ -519,10 +550,10 @@ class Pi05:
         time = jax.random.beta(time_rng, 1.5, 1, (samples * batch,)) * 0.999 + 0.001
         actions = jnp.tile(actions, (samples, 1, 1))
         x_t = time[:, None, None] * noise + (1 - time[:, None, None]) * actions
-        kv, mask, bias = self._prefill(params, obs, merge_rng, train)
+        kv, mask, bias, next_position = self._prefill(params, obs, merge_rng, train)
         # the prefix cannot see the suffix, so its cache serves every pair as the joint pass would
         cache = (jax.tree.map(lambda a: jnp.concatenate([a] * samples, axis=1), kv), jnp.tile(mask, (samples, 1)),
-                 None if bias is None else jnp.tile(bias, (samples, 1)))
+                 None if bias is None else jnp.tile(bias, (samples, 1)), jnp.tile(next_position, samples))
         v_t = self._velocity(params, cache, x_t, time)
         loss = jnp.mean(jnp.square(v_t - (noise - actions)), axis=-1)
         return jnp.mean(loss.reshape(samples, batch, -1), axis=0)
@@ -560,15 +591,16 @@ class Pi05:
         return jax.lax.fori_loop(0, num_steps, step, (noise, jnp.float32(1.0)))[0]
 
     def prefill(self, params, obs, rng=None):
-        """The prefix's (KV cache, input mask, key bias or None), computed once per observation."""
+        """The prefix's (KV cache, input mask, key bias or None, the actions' first position (B,)), computed once
+        per observation."""
         return self._prefill(params, self.check_observation(obs), self._merge_rng(rng), False)
 
     @functools.partial(jax.jit, static_argnums=(0, 4))
     def _prefill(self, params, obs, rng, train):
-        tokens, mask, ar, bias = self._embed_prefix(params, obs, rng, train)
-        _, kv = self.llm.apply({"params": params["PaliGemma"]["llm"]}, [tokens, None], jnp.cumsum(mask, axis=1) - 1,
+        tokens, mask, ar, bias, positions, next_position = self._embed_prefix(params, obs, rng, train)
+        _, kv = self.llm.apply({"params": params["PaliGemma"]["llm"]}, [tokens, None], positions,
                                make_attn_mask(mask, ar), key_bias=bias)
-        return kv, mask, bias
+        return kv, mask, bias, next_position
 
     def velocity(self, params, cache, x_t, time):
         """The network's velocity (B, action_horizon, action_dim) at noisy actions x_t and times (B,)."""
@@ -579,13 +611,13 @@ class Pi05:
 
     @functools.partial(jax.jit, static_argnums=0)
     def _velocity(self, params, cache, x_t, time):
-        kv, prefix_mask, prefix_bias = cache
+        kv, prefix_mask, prefix_bias, next_position = cache
         suffix, cond = self._embed_suffix(params, x_t, time)
         batch, length = suffix.shape[:2]
         suffix_mask = jnp.ones((batch, length), bool)
         mask = jnp.concatenate([jnp.broadcast_to(prefix_mask[:, None, :], (batch, length, prefix_mask.shape[1])),
                                 make_attn_mask(suffix_mask, self._suffix_ar())], axis=-1)
-        positions = jnp.sum(prefix_mask, axis=-1)[:, None] + jnp.cumsum(suffix_mask, axis=-1) - 1
+        positions = next_position[:, None] + jnp.cumsum(suffix_mask, axis=-1) - 1
         bias = None if prefix_bias is None else jnp.concatenate([prefix_bias, jnp.zeros((batch, length))], axis=1)
         (_, out), _ = self.llm.apply({"params": params["PaliGemma"]["llm"]}, [None, suffix], positions, mask,
                                      [None, cond], kv_cache=kv, key_bias=bias)

@@ -368,7 +368,8 @@ def test_probe_scores_each_schedule_and_its_two_sides(tmp_path, capsys):
     result = json.loads((tmp_path / "p.json").read_text())
     (row,) = result["rows"]
     assert row["name"] == "st-merge 50%" and row["tokens_per_camera"] == 8 and result["examples"] == 2
-    assert set(row["rms"]) == {"merged", "unmerged", "averaged", "pooled", "size_bias"} and result["baseline_rms"] > 0.1
+    assert set(row["rms"]) == {"merged", "unmerged", "averaged", "pooled", "size_bias", "anchor_positions",
+                               "centroid_positions", "sorted_positions"} and result["baseline_rms"] > 0.1
     assert all(0 < v < 2 for v in row["rms"].values())
     assert row["gflops"]["merged"] < result["baseline_gflops"] < row["gflops"]["pooled"]
     assert "| st-merge 50% | 8 |" in (tmp_path / "p.md").read_text()
