@@ -1,10 +1,11 @@
 """How often the scripted experts solve each covered task, from random initial placements.
 
-    stmerge-bench-experts --episodes 50             # every covered task (~15 min)
-    stmerge-bench-experts --readme docs/scenes.md   # refresh the docs table
+    stmerge-bench-experts --episodes 50             # every covered task (~25 min)
+    stmerge-bench-experts --first-seed 5000 --readme docs/scenes.md   # refresh the docs table, on fresh seeds
     stmerge-bench-experts --smoke                   # one task, two episodes, for CI
 
-Episodes are the ones `stmerge_eval.data.demos` would record for the same seeds (same keys, same noise).
+Episodes are the ones `stmerge_eval.data.demos` would record for the same seeds (same keys, same noise); the
+demonstrations use seeds from 0, so the docs' table is measured from seed 5000, on episodes no one trained on.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import time
 import numpy as np
 from tqdm import tqdm
 
-from stmerge_eval.arguments import positive_int
+from stmerge_eval.arguments import nonnegative_int, positive_int
 from stmerge_eval.presets import apply_smoke
 from stmerge_eval.report.files import write_results
 from stmerge_eval.report.stats import wilson
@@ -34,6 +35,8 @@ from stmerge_eval.sim.env import Env
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(prog="stmerge-bench-experts", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--episodes", type=positive_int, default=50, help="episodes per task")
+    p.add_argument("--first-seed", type=nonnegative_int, default=0,
+                   help="seeds first-seed .. first-seed + episodes - 1 (the demonstrations start at 0)")
     p.add_argument("--batch", type=positive_int, default=25)
     p.add_argument("--suites", nargs="+", default=list(scenes.COVERED_SUITES), choices=scenes.COVERED_SUITES)
     p.add_argument("--noise", type=float, default=0.1)
@@ -49,7 +52,8 @@ def main(argv=None) -> dict:
     for task in tqdm(tasks, desc="expert success", unit="task"):
         env = Env(task)
         success, lengths = [], []
-        for _, final, _ in experts.run_episodes(env, list(range(args.episodes)), args.batch, args.noise):
+        seeds = list(range(args.first_seed, args.first_seed + args.episodes))
+        for _, final, _ in experts.run_episodes(env, seeds, args.batch, args.noise):
             success += np.asarray(final.success).tolist()
             lengths += np.asarray(final.t)[np.asarray(final.success)].tolist()
         rows.append({"suite": task.suite, "task": task.name, "language": task.language, "episodes": len(success),
@@ -68,7 +72,9 @@ def main(argv=None) -> dict:
         summary[suite] = {"successes": s, "episodes": n, "rate": s / n, "ci95": wilson(s, n)}
         lines.append(f"| **{suite.removeprefix('libero_')}** | all {len(got)} tasks | **{s}/{n} ({s / n:.1%})** | "
                      f"{wilson(s, n)[0]:.2f}-{wilson(s, n)[1]:.2f} | |")
-    table = "\n".join(lines) + f"\n\n{args.episodes} episodes per task, {time.perf_counter() - start:.0f} s on this machine.\n"
+    table = "\n".join(lines) + (f"\n\n{args.episodes} episodes per task (seeds {args.first_seed} to "
+                                f"{args.first_seed + args.episodes - 1}), {time.perf_counter() - start:.0f} s on this "
+                                "machine.\n")
     result = {"rows": rows, "summary": summary, "machine": machine_info(), "args": vars(args)}
     write_results(pathlib.Path(args.out), "expert_success_smoke" if args.smoke else "expert_success", result, table,
                   pathlib.Path(args.readme) if args.readme else None, "expert_success")

@@ -91,8 +91,15 @@ class Env:
         self.model = mjx.put_model(self.mj_model)
         self.max_steps = MAX_STEPS[self.task.suite]
         m = self.mj_model
-        self.body = {name: m.body(name).id for name in (*self.scene.dynamic, *self.scene.props, "gripper")}
+        moving = tuple(f"{f}/{n}" for f, n in self.scene.articulated)  # a moving part's body and joint
+        self.body = {name: m.body(name).id for name in (*self.scene.dynamic, *self.scene.props, *moving, "gripper")}
+        self.jadr = {name: int(m.jnt_qposadr[m.joint(name).id]) for name in moving}
         self.mocap = {name: int(m.body_mocapid[self.body[name]]) for name in self.scene.props}
+        # The props whose moving parts hang from them: MJX places a mocap body's children from the model's body
+        # pose, not the mocap pose (MuJoCo's C engine and MuJoCo Warp do), so `model_at` copies the one onto the other.
+        carriers = sorted({f for f, _ in self.scene.articulated})
+        self._carriers = (np.array([self.body[f] for f in carriers], np.int32),
+                          np.array([self.mocap[f] for f in carriers], np.int32))
         self.qadr = {name: int(m.jnt_qposadr[m.joint(f"{name}/free").id]) for name in self.scene.dynamic}
         self.grip_site = m.site("grip").id
         lo, hi = m.jnt_range[:GANTRY, 0], m.jnt_range[:GANTRY, 1]
@@ -154,10 +161,18 @@ class Env:
         qpos, mocap_pos, mocap_quat = self.initial_positions(key)
         data = mjx.make_data(self.model).replace(qpos=qpos, mocap_pos=mocap_pos, mocap_quat=mocap_quat,
                                                  ctrl=jnp.asarray(self.mj_model.key("home").ctrl))
-        data = mjx.forward(self.model, data)
+        data = mjx.forward(self.model_at(data), data)
         false = jnp.zeros((), bool)
         return EnvState(data=data, target=qpos[:GANTRY], grip=jnp.array(-1.0, jnp.float32), t=jnp.zeros((), jnp.int32),
                         done=false, success=false, invalid_actions=jnp.zeros((), jnp.int32))
+
+    def model_at(self, data):
+        """The MJX model with the carriers of moving parts at their mocap poses (the model itself without any)."""
+        bodies, mocaps = self._carriers
+        if not len(bodies):
+            return self.model
+        return self.model.replace(body_pos=self.model.body_pos.at[bodies].set(data.mocap_pos[mocaps]),
+                                  body_quat=self.model.body_quat.at[bodies].set(data.mocap_quat[mocaps]))
 
     def reset(self, keys: jax.Array) -> EnvState:
         """keys: typed keys [B] (or raw uint32 [B, 2]) -> EnvState of B freshly placed scenes."""
@@ -182,7 +197,8 @@ class Env:
         grip = jnp.clip(state.grip + GRIP_RATE * jnp.sign(a[6]), -1, 1)  # a[6] is 0 when invalid: held
         finger = scenes.FINGER_OPEN * (1 - grip) / 2
         data = state.data.replace(ctrl=jnp.concatenate([target, jnp.stack([finger, finger])]))
-        data = jax.lax.fori_loop(0, SUBSTEPS, lambda _, d: mjx.step(self.model, d), data)
+        model = self.model_at(data)  # props stay where reset put them
+        data = jax.lax.fori_loop(0, SUBSTEPS, lambda _, d: mjx.step(model, d), data)
         live = ~state.done
         success = state.success | (live & self.goal.holds(data))
         t = state.t + live.astype(jnp.int32)

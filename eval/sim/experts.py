@@ -7,6 +7,11 @@ the gripper) over the place point, lower it onto the target, release, retreat. I
 out on the way, start again.
 Pushing (an object too wide to grasp, the plate): go behind it on the line to the goal, lower the
 closed fingers, push while re-aiming at the goal every step, retreat.
+Operating a moving part (a drawer, the stove's knob): come down over its handle with the fingers
+across it, close, pull along the slide or turn the hand with the hinge until the joint sits at the
+state the goal asks for, let go, rise. A goal that puts something into a closed drawer is done in
+two steps, open, then pick and place; if a later step undoes an earlier one (the drawer shuts), the
+expert goes back to it.
 
 Diversity: each episode draws its own speed, carry height and grasp offset, and every executed
 action gets Gaussian noise on position (the expert's feedback corrects it). Besides the
@@ -25,6 +30,7 @@ ways the cameras could not predict either.
 
 from __future__ import annotations
 
+import functools
 import math
 import zlib
 from collections.abc import Iterator
@@ -39,6 +45,8 @@ from stmerge_eval.sim.rotations import yaw_of
 
 APPROACH, DESCEND, CLOSE, LIFT, CARRY, LOWER, RELEASE, RETREAT = range(8)
 PUSH_ABOVE, PUSH_DOWN, PUSH, PUSH_RETREAT = range(4)
+GRASP_ABOVE, GRASP_DOWN, GRASP_CLOSE, OPERATE, LET_GO, LEAVE, OPERATED = range(7)
+TURN_STEP = 0.1  # the most the hand turns a knob per control step, rad
 GRASPABLE_WIDTH = 2 * scenes.FINGER_OPEN - 0.015  # the widest side the open fingers straddle with margin
 PAD_BELOW = 0.025  # how far the finger pads reach below the grip point
 WAIT = round(2 / GRIP_RATE)  # control steps to let the fingers close or open: a full stroke
@@ -52,6 +60,7 @@ class ExpertCarry:
     lift: jax.Array  # [B] carry height above the higher of grasp and place
     offset: jax.Array  # [B, 2] grasp point offset in the object's frame
     top: jax.Array  # [B] carry height of the grip point, fixed once the object leaves its support
+    skill: jax.Array  # [B] which step of the expert's plan is under way
 
 
 class Expert(Policy):
@@ -61,15 +70,28 @@ class Expert(Policy):
         if not 0 <= noise <= 1:
             raise ValueError(f"noise must be in [0, 1], got {noise}")
         self.env, self.noise = env, noise
-        pred = env.task.goal[0]
-        self.obj = pred[1]
-        hx, hy, hz = env.scene.half(self.obj)
-        self.push = 2 * min(hx, hy) > GRASPABLE_WIDTH
-        self.half = (hx, hy, hz)
-        # Turns of the object that look the same to the fingers (None: any, a round object).
-        round_ = scenes.OBJECTS[env.scene.entity_category(self.obj)].kind in ("can", "disc")
-        self.yaw_period = None if round_ else math.pi / 2 if hx == hy else math.pi
-        self.place = self._place_fn(pred)
+        (pred,) = env.task.goal
+        # The plan: (moving part, state) to set with the hand, then the object to move, if any.
+        self.operations = []
+        if pred[0] in ("On", "In"):
+            target = scenes.moving_part(env.task, pred[2])
+            if target in env.scene.articulated:  # a closed drawer to put something into: open it first
+                self.operations.append((target, env.scene.articulation(*target).states[0]))
+        else:
+            self.operations.append((scenes.moving_part(env.task, pred[1]), pred[0]))
+        self.moves_object = pred[0] in ("On", "In")
+        if self.moves_object:
+            self.obj = pred[1]
+            hx, hy, hz = env.scene.half(self.obj)
+            self.push = 2 * min(hx, hy) > GRASPABLE_WIDTH
+            self.half = (hx, hy, hz)
+            # Turns of the object that look the same to the fingers (None: any, a round object).
+            round_ = scenes.OBJECTS[env.scene.entity_category(self.obj)].kind in ("can", "disc")
+            self.yaw_period = None if round_ else math.pi / 2 if hx == hy else math.pi
+            self.place = self._place_fn(pred)
+        m = env.mj_model
+        self._handles = {f"{f}/{n}": m.geom(f"{f}/{n}/g{env.scene.articulation(f, n).grip}").id
+                         for f, n in env.scene.articulated}
 
     def __eq__(self, other):
         return isinstance(other, Expert) and (other.env, other.noise) == (self.env, self.noise)
@@ -91,6 +113,7 @@ class Expert(Policy):
             top = shape.wall if shape is not None and shape.kind == "container" else env.scene.height(owner)
             return lambda data: (data.xpos[body, :2], data.xpos[body, 2] + top)
         p = env.scene.part(owner, part)
+        body = env.body[env.scene.part_body(owner, part)]  # a drawer's inside moves with the drawer
 
         def place(data):
             yaw = yaw_of(data.xquat[body])
@@ -109,12 +132,33 @@ class Expert(Policy):
                            speed=jax.random.uniform(k1, (), minval=0.45, maxval=0.8),
                            lift=jax.random.uniform(k2, (), minval=0.08, maxval=0.14),
                            offset=jax.random.uniform(k3, (2,), minval=-0.004, maxval=0.004),
-                           top=jnp.zeros(()))
+                           top=jnp.zeros(()), skill=jnp.zeros((), jnp.int32))
 
     def __call__(self, carry: ExpertCarry, state: EnvState, keys: jax.Array):
-        one = self._push_one if self.push else self._pick_one
+        if not self.operations:
+            one = self._push_one if self.push else self._pick_one
+        else:
+            one = self._plan_one
         carry, (actions, labels) = jax.vmap(one)(carry, state, keys)
         return carry, actions, labels
+
+    def _plan_one(self, carry: ExpertCarry, state: EnvState, key: jax.Array):
+        """The plan's steps in turn: each operation, then the pick and place (if the goal moves an object)."""
+        data, env = state.data, self.env
+        steps = [functools.partial(self._operate_one, part=part, goal=goal) for part, goal in self.operations]
+        if self.moves_object:
+            steps.append(self._push_one if self.push else self._pick_one)
+        # Back to the first operation whose state no longer holds, before the step under way.
+        undone = [env.scene.articulation(*part).holds(goal, data.qpos[env.jadr["/".join(part)]])
+                  for part, goal in self.operations]
+        for i in reversed(range(len(undone))):
+            back = (carry.skill > i) & ~undone[i]
+            carry = carry.replace(skill=jnp.where(back, i, carry.skill), phase=jnp.where(back, 0, carry.phase),
+                                  timer=jnp.where(back, 0, carry.timer))
+        carry, out = jax.lax.switch(carry.skill, steps, carry, state, key)
+        finished = (carry.phase == OPERATED) & (carry.skill < len(steps) - 1)
+        return carry.replace(skill=carry.skill + finished, phase=jnp.where(finished, 0, carry.phase),
+                             timer=jnp.where(finished, 0, carry.timer)), out
 
     # -- helpers -------------------------------------------------------------------------------
     def _act(self, state, goal_pos, goal_yaw, grip, speed, key, fine):
@@ -215,6 +259,49 @@ class Expert(Policy):
         # Lost contact (the object turned away from the pads): go behind it again.
         astray = (p == PUSH) & (jnp.linalg.norm(grip_pos[:2] - (obj[:2] - direction * reach)) > 0.04)
         carry = self._next(carry, astray, to=PUSH_ABOVE)
+        return carry, executed_and_intended
+
+
+    # -- operate a moving part ---------------------------------------------------------------------
+    def _operate_one(self, carry: ExpertCarry, state: EnvState, key: jax.Array, part: tuple[str, str], goal: str):
+        data, env = state.data, self.env
+        art, name = env.scene.articulation(*part), "/".join(part)
+        q = data.qpos[env.jadr[name]]
+        q_goal = art.active_q if goal == art.states[0] else art.inactive_q
+        handle = data.geom_xpos[self._handles[name]]
+        grip_pos = data.site_xpos[env.grip_site]
+        hand_yaw = state.target[3]
+        # The fingers close across the handle's narrow side (its x): the hand's y along the moving body's x.
+        grasp_yaw = hand_yaw + _wrap_period(yaw_of(data.xquat[env.body[name]]) - math.pi / 2 - hand_yaw, math.pi)
+        grasp_z = handle[2] + 0.004  # the pads' bottoms clear what the handle stands on
+        above = grasp_z + 0.06 + carry.lift / 2
+        joint = env.mj_model.joint(name).id
+        p = carry.phase
+        if art.kind == "slide":  # the handle moves with the joint along its world axis
+            move_pos, move_yaw = grip_pos + data.xaxis[joint] * (q_goal - q), hand_yaw
+        else:  # the hand turns with the hinge (about the vertical), held over the handle
+            move_pos = jnp.concatenate([handle[:2], grasp_z[None]])
+            move_yaw = hand_yaw + jnp.clip((q_goal - q) * data.xaxis[joint][2], -TURN_STEP, TURN_STEP)
+        goal_pos = jnp.select(
+            [p == GRASP_ABOVE, p == GRASP_DOWN, p == GRASP_CLOSE, p == OPERATE, p == LET_GO],
+            [jnp.concatenate([handle[:2], above[None]]), jnp.concatenate([handle[:2], grasp_z[None]]), grip_pos,
+             move_pos, grip_pos],
+            jnp.concatenate([grip_pos[:2], (above + 0.05)[None]]))
+        goal_yaw = jnp.where(p <= GRASP_DOWN, grasp_yaw, jnp.where(p == OPERATE, move_yaw, hand_yaw))
+        closed = (p == GRASP_CLOSE) | (p == OPERATE)
+        executed_and_intended = self._act(state, goal_pos, goal_yaw, jnp.where(closed, 1.0, -1.0),
+                                          jnp.where(p == OPERATE, 0.3, carry.speed), key, fine=p != GRASP_ABOVE)
+        xy_err = jnp.linalg.norm(grip_pos[:2] - handle[:2])
+        reached = art.holds(goal, q) & (jnp.abs(q - q_goal) < 0.02)
+        advance = jnp.select(
+            [p == GRASP_ABOVE, p == GRASP_DOWN, p == GRASP_CLOSE, p == OPERATE, p == LET_GO, p == LEAVE],
+            [(xy_err < 0.008) & (jnp.abs(grasp_yaw - hand_yaw) < 0.08) & (jnp.abs(grip_pos[2] - above) < 0.03),
+             (jnp.abs(grip_pos[2] - grasp_z) < 0.006) & (xy_err < 0.01), carry.timer >= WAIT, reached,
+             carry.timer >= WAIT, grip_pos[2] > above], False)
+        carry = self._next(carry, advance & (p < OPERATED))
+        # Lost the handle: take it again.
+        slipped = (p == OPERATE) & (jnp.linalg.norm(grip_pos - handle) > 0.03) & (carry.timer > 2)
+        carry = self._next(carry, slipped, to=GRASP_ABOVE)
         return carry, executed_and_intended
 
 

@@ -5,7 +5,9 @@
 - `On(a, region)`: a's origin inside the region's x-y box (a table region, or a part of a fixture
   such as a cabinet's top side, above the part's floor), and a touching the region's owner.
 - `In(a, part)`: a touching the part's owner and a's origin inside the part's box (LIBERO's
-  `check_contain`).
+  `check_contain`); a part of a moving body (a drawer's inside) moves with it.
+- `Open`, `Close`, `Turnon`, `Turnoff` of a moving part: LIBERO's test of its joint position
+  (`scenes.Articulation.holds`).
 Origins are bottom centres. A task succeeds when every goal predicate holds at once.
 """
 
@@ -18,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from stmerge_eval.sim.rotations import yaw_of
-from stmerge_eval.sim.scenes import Scene
+from stmerge_eval.sim.scenes import Scene, moving_part
 
 # Active contacts: MJX reports a pair's penetration depth as a negative distance once the geoms
 # overlap (soft contacts make resting objects sink by about 1e-4 m) and no distance otherwise.
@@ -65,10 +67,15 @@ class Goal:
         return np.array([g for g in range(m.ngeom) if m.geom(g).name.startswith(f"{entity}/")])
 
     def _pose(self, data, entity: str) -> tuple[jax.Array, jax.Array]:
-        body = self.body[entity]
+        body = self.body[entity] if entity in self.body else self.mj_model.body(entity).id
         return data.xpos[body], yaw_of(data.xquat[body])
 
     def _compile(self, pred: tuple[str, ...]) -> Callable:
+        if pred[0] not in ("On", "In"):
+            fixture, part = moving_part(self.task, pred[1])
+            art = self.scene.articulation(fixture, part)
+            adr = int(self.mj_model.jnt_qposadr[self.mj_model.joint(f"{fixture}/{part}").id])
+            return lambda data: art.holds(pred[0], data.qpos[adr])
         name, a, where = pred
         kind, owner, part = self.task.resolve(where)
         geoms_a = self._geoms(a)
@@ -94,11 +101,11 @@ class Goal:
                 near = jnp.linalg.norm(pa[:2] - pb[:2]) < ON_RADIUS
                 return (pb[2] <= pa[2]) & near & touching(data, geoms_a, geoms_b)
             return term
-        box = self.scene.part(owner, part)
+        box, carrier = self.scene.part(owner, part), self.scene.part_body(owner, part)
 
         def term(data):
             pa, _ = self._pose(data, a)
-            pb, yaw = self._pose(data, owner)
+            pb, yaw = self._pose(data, carrier)
             inside = in_box(pa, pb, yaw, box.centre, box.half, floor_only=name == "On")
             return inside & touching(data, geoms_a, geoms_b)
         return term

@@ -12,7 +12,11 @@ gripper's finger pads, the surface (table or floor), the geoms they start on and
 Every other object and every fixture is a static prop placed at reset (a mocap body): it is drawn
 and supports what starts on it or is put on it, but the gripper passes through it. Objects that
 the task never brings together do not collide with each other; contact pairs are listed explicitly
-because MJX's cost grows with every candidate pair.
+because MJX's cost grows with every candidate pair. A fixture's moving part (a cabinet's drawer on a
+slide joint, the stove's knob on a hinge: `Articulation`) is modelled in the tasks whose goal acts
+on it, or puts something into it while it starts closed; its handle collides with the finger pads
+and LIBERO's `Open` / `Close` / `Turnon` / `Turnoff` read its joint. Elsewhere the drawers are
+drawn shut on the cabinet and the stove has no knob.
 
 Frames follow LIBERO: the table's centre is the world origin in x-y, its top at z = 0.90 (the floor
 scenes of libero_object at z = 0), regions' ranges are x-y boxes in the table frame, the robot
@@ -36,7 +40,6 @@ AGENTVIEW = {
     "floor": ((0.8965773716836134, 5.216182733499864e-07, 0.65), (0.6182166934013367, 0.3432307541370392,
                                                                   0.3432314395904541, 0.6182177066802979)),
 }
-# Covered: LIBERO's goals that need no articulated fixture (drawers, stove knobs stay as they start).
 COVERED_SUITES = ("libero_spatial", "libero_object", "libero_goal")
 FINGER_OPEN = 0.055  # each finger's travel: a 0.11 m opening, closed faces touch
 TIMESTEP = 0.005  # physics step; LIBERO's 20 Hz control is 10 of them
@@ -69,15 +72,78 @@ class Part:
     half: tuple[float, float, float]
 
 
+Box = tuple[tuple[float, float, float], tuple[float, float, float]]  # centre, half extents
+
+
+@dataclasses.dataclass(frozen=True)
+class Articulation:
+    """A fixture's moving part, as LIBERO models it: a drawer on a slide joint or a knob on a hinge.
+
+    Frames: `pivot` is the joint's place in the fixture's frame; `boxes` (they collide: the gripper takes
+    `boxes[grip]`, what is put into the part rests on the others) and `part` (the region it carries, None
+    if it carries none) are in the moving body's frame, which is the fixture's shifted to `pivot` at q = 0;
+    `mount` are static boxes of the fixture drawn with it (a knob's post), in the fixture's frame. The
+    fingers hold a handle only as hard as their servos (tens of newtons at most, far less across a thin
+    bar), so `damping` is what this gripper can move smoothly, lighter than LIBERO's for its Panda.
+    States over the joint position q, literally LIBERO's (`articulated_objects.py`): `states` names the
+    predicates (active, inactive), `active` and `inactive` their tests (comparison, threshold). A part
+    starts at `inactive_q`, or at `active_q` where the task's init names the active state; the experts
+    drive it to `active_q`.
+    """
+
+    kind: str  # "slide" | "hinge"
+    axis: tuple[float, float, float]
+    pivot: tuple[float, float, float]
+    range: tuple[float, float]
+    boxes: tuple[Box, ...]
+    grip: int
+    rgba: tuple[float, float, float, float]
+    states: tuple[str, str]
+    active: tuple[str, float]
+    inactive: tuple[str, float]
+    active_q: float
+    inactive_q: float
+    damping: float
+    approximates: str
+    part: Part | None = None
+    mount: tuple[Box, ...] = ()
+
+    def holds(self, state: str, q):
+        """Whether LIBERO's predicate `state` (one of `states`) holds at joint position q (array or float)."""
+        if state not in self.states:
+            raise ValueError(f"a {self.kind} joint has the states {self.states}, not {state!r}")
+        op, threshold = self.active if state == self.states[0] else self.inactive
+        return {"<": q < threshold, ">": q > threshold, ">=": q >= threshold}[op]
+
+
+def _drawer(z: float) -> Articulation:
+    """A wooden cabinet's drawer whose front's centre is `z` above the cabinet's bottom: a tray inside the
+    cabinet that slides out of its front (+x) by up to 16 cm; q < 0 is out, as in LIBERO."""
+    floor = z - 0.023
+    return Articulation(
+        kind="slide", axis=(-1.0, 0.0, 0.0), pivot=(0.0, 0.0, 0.0), range=(-0.16, 0.01),
+        boxes=(((0.124, 0.0, z), (0.006, 0.045, 0.006)),  # the handle bar, 2.2 cm off the front
+               ((0.0915, 0.0, z), (0.0025, 0.11, 0.028)),  # the front
+               ((0.0, 0.0, floor), (0.085, 0.105, 0.004)),  # the tray's floor and walls
+               ((0.0, 0.101, z), (0.085, 0.004, 0.02)), ((0.0, -0.101, z), (0.085, 0.004, 0.02)),
+               ((-0.083, 0.0, z), (0.004, 0.105, 0.02))),
+        grip=0, rgba=(0.45, 0.3, 0.17, 1), states=("Open", "Close"), active=("<", -0.14), inactive=(">", 0.0),
+        active_q=-0.155, inactive_q=0.005, damping=4.0,
+        approximates="drawer: a tray on a 16-cm slide with a bar handle (LIBERO: Open at q < -0.14, Close at q > 0)",
+        part=Part((0.0, 0.0, floor + 0.004 + 0.03), (0.08, 0.1, 0.03)))
+
+
 @dataclasses.dataclass(frozen=True)
 class FixtureShape:
-    """A fixture: static boxes (centre, half extents) in its frame, origin at its bottom centre."""
+    """A fixture: static boxes (centre, half extents) in its frame, origin at its bottom centre; its moving
+    parts by the name LIBERO's predicates give them (a cabinet's drawers by their regions)."""
 
-    boxes: tuple[tuple[tuple[float, float, float], tuple[float, float, float]], ...]
+    boxes: tuple[Box, ...]
     rgba: tuple[float, float, float, float]
     parts: dict[str, Part]
     approximates: str
     accents: tuple = ()  # drawn-only boxes (centre, half, rgba): burners, handles
+    moving: dict[str, Articulation] = dataclasses.field(default_factory=dict)
 
 
 _WOOD = (0.55, 0.38, 0.22, 1.0)
@@ -117,12 +183,20 @@ FIXTURES: dict[str, FixtureShape] = {
         approximates="box 18 x 26 x 22 cm; drawer fronts drawn; an open top drawer is a tray 12 cm out",
         accents=(((0.091, 0.0, 0.185), (0.002, 0.11, 0.028), (0.45, 0.3, 0.17, 1)),
                  ((0.091, 0.0, 0.11), (0.002, 0.11, 0.028), (0.45, 0.3, 0.17, 1)),
-                 ((0.091, 0.0, 0.035), (0.002, 0.11, 0.028), (0.45, 0.3, 0.17, 1)))),
+                 ((0.091, 0.0, 0.035), (0.002, 0.11, 0.028), (0.45, 0.3, 0.17, 1))),
+        moving={"top_region": _drawer(0.185), "middle_region": _drawer(0.11), "bottom_region": _drawer(0.035)}),
     "flat_stove": FixtureShape(
         boxes=(((0.0, 0.0, 0.015), (0.1, 0.1, 0.015)),), rgba=(0.25, 0.25, 0.27, 1),
         parts={"cook_region": Part((0.0, 0.0, 0.06), (0.06, 0.06, 0.03))},
         approximates="slab 20 x 20 x 3 cm with a burner drawn",
-        accents=(((0.0, 0.0, 0.031), (0.05, 0.05, 0.001), (0.7, 0.15, 0.1, 1)),)),
+        accents=(((0.0, 0.0, 0.031), (0.05, 0.05, 0.001), (0.7, 0.15, 0.1, 1)),),
+        moving={"button": Articulation(
+            kind="hinge", axis=(0.0, 0.0, 1.0), pivot=(0.13, 0.0, 0.02), range=(-0.005, 2.1),
+            boxes=(((0.0, 0.0, 0.013), (0.007, 0.022, 0.012)),), grip=0, rgba=(0.85, 0.85, 0.88, 1),
+            states=("Turnon", "Turnoff"), active=(">=", 0.5), inactive=("<", 0.0), active_q=0.9, inactive_q=-0.003,
+            damping=0.005, mount=(((0.13, 0.0, 0.01), (0.01, 0.01, 0.01)),),
+            approximates="knob: a bar 1.4 x 4.4 cm on a post beside the slab (away from the robot), turning about "
+                         "the vertical (LIBERO: Turnon at q >= 0.5, Turnoff at q < 0)")}),
     "wine_rack": FixtureShape(
         boxes=(((0.0, 0.0, 0.06), (0.07, 0.1, 0.06)),), rgba=(0.4, 0.26, 0.14, 1),
         parts={"top_region": Part((0.0, 0.0, 0.15), (0.05, 0.08, 0.03))},
@@ -130,9 +204,6 @@ FIXTURES: dict[str, FixtureShape] = {
 }
 _DRAWER_TRAY = (((0.17, 0.0, 0.13), (0.08, 0.11, 0.005)), ((0.25, 0.0, 0.15), (0.005, 0.11, 0.02)),
                 ((0.17, 0.105, 0.15), (0.08, 0.005, 0.02)), ((0.17, -0.105, 0.15), (0.08, 0.005, 0.02)))
-
-
-DRAWERS = ("top_region", "middle_region", "bottom_region")  # a cabinet's drawers, closed unless Open at init
 
 
 class SceneError(ValueError):
@@ -180,9 +251,10 @@ class Scene:
     surface: str  # "table" | "floor"
     xml: str
     placements: tuple[Placement, ...]
-    dynamic: tuple[str, ...]  # objects with free joints, in qpos order after the gripper's 8
+    dynamic: tuple[str, ...]  # objects with free joints, in qpos order after the gripper's 8 and the joints
     props: tuple[str, ...]  # mocap bodies (static objects and fixtures), in mocap order
     open_drawer: bool
+    articulated: tuple[tuple[str, str], ...] = ()  # (fixture, moving part) with a joint, in qpos order
 
     @property
     def surface_z(self) -> float:
@@ -209,23 +281,65 @@ class Scene:
         return max(c[2] + h[2] for c, h in FIXTURES[category].boxes)
 
     def part(self, owner: str, part: str) -> Part:
+        """A named region of an entity, in the frame of the body that carries it (`part_body`)."""
         category = self.entity_category(owner)
+        if (owner, part) in self.articulated and FIXTURES[category].moving[part].part is not None:
+            return FIXTURES[category].moving[part].part
         parts = FIXTURES[category].parts if category in FIXTURES else OBJECT_PARTS.get(category, {})
         if part not in parts:
             raise SceneError(f"{self.task.name}: {category} has no part {part!r} (known: {sorted(parts)})")
         return parts[part]
 
+    def part_body(self, owner: str, part: str) -> str:
+        """The body that carries a part: a moving part's own (`<fixture>/<part>`, e.g. a drawer) or its owner."""
+        return f"{owner}/{part}" if (owner, part) in self.articulated else owner
+
+    def articulation(self, fixture: str, name: str) -> Articulation:
+        return FIXTURES[self.entity_category(fixture)].moving[name]
+
+    def initial_q(self, fixture: str, name: str) -> float:
+        """A moving part's joint position at reset: active where the task's init says so, else inactive."""
+        art = self.articulation(fixture, name)
+        active = any(p[0] == art.states[0] and moving_part(self.task, p[1]) == (fixture, name) for p in self.task.init)
+        return art.active_q if active else art.inactive_q
+
+
+def moving_part(task: bddl.Task, arg: str) -> tuple[str, str] | None:
+    """(fixture, moving part) that a predicate's argument names, if its fixture models one: a part by its
+    region (wooden_cabinet_1_top_region) or the fixture itself when it has exactly one (flat_stove_1)."""
+    kind, owner, part = task.resolve(arg)
+    fixture = FIXTURES.get(task.fixtures.get(owner, ""))
+    if fixture is None:
+        return None
+    if kind == "fixture":
+        return (owner, next(iter(fixture.moving))) if len(fixture.moving) == 1 else None
+    return (owner, part) if part in fixture.moving else None
+
+
+def _articulated(task: bddl.Task) -> tuple[tuple[str, str], ...]:
+    """The moving parts a task needs: those its goal sets a state of, and those it puts something into while
+    they start closed (the expert opens them first)."""
+    opened = {moving_part(task, p[1]) for p in task.init if p[0] == "Open"}
+    out = []
+    for pred in task.goal:
+        target = moving_part(task, pred[1] if pred[0] not in ("On", "In") else pred[2])
+        if target is not None and (pred[0] not in ("On", "In") or target not in opened):
+            out.append(target)
+    return tuple(dict.fromkeys(out))
+
 
 def _check_covered(task: bddl.Task) -> None:
     if task.suite not in COVERED_SUITES:
         raise SceneError(f"{task.name}: suite {task.suite!r} is not covered; covered: {COVERED_SUITES}")
-    opened = {p[1] for p in task.init if p[0] == "Open"}
-    for pred in task.goal:
-        closed_drawer = (pred[0] in ("On", "In") and pred[2] not in opened
-                         and task.resolve(pred[2])[1:] in {(f, d) for f, c in task.fixtures.items()
-                                                           if c == "wooden_cabinet" for d in DRAWERS})
-        if pred[0] not in ("On", "In") or closed_drawer:
-            raise SceneError(f"{task.name}: goal {pred} needs an articulated fixture, which the scenes do not model")
+    for pred in (*task.init, *task.goal):
+        if pred[0] in ("On", "In"):
+            continue
+        target = moving_part(task, pred[1])
+        if target is None or pred[0] not in FIXTURES[task.fixtures[target[0]]].moving[target[1]].states:
+            raise SceneError(f"{task.name}: {pred} names a moving part that the scenes do not model")
+    if len(task.goal) > 1:
+        raise SceneError(f"{task.name}: goals of {len(task.goal)} predicates need an expert that does them in turn, "
+                         "which the scenes do not have yet")
     for category in (*task.objects.values(), *task.fixtures.values()):
         if category not in OBJECTS and category not in FIXTURES and category not in SURFACE_Z:
             raise SceneError(f"{task.name}: no approximation for {category!r}")
@@ -271,17 +385,26 @@ def build_scene(task: bddl.Task) -> Scene:
         raise SceneError(f"{task.name}: expected the table or the floor as first fixture, got {task.fixtures}")
     surface = surfaces[0]
     placements = _placements(task, surface)
-    dynamic = tuple(dict.fromkeys(p[1] for p in task.goal))
+    dynamic = tuple(dict.fromkeys(p[1] for p in task.goal if p[0] in ("On", "In")))
     props = tuple(p.entity for p in placements if p.entity not in dynamic)
-    open_drawer = any(p[0] == "Open" and p[1].endswith("_top_region") for p in task.init)
-    scene = Scene(task, surface, "", placements, dynamic, props, open_drawer)
+    articulated = _articulated(task)
+    # A drawer that starts open and that no goal acts on is a static tray in front of the cabinet.
+    open_drawer = any(p[0] == "Open" and p[1].endswith("_top_region") and moving_part(task, p[1]) not in articulated
+                      for p in task.init)
+    if any(p[0] == "Open" and moving_part(task, p[1]) not in articulated and not p[1].endswith("_top_region")
+           for p in task.init):
+        raise SceneError(f"{task.name}: only the top drawer can start open without a goal that acts on it")
+    # Joints are numbered in body order: the gripper's, then the props' moving parts, then the free joints.
+    articulated = tuple(a for prop in props for a in articulated if a[0] == prop)
+    scene = Scene(task, surface, "", placements, dynamic, props, open_drawer, articulated)
     return dataclasses.replace(scene, xml=_mjcf(scene))
 
 
 def _mjcf(scene: Scene) -> str:
     task, z0 = scene.task, scene.surface_z
-    geoms_of: dict[str, list[str]] = {}  # entity -> names of its colliding geoms
+    geoms_of: dict[str, list[str]] = {}  # entity -> names of its colliding geoms (its moving parts' included)
     bottoms: dict[str, str] = {}  # dynamic object -> its bottom geom
+    handles: list[str] = []  # the geoms the fingers take on the moving parts
 
     def body_geoms(entity: str, lines: list[str]) -> None:
         category = scene.entity_category(entity)
@@ -310,6 +433,24 @@ def _mjcf(scene: Scene) -> str:
         for pos, size, rgba in fixture.accents:
             lines.append(f'<geom type="box" size="{_fmt(size)}" pos="{_fmt(pos)}" rgba="{_fmt(rgba)}" '
                          f'contype="0" conaffinity="0" group="1"/>')
+        for owner, name in scene.articulated:
+            if owner != entity:
+                continue
+            art = fixture.moving[name]
+            for pos, size in art.mount:
+                lines.append(f'<geom type="box" size="{_fmt(size)}" pos="{_fmt(pos)}" rgba="{_fmt(art.rgba)}" '
+                             f'contype="0" conaffinity="0" group="1"/>')
+            lines.append(f'<body name="{entity}/{name}" pos="{_fmt(art.pivot)}">')
+            lines.append(f'<joint name="{entity}/{name}" type="{art.kind}" axis="{_fmt(art.axis)}" '
+                         f'range="{_fmt(art.range)}" damping="{art.damping:g}" armature="0.0001"/>')
+            for i, (pos, size) in enumerate(art.boxes):
+                gname = f"{entity}/{name}/g{i}"
+                lines.append(f'<geom name="{gname}" type="box" size="{_fmt(size)}" pos="{_fmt(pos)}" '
+                             f'rgba="{_fmt(art.rgba)}" mass="0.05"/>')
+                names.append(gname)
+                if i == art.grip:
+                    handles.append(gname)
+            lines.append("</body>")
 
     world: list[str] = []
     for entity in scene.props:
@@ -328,8 +469,9 @@ def _mjcf(scene: Scene) -> str:
             pairs.append(("surface", g))
             pairs += [(pad, g) for pad in pads]
     pairs += [("surface", pad) for pad in pads]
+    pairs += [(pad, h) for h in handles for pad in pads]
     touching = {(p.entity, p.support) for p in scene.placements if p.support} | {
-        (pred[1], task.resolve(pred[2])[1]) for pred in task.goal}
+        (pred[1], task.resolve(pred[2])[1]) for pred in task.goal if pred[0] in ("On", "In")}
     for a, b in sorted(touching):
         if a in scene.dynamic and b in geoms_of:
             # The bottom of a moved object rests on its support or target; a container's walls hold it.
@@ -405,6 +547,7 @@ def _mjcf(scene: Scene) -> str:
     <position joint="finger_r" kp="150" forcerange="-12 12"/>
   </actuator>
   <keyframe><key name="home" qpos="{_fmt((-0.2, 0.0, home_z, 0, 0, 0, FINGER_OPEN, FINGER_OPEN)
+                                            + tuple(scene.initial_q(*a) for a in scene.articulated)
                                             + (0, 0, -1, 1, 0, 0, 0) * len(scene.dynamic))}"
     ctrl="{_fmt((-0.2, 0.0, home_z, 0, 0, 0, FINGER_OPEN, FINGER_OPEN))}"/></keyframe>
 </mujoco>
@@ -449,4 +592,7 @@ def catalogue_markdown() -> str:
     for name, fixture in FIXTURES.items():
         rgb = ", ".join(f"{c:.2f}" for c in fixture.rgba[:3])
         lines.append(f"| {name} (fixture) | static: {fixture.approximates} | {rgb} | - |")
+        for part, art in fixture.moving.items():
+            rgb = ", ".join(f"{c:.2f}" for c in art.rgba[:3])
+            lines.append(f"| {name}: {part} (moving part) | {art.kind} joint, {art.approximates} | {rgb} | - |")
     return "\n".join(lines) + "\n"

@@ -486,7 +486,8 @@ class Pi05:
                 index, width = sequence_index(state.root, state.pos, state.grid, c.lm_positions)
                 valid = jnp.stack([obs.image_masks[k] for k in c.prefix_cameras], axis=1).astype(jnp.int32) * width
                 offsets = jnp.cumsum(valid, axis=1) - valid  # (B, C): a masked camera takes no positions
-                image_positions = (offsets[:, :, None] + index.reshape(batch, len(c.prefix_cameras), n)).reshape(batch, -1)
+                index = index.reshape(batch, len(c.prefix_cameras), n)
+                image_positions = (offsets[:, :, None] + index).reshape(batch, -1)
                 span = jnp.sum(valid, axis=1)
         if obs.tokenized_prompt is not None:
             tokens.append(self.llm.apply({"params": params["PaliGemma"]["llm"]}, obs.tokenized_prompt, method="embed"))

@@ -11,7 +11,9 @@ from stmerge_eval.sim.env import ROT_SCALE, Env
 
 CASES = [("libero_spatial", "pick_up_the_black_bowl_on_the_cookie_box_and_place_it_on_the_plate"),
          ("libero_object", "pick_up_the_bbq_sauce_and_place_it_in_the_basket"),
-         ("libero_goal", "push_the_plate_to_the_front_of_the_stove")]
+         ("libero_goal", "push_the_plate_to_the_front_of_the_stove"),
+         ("libero_goal", "turn_on_the_stove"),  # a hinge: the hand turns with the knob
+         ("libero_goal", "open_the_top_drawer_and_put_the_bowl_inside")]  # a slide, then pick and place
 
 
 @pytest.mark.parametrize("suite,name", CASES)
@@ -30,6 +32,8 @@ def test_expert_solves_its_task(suite, name):
     np.testing.assert_array_equal(actions[..., 3:5], 0)  # the hand stays level: no roll or pitch
     np.testing.assert_array_equal(labels[..., 3:5], 0)
     np.testing.assert_array_equal(actions[..., 5], labels[..., 5])  # no yaw noise
+    if "drawer" in name:  # it takes the drawer before the bowl: the pads meet its handle
+        assert np.asarray(traj["qpos"])[-1, :, env.jadr["wooden_cabinet_1/top_region"]].max() < -0.14
     if suite != "libero_goal":
         # The smallest turn across the narrower side, none for a round object (bbq sauce), and none after the grasp
         # (the held object turns with the hand): no yaw beyond half the shape's symmetry period.
@@ -54,3 +58,23 @@ def test_expert_keeps_hold_of_the_tallest_object():
     env = Env(scenes.get_task("libero_goal", "put_the_wine_bottle_on_the_rack"))
     (_, final, _), = experts.run_episodes(env, [0, 1, 3], batch=3)
     assert np.asarray(final.success).all(), np.asarray(final.t)
+
+
+def test_expert_opens_the_drawer_again_when_it_shuts():
+    """A plan done in turn goes back to a step that a later one undid: the drawer shut while the bowl is carried."""
+    env = Env(scenes.get_task("libero_goal", "open_the_top_drawer_and_put_the_bowl_inside"))
+    expert = experts.Expert(env)
+    reset_keys, keys = experts.episode_keys(env.task.name, [2])
+    state = env.reset(reset_keys)
+    carry = expert.init(state, keys)
+    act = jax.jit(lambda c, s, k: expert(c, s, k))
+    for t in range(120):
+        carry, actions, _ = act(carry, state, jax.vmap(jax.random.fold_in, (0, None))(keys, t))
+        state = env.step(state, actions)
+        if int(carry.skill[0]) == 1 and int(carry.phase[0]) >= experts.LIFT:
+            break
+    assert int(carry.skill[0]) == 1 and int(carry.phase[0]) >= experts.LIFT, (int(carry.skill[0]), int(carry.phase[0]))
+    j = env.jadr["wooden_cabinet_1/top_region"]
+    shut = state.replace(data=state.data.replace(qpos=state.data.qpos.at[:, j].set(0.005)))
+    carry, _, _ = act(carry, shut, keys)
+    assert int(carry.skill[0]) == 0 and int(carry.phase[0]) == experts.GRASP_ABOVE

@@ -1,6 +1,7 @@
 """stmerge_eval.sim.scenes / stmerge_eval.sim.env / stmerge_eval.sim.predicates: every covered task builds and steps; predicates on
 hand-placed states; actions are checked; the openpi observation convention."""
 
+import dataclasses
 import functools
 
 import jax
@@ -13,26 +14,34 @@ from mujoco import mjx
 from stmerge_eval.sim import bddl, scenes
 from stmerge_eval.sim.env import Env, check_actions, openpi_observation
 
-GOAL_COVERED = ["push_the_plate_to_the_front_of_the_stove", "put_the_bowl_on_the_plate", "put_the_bowl_on_the_stove",
-                "put_the_bowl_on_top_of_the_cabinet", "put_the_cream_cheese_in_the_bowl",
-                "put_the_wine_bottle_on_the_rack", "put_the_wine_bottle_on_top_of_the_cabinet"]
-
 
 def test_covered_tasks():
     tasks = scenes.covered_tasks()
     by_suite = {s: [t.name for t in tasks if t.suite == s] for s in scenes.COVERED_SUITES}
-    assert len(by_suite["libero_spatial"]) == 10 and len(by_suite["libero_object"]) == 10
-    assert by_suite["libero_goal"] == GOAL_COVERED
-    for task in bddl.load_suite("libero_goal"):
-        if task.name not in GOAL_COVERED:  # drawers to open, a stove knob to turn
-            with pytest.raises(scenes.SceneError, match="articulated"):
-                scenes.build_scene(task)
+    for suite in scenes.COVERED_SUITES:  # every task of the three suites, drawers and the stove's knob included
+        assert by_suite[suite] == [t.name for t in bddl.load_suite(suite)]
+    articulated = {t.name: scenes.build_scene(t).articulated for t in tasks if scenes.build_scene(t).articulated}
+    assert articulated == {"open_the_middle_drawer_of_the_cabinet": (("wooden_cabinet_1", "middle_region"),),
+                           "open_the_top_drawer_and_put_the_bowl_inside": (("wooden_cabinet_1", "top_region"),),
+                           "turn_on_the_stove": (("flat_stove_1", "button"),)}
     with pytest.raises(scenes.SceneError, match="not covered"):
         scenes.build_scene(bddl.load_suite("libero_10")[0])
+    # What is not modelled is refused by name, never simplified: two predicates in turn, a moving part that is not
+    # modelled (a basket has none), a drawer other than the top one open at the start with no goal acting on it.
+    stove_pot = bddl.load_suite("libero_10")[0]
+    with pytest.raises(scenes.SceneError, match="goals of 2 predicates"):
+        scenes.build_scene(dataclasses.replace(stove_pot, suite="libero_goal",
+                                               objects={**stove_pot.objects, "moka_pot_1": "akita_black_bowl"}))
+    middle = scenes.get_task("libero_goal", "open_the_middle_drawer_of_the_cabinet")
+    with pytest.raises(scenes.SceneError, match="names a moving part that the scenes do not model"):
+        scenes.build_scene(dataclasses.replace(middle, goal=(("Open", "wine_rack_1_top_region"),)))
+    with pytest.raises(scenes.SceneError, match="only the top drawer can start open"):
+        scenes.build_scene(dataclasses.replace(scenes.get_task("libero_goal", "put_the_bowl_on_the_plate"),
+                                               init=middle.init + (("Open", "wooden_cabinet_1_bottom_region"),)))
     with pytest.raises(ValueError, match="unknown or uncovered suite 'libero_100'"):
         scenes.get_task("libero_100", "0")
-    with pytest.raises(ValueError, match="no covered task 'open_the_middle_drawer_of_the_cabinet'"):
-        scenes.get_task("libero_goal", "open_the_middle_drawer_of_the_cabinet")
+    with pytest.raises(ValueError, match="no covered task 'open_the_microwave'"):
+        scenes.get_task("libero_goal", "open_the_microwave")
 
 
 @pytest.mark.parametrize("task", scenes.covered_tasks(), ids=lambda t: f"{t.suite}-{t.name[:40]}")
@@ -70,7 +79,10 @@ SINK = 5e-4  # hand-placed objects overlap their support a little, as resting on
 
 @functools.cache
 def _physics(env, steps):
-    return jax.jit(lambda d: jax.lax.fori_loop(0, steps, lambda _, x: mjx.step(env.model, x), mjx.forward(env.model, d)))
+    def run(d):
+        model = env.model_at(d)
+        return jax.lax.fori_loop(0, steps, lambda _, x: mjx.step(model, x), mjx.forward(model, d))
+    return jax.jit(run)
 
 
 def _settled(env, qpos, mocap_pos, mocap_quat, steps=0):
@@ -117,6 +129,47 @@ def test_in_and_region_predicates():
     there = _settled(env, qpos.at[a:a + 3].set(jnp.array([(x0 + x1) / 2, (y0 + y1) / 2, z])), mpos, mquat)
     short = _settled(env, qpos.at[a:a + 3].set(jnp.array([(x0 + x1) / 2, y0 - 0.03, z])), mpos, mquat)
     assert bool(env.goal.holds(there)) and not bool(env.goal.holds(short))
+
+
+def test_moving_parts_hang_from_their_fixture_and_read_as_libero_does():
+    """MJX places a drawer from its cabinet's mocap pose as MuJoCo's C engine does (`Env.model_at`); Open / Close /
+    Turnon / Turnoff are LIBERO's tests of the joint; what is put into a drawer is In it only while the drawer
+    carries it."""
+    env = Env(scenes.get_task("libero_goal", "open_the_top_drawer_and_put_the_bowl_inside"))
+    qpos, mpos, mquat = env.initial_positions(jax.random.key(1))
+    j, a = env.jadr["wooden_cabinet_1/top_region"], env.qadr["akita_black_bowl_1"]
+    drawer = env.body["wooden_cabinet_1/top_region"]
+    assert float(qpos[j]) == pytest.approx(0.005)  # starts closed: LIBERO's Close holds
+    opened = qpos.at[j].set(-0.155)
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:], d.mocap_pos[:], d.mocap_quat[:] = np.asarray(opened), np.asarray(mpos), np.asarray(mquat)
+    mujoco.mj_forward(m, d)
+    data = _settled(env, opened, mpos, mquat)
+    np.testing.assert_allclose(data.xpos[drawer], d.xpos[drawer], atol=1e-5)
+    assert np.linalg.norm(d.xpos[drawer] - d.xpos[env.body["wooden_cabinet_1"]]) == pytest.approx(0.155, abs=1e-4)
+    part = env.scene.part("wooden_cabinet_1", "top_region")
+    floor = d.xpos[drawer] + d.xmat[drawer].reshape(3, 3) @ np.array(
+        [part.centre[0], part.centre[1], part.centre[2] - part.half[2] - SINK])
+    check = jax.jit(env.goal.values)
+    assert bool(check(_settled(env, opened.at[a:a + 3].set(floor), mpos, mquat))[0])
+    # the same place with the drawer shut: nothing carries the bowl there
+    assert not bool(check(_settled(env, qpos.at[a:a + 3].set(floor), mpos, mquat))[0])
+
+    drawer_states = env.scene.articulation("wooden_cabinet_1", "top_region")
+    assert [bool(drawer_states.holds("Open", q)) for q in (-0.15, -0.14, -0.13)] == [True, False, False]
+    assert [bool(drawer_states.holds("Close", q)) for q in (0.005, 0.0, -0.01)] == [True, False, False]
+    knob = scenes.FIXTURES["flat_stove"].moving["button"]
+    assert [bool(knob.holds("Turnon", q)) for q in (0.9, 0.5, 0.49)] == [True, True, False]
+    assert [bool(knob.holds("Turnoff", q)) for q in (-0.003, 0.0)] == [True, False]
+    with pytest.raises(ValueError, match="a hinge joint has the states \\('Turnon', 'Turnoff'\\), not 'Open'"):
+        knob.holds("Open", 0.0)
+    stove = Env(scenes.get_task("libero_goal", "turn_on_the_stove"))
+    qpos, mpos, mquat = stove.initial_positions(jax.random.key(1))
+    k = stove.jadr["flat_stove_1/button"]
+    values = jax.jit(stove.goal.values)
+    assert [bool(values(_settled(stove, qpos.at[k].set(q), mpos, mquat))[0]) for q in (-0.003, 0.4, 0.6)] == [
+        False, False, True]
 
 
 def test_actions_checked_and_invalid_ones_not_applied(bowl_env):
