@@ -253,7 +253,7 @@ def probe_command(args: argparse.Namespace) -> int:
     schedules = {f"{method} {keep:.0%}" + (f" @{start}-{start + span - 1}" if args.layers != [MERGE_LAYERS[0]] else ""):
                  merge_schedule(method, keep, agent.policy.config, range(start, start + span))
                  for start in args.layers for method in args.methods for keep in args.keeps}
-    result = probe.action_change(agent, schedules, probe.observations(agent, tasks, args.episodes))
+    result = probe.action_change(agent, schedules, probe.observations(agent, tasks, args.episodes), tuple(args.variants))
     result = {"agent": str(args.agent), "tasks": [t.name for t in tasks], "episodes": args.episodes,
               "split": "validation", "first_seed": SPLITS["validation"], **result, "machine": machine_info()}
     return write_offline(result, probe.table(result), args)
@@ -414,6 +414,8 @@ def parser() -> argparse.ArgumentParser:
     pr.add_argument("--layers", type=nonnegative_int, nargs="+", default=[MERGE_LAYERS[0]], metavar="L",
                     help=f"the first of the {len(MERGE_LAYERS)} SigLIP layers each schedule merges in, one grid row "
                          "per value (default %(default)s)")
+    pr.add_argument("--variants", nargs="+", choices=list(probe.VARIANTS), default=list(probe.VARIANTS),
+                    help="which prefixes and fixes to score each schedule with (default: all)")
     task_arguments(pr, episodes=2, what="first-step observations per task")
     pr.add_argument("--out", default="results")
     pr.add_argument("--stem", default="probe")

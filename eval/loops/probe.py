@@ -64,14 +64,17 @@ def observations(agent: Agent, tasks: list[Task], episodes: int) -> list[tuple[o
 
 
 def action_change(agent: Agent, schedules: dict[str, MergeSchedule], inputs: list[tuple[object, jax.Array]],
-                  progress: bool = True) -> dict:
-    """RMS change of the normalised action chunk under each schedule and `VARIANTS` entry, against the unmerged
-    agent.
+                  variants: tuple[str, ...] = tuple(VARIANTS), progress: bool = True) -> dict:
+    """RMS change of the normalised action chunk under each schedule and each of `variants` (`VARIANTS` names),
+    against the unmerged agent.
 
-    Returns {"baseline_rms": RMS of the unmerged chunks, "rows": [{"name", "tokens_per_camera",
-    "gflops": {variant: ...}, "rms": {variant: ...}}]}."""
+    Returns {"baseline_rms": RMS of the unmerged chunks, "rows": [{"name", "tokens_per_camera", "method_gflops"
+    (the schedule as it runs), "gflops": {variant: ...}, "rms": {variant: ...}}]}."""
     if not schedules:
         raise ValueError("need at least one schedule")
+    unknown = [v for v in variants if v not in VARIANTS]
+    if unknown or not variants:
+        raise ValueError(f"variants must be among {tuple(VARIANTS)}, got {list(variants)}")
     base = agent.with_config(schedule=MergeSchedule(), **PLAIN)
     rng = jax.random.key(0)
 
@@ -81,13 +84,14 @@ def action_change(agent: Agent, schedules: dict[str, MergeSchedule], inputs: lis
 
     reference = chunks(base)
     rows = []
-    bar = tqdm(total=len(schedules) * len(VARIANTS), desc="probe", unit="variant", disable=not progress)
+    bar = tqdm(total=len(schedules) * len(variants), desc="probe", unit="variant", disable=not progress)
     with bar:
         for name, schedule in schedules.items():
-            row = {"name": name, "tokens_per_camera": agent.with_config(schedule=schedule).policy.config.tokens_per_camera,
-                   "gflops": {}, "rms": {}}
-            for label, fields in VARIANTS.items():
-                variant = agent.with_config(schedule=schedule, **fields)
+            method = agent.with_config(schedule=schedule, **PLAIN).policy.config
+            row = {"name": name, "tokens_per_camera": method.tokens_per_camera,
+                   "method_gflops": method.flops(agent.num_steps)["total"] / 1e9, "gflops": {}, "rms": {}}
+            for label in variants:
+                variant = agent.with_config(schedule=schedule, **VARIANTS[label])
                 row["rms"][label] = float(np.sqrt(np.mean((chunks(variant) - reference) ** 2)))
                 row["gflops"][label] = variant.policy.config.flops(agent.num_steps)["total"] / 1e9
                 bar.update()
@@ -99,13 +103,15 @@ def action_change(agent: Agent, schedules: dict[str, MergeSchedule], inputs: lis
 
 def table(result: dict) -> str:
     """The probe as markdown: one row per schedule, the RMS change per prefix mode and the LM's share."""
-    lines = ["| schedule | tokens per camera | " + " | ".join(COLUMNS.values()) + " |",
-             "|---|---|" + "---|" * len(COLUMNS)]
+    shown = [k for k in COLUMNS if k in result["rows"][0]["rms"]]
+    lines = ["| schedule | tokens per camera | GFLOPs | " + " | ".join(COLUMNS[k] for k in shown) + " |",
+             "|---|---|---|" + "---|" * len(shown)]
     for r in result["rows"]:
-        lines.append(f"| {r['name']} | {r['tokens_per_camera']} | "
-                     + " | ".join(f"{r['rms'][k]:.3f}" for k in COLUMNS) + " |")
+        lines.append(f"| {r['name']} | {r['tokens_per_camera']} | {r['method_gflops']:.2f} | "
+                     + " | ".join(f"{r['rms'][k]:.3f}" for k in shown) + " |")
     lines += ["", f"RMS change of the normalised action chunk against the unmerged agent "
-              f"({result['baseline_tokens_per_camera']} tokens per camera), same flow noise, over "
+              f"({result['baseline_tokens_per_camera']} tokens per camera, {result['baseline_gflops']:.2f} GFLOPs "
+              f"a call), same flow noise, over "
               f"{result['examples']} first-step observations; the unmerged chunk's own RMS is "
               f"{result['baseline_rms']:.3f}."]
     return "\n".join(lines) + "\n"

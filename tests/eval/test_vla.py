@@ -375,11 +375,13 @@ def test_probe_scores_each_schedule_and_its_two_sides(tmp_path, capsys):
     assert "| st-merge 50% | 8 |" in (tmp_path / "p.md").read_text()
     # the layer grid: the same schedule in deeper layers, one row per first layer
     vla.main(["probe", "--agent", str(ROOT / "agents" / "base32"), "--tasks", "1", "--episodes", "2",
-              "--methods", "st-merge", "--keeps", "0.5", "--layers", "0", "2", "--out", str(tmp_path), "--stem", "g"])
+              "--methods", "st-merge", "--keeps", "0.5", "--layers", "0", "2", "--variants", "merged",
+              "--out", str(tmp_path), "--stem", "g"])
     rows = json.loads((tmp_path / "g.json").read_text())["rows"]
     assert [r["name"] for r in rows] == ["st-merge 50% @0-1", "st-merge 50% @2-3"]
+    assert set(rows[0]["rms"]) == {"merged"} and rows[0]["method_gflops"] == row["gflops"]["merged"]
     assert rows[0]["rms"]["merged"] == pytest.approx(row["rms"]["merged"], rel=1e-5)
-    assert rows[1]["gflops"]["merged"] > rows[0]["gflops"]["merged"]  # merging later saves less
+    assert rows[1]["method_gflops"] > rows[0]["method_gflops"]  # merging later saves less
     with pytest.raises(SystemExit, match="--layers: merging in 2 layers from 3 needs more than the agent's 4"):
         vla.main(["probe", "--agent", str(ROOT / "agents" / "base32"), "--layers", "3"])
 
@@ -414,6 +416,7 @@ def test_bad_command_lines_exit_with_a_message(data, tmp_path, capsys):
         (["keys", "--agents", str(ROOT / "agents" / "base32"), "--episodes", "0"],
          "argument --episodes: must be an integer >= 1, got '0'"),
         (["probe", "--agent", str(tmp_path), "--keeps", "0"], "argument --keeps: must be a share of tokens kept"),
+        (["probe", "--agent", str(tmp_path), "--variants", "centre"], "argument --variants: invalid choice: 'centre'"),
         (["client", "--agent", str(tmp_path), "--keep", "0.5"], "go together"),
         (["tables", "--results", str(tmp_path / "none.json")], "does not exist"),
     ]:
