@@ -40,10 +40,14 @@ FINGERS_M = 0.01  # the gripper closes or opens when its opening changes by this
 RISE_M = 0.02  # the moving object rises or falls when its height changes by this much
 
 
+SUITES = ("libero_spatial", "libero_object", "libero_goal")  # whose moved objects are the answers, fixed: a suite
+# covered later would change the answer set and every trained answer model with it
+
+
 def object_categories() -> tuple[str, ...]:
-    """The categories of the objects that the covered tasks move (sorted)."""
+    """The categories of the objects that the tasks of `SUITES` move (sorted)."""
     cats = set()
-    for task in scenes.covered_tasks():
+    for task in (t for t in scenes.covered_tasks() if t.suite in SUITES):
         scene = scenes.build_scene(task)
         cats.update(scene.entity_category(name) for name in scene.dynamic)
     return tuple(sorted(cats))
