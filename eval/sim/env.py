@@ -39,7 +39,7 @@ SUBSTEPS = round(1 / (CONTROL_HZ * scenes.TIMESTEP))
 ACTION_DIM = 7
 POS_SCALE, ROT_SCALE = 0.05, 0.5
 STATE_DIM = 8  # openpi's LIBERO state: eef position, eef axis-angle, the two finger positions
-MAX_STEPS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300}  # LIBERO's limits at 20 Hz
+MAX_STEPS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520}  # LIBERO's, 20 Hz
 GANTRY = 6  # x, y, z, yaw, pitch, roll: the first joints and actuators
 GRIP_RATE = 0.25  # change of the fingers' command per step, in [-1, 1] units (robosuite's Panda gripper)
 

@@ -30,10 +30,11 @@ ways the cameras could not predict either.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import zlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import jax
 import jax.numpy as jnp
@@ -47,9 +48,35 @@ APPROACH, DESCEND, CLOSE, LIFT, CARRY, LOWER, RELEASE, RETREAT = range(8)
 PUSH_ABOVE, PUSH_DOWN, PUSH, PUSH_RETREAT = range(4)
 GRASP_ABOVE, GRASP_DOWN, GRASP_CLOSE, OPERATE, LET_GO, LEAVE, OPERATED = range(7)
 TURN_STEP = 0.1  # the most the hand turns a knob per control step, rad
+SIDE_BY_SIDE = 0.09  # how far apart objects put into one container are placed, m
 GRASPABLE_WIDTH = 2 * scenes.FINGER_OPEN - 0.015  # the widest side the open fingers straddle with margin
 PAD_BELOW = 0.025  # how far the finger pads reach below the grip point
 WAIT = round(2 / GRIP_RATE)  # control steps to let the fingers close or open: a full stroke
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Move:
+    """A step of a plan: pick (or push) one object and place it as the goal's predicate `goal` (its index) asks."""
+
+    obj: str
+    half: tuple[float, float, float]
+    push: bool  # too wide for the open fingers
+    yaw_period: float | None  # turns of the object that look the same to the fingers (None: any, a round one)
+    place: Callable  # data -> (x-y of the place point [2], height of the surface to put the object on)
+    goal: int
+
+
+@dataclasses.dataclass(frozen=True)
+class Operation:
+    """A step of a plan: set a moving part's state (`Open`, `Turnon`, ...); goal: the predicate's index, if any."""
+
+    part: tuple[str, str]
+    state: str
+    goal: int | None
+
+    @property
+    def name(self) -> str:
+        return "/".join(self.part)
 
 
 @struct.dataclass
@@ -70,25 +97,8 @@ class Expert(Policy):
         if not 0 <= noise <= 1:
             raise ValueError(f"noise must be in [0, 1], got {noise}")
         self.env, self.noise = env, noise
-        (pred,) = env.task.goal
-        # The plan: (moving part, state) to set with the hand, then the object to move, if any.
-        self.operations = []
-        if pred[0] in ("On", "In"):
-            target = scenes.moving_part(env.task, pred[2])
-            if target in env.scene.articulated:  # a closed drawer to put something into: open it first
-                self.operations.append((target, env.scene.articulation(*target).states[0]))
-        else:
-            self.operations.append((scenes.moving_part(env.task, pred[1]), pred[0]))
-        self.moves_object = pred[0] in ("On", "In")
-        if self.moves_object:
-            self.obj = pred[1]
-            hx, hy, hz = env.scene.half(self.obj)
-            self.push = 2 * min(hx, hy) > GRASPABLE_WIDTH
-            self.half = (hx, hy, hz)
-            # Turns of the object that look the same to the fingers (None: any, a round object).
-            round_ = scenes.OBJECTS[env.scene.entity_category(self.obj)].kind in ("can", "disc")
-            self.yaw_period = None if round_ else math.pi / 2 if hx == hy else math.pi
-            self.place = self._place_fn(pred)
+        self.steps = self._plan()
+        self._single = len(self.steps) == 1 and isinstance(self.steps[0], Move)
         m = env.mj_model
         self._handles = {f"{f}/{n}": m.geom(f"{f}/{n}/g{env.scene.articulation(f, n).grip}").id
                          for f, n in env.scene.articulated}
@@ -99,8 +109,41 @@ class Expert(Policy):
     def __hash__(self):
         return hash((self.env, self.noise))
 
-    def _place_fn(self, pred):
-        """data -> (x-y of the place point [2], height of the surface to put the object on)."""
+    def _plan(self) -> list:
+        """The goal's conjunction as steps done in turn: the moving parts to open for what goes into them, the
+        parts to open or turn on, the objects to move (in the goal's order), the parts to close or turn off."""
+        env, goal = self.env, self.env.task.goal
+        opening, moves, closing = [], [], []
+        shared = {}  # target -> the moves into it, so that several objects into one container sit side by side
+        for i, pred in enumerate(goal):
+            if pred[0] in ("On", "In"):
+                target = scenes.moving_part(env.task, pred[2])
+                if target in env.scene.articulated:  # a closed part to put something into: open it first
+                    opening.append(Operation(target, env.scene.articulation(*target).states[0], None))
+                shared.setdefault(pred[2], []).append(i)
+            else:
+                part = scenes.moving_part(env.task, pred[1])
+                active = pred[0] == env.scene.articulation(*part).states[0]
+                (opening if active else closing).append(Operation(part, pred[0], i))
+        for i, pred in enumerate(goal):
+            if pred[0] in ("On", "In"):
+                others = shared[pred[2]]
+                slot = (others.index(i) - (len(others) - 1) / 2) * SIDE_BY_SIDE if len(others) > 1 else 0.0
+                moves.append(self._move(pred, i, slot))
+        return list(dict.fromkeys(opening)) + moves + closing
+
+    def _move(self, pred, index: int, slot: float) -> Move:
+        obj = pred[1]
+        hx, hy, hz = self.env.scene.half(obj)
+        # Turns of the object that look the same to the fingers (None: any, a round object).
+        round_ = scenes.OBJECTS[self.env.scene.entity_category(obj)].kind in ("can", "disc")
+        return Move(obj=obj, half=(hx, hy, hz), push=2 * min(hx, hy) > GRASPABLE_WIDTH,
+                    yaw_period=None if round_ else math.pi / 2 if hx == hy else math.pi,
+                    place=self._place_fn(pred, slot), goal=index)
+
+    def _place_fn(self, pred, slot: float = 0.0):
+        """data -> (x-y of the place point [2], height of the surface to put the object on). slot: how far along
+        a part's longer side from its centre (objects that share it)."""
         env, (_, _, where) = self.env, pred
         kind, owner, part = env.task.resolve(where)
         if kind == "region" and env.task.regions[part].ranges:
@@ -114,11 +157,12 @@ class Expert(Policy):
             return lambda data: (data.xpos[body, :2], data.xpos[body, 2] + top)
         p = env.scene.part(owner, part)
         body = env.body[env.scene.part_body(owner, part)]  # a drawer's inside moves with the drawer
+        centre = (p.centre[0] + slot, p.centre[1]) if p.half[0] > p.half[1] else (p.centre[0], p.centre[1] + slot)
 
         def place(data):
             yaw = yaw_of(data.xquat[body])
             c, s = jnp.cos(yaw), jnp.sin(yaw)
-            xy = data.xpos[body, :2] + jnp.array([c * p.centre[0] - s * p.centre[1], s * p.centre[0] + c * p.centre[1]])
+            xy = data.xpos[body, :2] + jnp.array([c * centre[0] - s * centre[1], s * centre[0] + c * centre[1]])
             return xy, data.xpos[body, 2] + p.centre[2] - p.half[2]
         return place
 
@@ -135,28 +179,39 @@ class Expert(Policy):
                            top=jnp.zeros(()), skill=jnp.zeros((), jnp.int32))
 
     def __call__(self, carry: ExpertCarry, state: EnvState, keys: jax.Array):
-        if not self.operations:
-            one = self._push_one if self.push else self._pick_one
+        if self._single:
+            move = self.steps[0]
+            one = functools.partial(self._push_one if move.push else self._pick_one, move=move)
         else:
             one = self._plan_one
         carry, (actions, labels) = jax.vmap(one)(carry, state, keys)
         return carry, actions, labels
 
+    def _holds(self, step, data) -> jax.Array:
+        """Whether a step's aim holds: its part's state, or its goal predicate."""
+        if isinstance(step, Operation):
+            return self.env.scene.articulation(*step.part).holds(step.state, data.qpos[self.env.jadr[step.name]])
+        return self.env.goal.terms[step.goal](data)
+
     def _plan_one(self, carry: ExpertCarry, state: EnvState, key: jax.Array):
-        """The plan's steps in turn: each operation, then the pick and place (if the goal moves an object)."""
-        data, env = state.data, self.env
-        steps = [functools.partial(self._operate_one, part=part, goal=goal) for part, goal in self.operations]
-        if self.moves_object:
-            steps.append(self._push_one if self.push else self._pick_one)
-        # Back to the first operation whose state no longer holds, before the step under way.
-        undone = [env.scene.articulation(*part).holds(goal, data.qpos[env.jadr["/".join(part)]])
-                  for part, goal in self.operations]
-        for i in reversed(range(len(undone))):
-            back = (carry.skill > i) & ~undone[i]
+        """The plan's steps in turn; back to the first earlier step whose aim no longer holds."""
+        data = state.data
+        held = [self._holds(step, data) for step in self.steps]
+        for i in reversed(range(len(self.steps) - 1)):
+            back = (carry.skill > i) & ~held[i]
             carry = carry.replace(skill=jnp.where(back, i, carry.skill), phase=jnp.where(back, 0, carry.phase),
                                   timer=jnp.where(back, 0, carry.timer))
-        carry, out = jax.lax.switch(carry.skill, steps, carry, state, key)
-        finished = (carry.phase == OPERATED) & (carry.skill < len(steps) - 1)
+        branches = [functools.partial(self._operate_one, part=step.part, goal=step.state) if isinstance(step, Operation)
+                    else functools.partial(self._push_one if step.push else self._pick_one, move=step)
+                    for step in self.steps]
+        start = carry.phase == 0
+        holds_now = jnp.stack(held)[carry.skill]
+        carry, out = jax.lax.switch(carry.skill, branches, carry, state, key)
+        # A step is done when its machine has let go and risen with its aim met (or found it met before starting).
+        risen = data.site_xpos[self.env.grip_site][2] > carry.top + 0.04
+        done = jnp.stack([carry.phase == OPERATED if isinstance(step, Operation) else
+                          (carry.phase == (PUSH_RETREAT if step.push else RETREAT)) & risen for step in self.steps])
+        finished = (done[carry.skill] | start) & holds_now & (carry.skill < len(self.steps) - 1)
         return carry.replace(skill=carry.skill + finished, phase=jnp.where(finished, 0, carry.phase),
                              timer=jnp.where(finished, 0, carry.timer)), out
 
@@ -177,25 +232,29 @@ class Expert(Policy):
         return carry.replace(phase=phase, timer=jnp.where(phase == carry.phase, carry.timer + 1, 0))
 
     # -- pick and place ------------------------------------------------------------------------
-    def _pick_one(self, carry: ExpertCarry, state: EnvState, key: jax.Array):
+    def _pick_one(self, carry: ExpertCarry, state: EnvState, key: jax.Array, move: Move):
         data, env = state.data, self.env
-        hx, hy, hz = self.half
+        hx, hy, hz = move.half
         grip_pos = data.site_xpos[env.grip_site]
-        obj = data.xpos[env.body[self.obj]]
-        yaw = yaw_of(data.xquat[env.body[self.obj]])
+        obj = data.xpos[env.body[move.obj]]
+        yaw = yaw_of(data.xquat[env.body[move.obj]])
         hand_yaw = state.target[3]
         # Close across the narrower side (the gripper's finger axis, its y, along that side's normal), by the
         # smallest turn of the hand; a round object needs none.
-        grasp_yaw = hand_yaw if self.yaw_period is None else (
-            hand_yaw + _wrap_period((yaw - math.pi / 2 if hx <= hy else yaw) - hand_yaw, self.yaw_period))
+        grasp_yaw = hand_yaw if move.yaw_period is None else (
+            hand_yaw + _wrap_period((yaw - math.pi / 2 if hx <= hy else yaw) - hand_yaw, move.yaw_period))
         c, s = jnp.cos(yaw), jnp.sin(yaw)
         grasp_xy = obj[:2] + jnp.array([c * carry.offset[0] - s * carry.offset[1],
                                         s * carry.offset[0] + c * carry.offset[1]])
         grasp_z = obj[2] + jnp.clip(hz, PAD_BELOW + 0.003, 0.06)
-        place_xy, place_floor = self.place(data)
+        place_xy, place_floor = move.place(data)
         resting = carry.phase <= CLOSE
         # High enough that the open pads clear the object's top and the held object clears the target.
         clear = jnp.maximum(obj[2] + 2 * hz + PAD_BELOW, place_floor + (grasp_z - obj[2]) + 0.02)
+        for other in env.scene.dynamic:  # the held object clears the others it could hit (they collide)
+            if other != move.obj:
+                other_top = data.xpos[env.body[other], 2] + 2 * env.scene.half(other)[2]
+                clear = jnp.maximum(clear, other_top + (grasp_z - obj[2]) + 0.02)
         top = jnp.where(resting, clear + carry.lift, carry.top)
         carry = carry.replace(top=top)
         held_offset = obj - grip_pos  # where the object hangs relative to the grip point
@@ -230,15 +289,15 @@ class Expert(Policy):
         return carry, executed_and_intended
 
     # -- push ----------------------------------------------------------------------------------
-    def _push_one(self, carry: ExpertCarry, state: EnvState, key: jax.Array):
+    def _push_one(self, carry: ExpertCarry, state: EnvState, key: jax.Array, move: Move):
         data, env = state.data, self.env
         grip_pos = data.site_xpos[env.grip_site]
-        obj = data.xpos[env.body[self.obj]]
-        goal_xy, floor = self.place(data)
+        obj = data.xpos[env.body[move.obj]]
+        goal_xy, floor = move.place(data)
         to_goal = goal_xy - obj[:2]
         dist = jnp.linalg.norm(to_goal)
         direction = to_goal / jnp.maximum(dist, 1e-6)
-        reach = max(self.half[:2]) + 0.02
+        reach = max(move.half[:2]) + 0.02
         behind = obj[:2] - direction * (reach + 0.02)
         push_z = floor + PAD_BELOW + 0.004
         pusher_yaw = _wrap_half(jnp.arctan2(direction[1], direction[0]))  # pads side by side across the push

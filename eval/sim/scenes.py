@@ -31,16 +31,31 @@ import math
 
 from stmerge_eval.sim import bddl
 
-SURFACE_Z = {"table": 0.90, "floor": 0.0}
-ROBOT_BASE_X = -0.66
-# LIBERO's agentview poses (pos, quat wxyz) of its tabletop and floor problems.
-AGENTVIEW = {
-    "table": ((0.6586131746834771, 0.0, 1.6103500240372423), (0.6380177736282349, 0.3048497438430786,
-                                                              0.30484986305236816, 0.6380177736282349)),
-    "floor": ((0.8965773716836134, 5.216182733499864e-07, 0.65), (0.6182166934013367, 0.3432307541370392,
-                                                                  0.3432314395904541, 0.6182177066802979)),
+
+@dataclasses.dataclass(frozen=True)
+class Surface:
+    """What a task's objects stand on (its BDDL's first fixture), from LIBERO's problem classes, in the surface's
+    frame (LIBERO's table offset in x-y removed, so regions' ranges are coordinates): the top's height, its half
+    extents (None: the floor), the agentview camera (pos, quat wxyz) and the x where the robot stands."""
+
+    z: float
+    half: tuple[float, float] | None
+    camera: tuple[tuple[float, float, float], tuple[float, float, float, float]]
+    robot_x: float = -0.66
+
+
+_TABLE_VIEW = ((0.6586131746834771, 0.0, 1.6103500240372423),
+               (0.6380177736282349, 0.3048497438430786, 0.30484986305236816, 0.6380177736282349))
+_LOW_VIEW = (0.6182166934013367, 0.3432307541370392, 0.3432314395904541, 0.6182177066802979)
+SURFACES = {
+    "table": Surface(0.90, (0.5, 0.6), _TABLE_VIEW),
+    "kitchen_table": Surface(0.90, (0.5, 0.6), _TABLE_VIEW),
+    "living_room_table": Surface(0.41, (0.35, 0.8), ((0.6065773716836134, 0.0, 0.96), _LOW_VIEW)),
+    # LIBERO's study table stands 0.2 m nearer the robot than the others (offset x -0.2): here the robot moves
+    "study_table": Surface(0.867, (0.5, 0.6), _TABLE_VIEW, robot_x=-0.46),
+    "floor": Surface(0.0, None, ((0.8965773716836134, 5.216182733499864e-07, 0.65), _LOW_VIEW)),
 }
-COVERED_SUITES = ("libero_spatial", "libero_object", "libero_goal")
+COVERED_SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
 FINGER_OPEN = 0.055  # each finger's travel: a 0.11 m opening, closed faces touch
 TIMESTEP = 0.005  # physics step; LIBERO's 20 Hz control is 10 of them
 OBJECT_YAW_JITTER = math.pi / 8  # objects without a yaw range start turned by up to this much
@@ -169,6 +184,13 @@ OBJECTS: dict[str, Shape] = {
     "chocolate_pudding": Shape("box", (0.03, 0.04, 0.022), (0.45, 0.25, 0.15, 1), 0.1, "box 6 x 8 x 4.4 cm"),
     "ketchup": Shape("can", (0.026, 0.026, 0.075), (1.0, 0.0, 0.2, 1), 0.2, "cylinder r 2.6 cm, 15 cm tall"),
     "orange_juice": Shape("box", (0.03, 0.03, 0.075), (1.0, 0.65, 0.0, 1), 0.2, "carton 6 x 6 x 15 cm"),
+    # libero_10's; a mug's handle is left out (the fingers take its body)
+    "porcelain_mug": Shape("can", (0.038, 0.038, 0.045), (0.96, 0.96, 0.96, 1), 0.2, "cylinder r 3.8 cm, 9 cm tall"),
+    "white_yellow_mug": Shape("can", (0.038, 0.038, 0.045), (0.98, 0.86, 0.3, 1), 0.2,
+                              "cylinder r 3.8 cm, 9 cm tall (yellow)"),
+    "red_coffee_mug": Shape("can", (0.038, 0.038, 0.045), (0.7, 0.08, 0.08, 1), 0.2, "cylinder r 3.8 cm, 9 cm tall"),
+    "moka_pot": Shape("can", (0.035, 0.035, 0.065), (0.62, 0.62, 0.66, 1), 0.25, "cylinder r 3.5 cm, 13 cm tall"),
+    "chefmate_8_frypan": Shape("disc", (0.1, 0.1, 0.02), (0.15, 0.15, 0.16, 1), 0.5, "disc 20 cm across, 4 cm thick"),
 }
 OBJECT_PARTS = {"basket": {"contain_region": Part((0.0, 0.0, 0.045), (0.082, 0.112, 0.045))}}
 
@@ -187,7 +209,7 @@ FIXTURES: dict[str, FixtureShape] = {
         moving={"top_region": _drawer(0.185), "middle_region": _drawer(0.11), "bottom_region": _drawer(0.035)}),
     "flat_stove": FixtureShape(
         boxes=(((0.0, 0.0, 0.015), (0.1, 0.1, 0.015)),), rgba=(0.25, 0.25, 0.27, 1),
-        parts={"cook_region": Part((0.0, 0.0, 0.06), (0.06, 0.06, 0.03))},
+        parts={"cook_region": Part((0.0, 0.0, 0.06), (0.075, 0.075, 0.03))},  # LIBERO's site: 15 x 15 cm
         approximates="slab 20 x 20 x 3 cm with a burner drawn",
         accents=(((0.0, 0.0, 0.031), (0.05, 0.05, 0.001), (0.7, 0.15, 0.1, 1)),),
         moving={"button": Articulation(
@@ -248,7 +270,7 @@ class Scene:
     """A task's scene: the MJCF text and what the simulation, predicates and experts need from it."""
 
     task: bddl.Task
-    surface: str  # "table" | "floor"
+    surface: str  # a `SURFACES` name
     xml: str
     placements: tuple[Placement, ...]
     dynamic: tuple[str, ...]  # objects with free joints, in qpos order after the gripper's 8 and the joints
@@ -258,7 +280,7 @@ class Scene:
 
     @property
     def surface_z(self) -> float:
-        return SURFACE_Z[self.surface]
+        return SURFACES[self.surface].z
 
     @functools.cached_property
     def mj_model(self):
@@ -337,11 +359,8 @@ def _check_covered(task: bddl.Task) -> None:
         target = moving_part(task, pred[1])
         if target is None or pred[0] not in FIXTURES[task.fixtures[target[0]]].moving[target[1]].states:
             raise SceneError(f"{task.name}: {pred} names a moving part that the scenes do not model")
-    if len(task.goal) > 1:
-        raise SceneError(f"{task.name}: goals of {len(task.goal)} predicates need an expert that does them in turn, "
-                         "which the scenes do not have yet")
     for category in (*task.objects.values(), *task.fixtures.values()):
-        if category not in OBJECTS and category not in FIXTURES and category not in SURFACE_Z:
+        if category not in OBJECTS and category not in FIXTURES and category not in SURFACES:
             raise SceneError(f"{task.name}: no approximation for {category!r}")
 
 
@@ -361,11 +380,11 @@ def _placements(task: bddl.Task, surface: str) -> tuple[Placement, ...]:
             pending[name] = Placement(name, "on_entity", support=owner)
         else:  # a part of a fixture or object: a declared region without ranges, or a model part
             pending[name] = Placement(name, "in_part", support=owner, part=part)
-    missing = [n for n in (*task.objects, *(f for f, c in task.fixtures.items() if c not in SURFACE_Z))
+    missing = [n for n in (*task.objects, *(f for f, c in task.fixtures.items() if c not in SURFACES))
                if n not in pending]
     if missing:
         raise SceneError(f"{task.name}: no initial placement for {missing}")
-    ordered, placed = [], {n for n, c in task.fixtures.items() if c in SURFACE_Z}
+    ordered, placed = [], {n for n, c in task.fixtures.items() if c in SURFACES}
     while pending:
         ready = [p for p in pending.values() if p.kind == "region" or p.support in placed]
         if not ready:
@@ -380,8 +399,8 @@ def _placements(task: bddl.Task, surface: str) -> tuple[Placement, ...]:
 def build_scene(task: bddl.Task) -> Scene:
     """The scene of a covered task; raises SceneError for one that is not covered."""
     _check_covered(task)
-    surfaces = [c for c in task.fixtures.values() if c in SURFACE_Z]
-    if len(surfaces) != 1 or task.fixtures[next(iter(task.fixtures))] not in SURFACE_Z:
+    surfaces = [c for c in task.fixtures.values() if c in SURFACES]
+    if len(surfaces) != 1 or task.fixtures[next(iter(task.fixtures))] not in SURFACES:
         raise SceneError(f"{task.name}: expected the table or the floor as first fixture, got {task.fixtures}")
     surface = surfaces[0]
     placements = _placements(task, surface)
@@ -469,6 +488,8 @@ def _mjcf(scene: Scene) -> str:
             pairs.append(("surface", g))
             pairs += [(pad, g) for pad in pads]
     pairs += [("surface", pad) for pad in pads]
+    for i, a in enumerate(scene.dynamic):  # objects that the goal moves all may meet (two into one basket)
+        pairs += [(g, h) for b in scene.dynamic[i + 1:] for g in geoms_of[a] for h in geoms_of[b]]
     pairs += [(pad, h) for h in handles for pad in pads]
     touching = {(p.entity, p.support) for p in scene.placements if p.support} | {
         (pred[1], task.resolve(pred[2])[1]) for pred in task.goal if pred[0] in ("On", "In")}
@@ -482,15 +503,20 @@ def _mjcf(scene: Scene) -> str:
                 pairs += [(g, t) for g in geoms_of[a][1:] for t in targets]
     pair_xml = "\n".join(f'<pair geom1="{a}" geom2="{b}"/>' for a, b in dict.fromkeys(pairs))
 
-    cam_pos, cam_quat = AGENTVIEW[scene.surface]
-    table = ""
-    if scene.surface == "table":
-        table = (f'<geom type="box" size="0.5 0.6 0.025" pos="0 0 {z0 - 0.026}" rgba="0.72 0.6 0.45 1" '
+    surface = SURFACES[scene.surface]
+    cam_pos, cam_quat = surface.camera
+    table = top = ""
+    if surface.half is not None:
+        hx, hy = surface.half
+        top = (f'<geom name="surface" type="plane" size="{hx:g} {hy:g} 0.01" pos="0 0 {z0:g}" '
+               f'rgba="0.72 0.6 0.45 1"/>')
+        table = (f'<geom type="box" size="{hx:g} {hy:g} 0.025" pos="0 0 {z0 - 0.026}" rgba="0.72 0.6 0.45 1" '
                  f'contype="0" conaffinity="0"/>'
                  + "".join(f'<geom type="box" size="0.025 0.025 {(z0 - 0.05) / 2:.4f}" '
-                           f'pos="{sx * 0.45} {sy * 0.55} {(z0 - 0.05) / 2:.4f}" rgba="0.45 0.35 0.25 1" '
-                           f'contype="0" conaffinity="0"/>' for sx in (-1, 1) for sy in (-1, 1)))
+                           f'pos="{sx * (hx - 0.05):g} {sy * (hy - 0.05):g} {(z0 - 0.05) / 2:.4f}" '
+                           f'rgba="0.45 0.35 0.25 1" contype="0" conaffinity="0"/>' for sx in (-1, 1) for sy in (-1, 1)))
     home_z = z0 + 0.35  # above the tallest object (the wine bottle, 26 cm)
+    home_x, robot_x = surface.robot_x + 0.46, surface.robot_x  # the gantry reaches 0.21 to 1.11 m from its base
     return f"""<mujoco model="{task.name}">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{TIMESTEP}" iterations="6" ls_iterations="8" integrator="implicitfast" cone="pyramidal">
@@ -502,15 +528,14 @@ def _mjcf(scene: Scene) -> str:
     <pair friction="1.2 1.2 0.01 0.001 0.001" solref="0.01 1"/></default>
   <worldbody>
     <light pos="0 0 3" dir="0 0 -1" castshadow="false" diffuse="0.4 0.4 0.4"/>
-    <geom name="{'surface' if scene.surface == 'floor' else 'floor'}" type="plane" size="3 3 0.1" rgba="0.55 0.55 0.58 1"/>
-    {f'<geom name="surface" type="plane" size="0.5 0.6 0.01" pos="0 0 {z0:g}" rgba="0.72 0.6 0.45 1"/>'
-     if scene.surface == "table" else ''}
+    <geom name="{'floor' if surface.half is not None else 'surface'}" type="plane" size="3 3 0.1" rgba="0.55 0.55 0.58 1"/>
+    {top}
     {table}
-    <geom type="cylinder" size="0.09 {(z0 + 0.35) / 2:.4f}" pos="{ROBOT_BASE_X} 0 {(z0 + 0.35) / 2:.4f}"
+    <geom type="cylinder" size="0.09 {(z0 + 0.35) / 2:.4f}" pos="{robot_x:g} 0 {(z0 + 0.35) / 2:.4f}"
           rgba="0.9 0.9 0.92 1" contype="0" conaffinity="0"/>
     <camera name="agentview" pos="{_fmt(cam_pos)}" quat="{_fmt(cam_quat)}" fovy="45"/>
     <body name="gripper" pos="0 0 0" gravcomp="1">
-      <joint name="x" type="slide" axis="1 0 0" range="-0.45 0.45" damping="90" armature="0.5"/>
+      <joint name="x" type="slide" axis="1 0 0" range="{robot_x + 0.21:g} {robot_x + 1.11:g}" damping="90" armature="0.5"/>
       <joint name="y" type="slide" axis="0 1 0" range="-0.5 0.5" damping="90" armature="0.5"/>
       <joint name="z" type="slide" axis="0 0 1" range="{z0 - 0.02:.3f} {z0 + 0.6:.3f}" damping="90" armature="0.5"/>
       <joint name="yaw" type="hinge" axis="0 0 1" range="-3.2 3.2" damping="3" armature="0.02"/>
@@ -546,10 +571,10 @@ def _mjcf(scene: Scene) -> str:
     <position joint="finger_l" kp="150" forcerange="-12 12"/>
     <position joint="finger_r" kp="150" forcerange="-12 12"/>
   </actuator>
-  <keyframe><key name="home" qpos="{_fmt((-0.2, 0.0, home_z, 0, 0, 0, FINGER_OPEN, FINGER_OPEN)
+  <keyframe><key name="home" qpos="{_fmt((home_x, 0.0, home_z, 0, 0, 0, FINGER_OPEN, FINGER_OPEN)
                                             + tuple(scene.initial_q(*a) for a in scene.articulated)
                                             + (0, 0, -1, 1, 0, 0, 0) * len(scene.dynamic))}"
-    ctrl="{_fmt((-0.2, 0.0, home_z, 0, 0, 0, FINGER_OPEN, FINGER_OPEN))}"/></keyframe>
+    ctrl="{_fmt((home_x, 0.0, home_z, 0, 0, 0, FINGER_OPEN, FINGER_OPEN))}"/></keyframe>
 </mujoco>
 """
 

@@ -13,18 +13,21 @@ CASES = [("libero_spatial", "pick_up_the_black_bowl_on_the_cookie_box_and_place_
          ("libero_object", "pick_up_the_bbq_sauce_and_place_it_in_the_basket"),
          ("libero_goal", "push_the_plate_to_the_front_of_the_stove"),
          ("libero_goal", "turn_on_the_stove"),  # a hinge: the hand turns with the knob
-         ("libero_goal", "open_the_top_drawer_and_put_the_bowl_inside")]  # a slide, then pick and place
+         ("libero_goal", "open_the_top_drawer_and_put_the_bowl_inside"),  # a slide, then pick and place
+         ("libero_10", "KITCHEN_SCENE3_turn_on_the_stove_and_put_the_moka_pot_on_it"),  # the knob, then the pot
+         ("libero_10", "LIVING_ROOM_SCENE1_put_both_the_alphabet_soup_and_the_cream_cheese_box_in_the_basket")]
 
 
 @pytest.mark.parametrize("suite,name", CASES)
 def test_expert_solves_its_task(suite, name):
     env = Env(scenes.get_task(suite, name))
     keys = jax.random.split(jax.random.key(7), 3)
-    final, traj = env.rollout(experts.Expert(env), env.reset_seed(5, 3), keys, steps=160)
+    steps = 220 if suite == "libero_10" else 160  # two steps in turn take longer
+    final, traj = env.rollout(experts.Expert(env), env.reset_seed(5, 3), keys, steps=steps)
     assert np.asarray(final.success).all(), np.asarray(final.t)
     assert np.isfinite(np.asarray(traj["qpos"])).all() and not np.asarray(final.invalid_actions).any()
     actions = np.asarray(traj["actions"])
-    assert np.abs(actions).max() <= 1 and actions.shape == (160, 3, 7)
+    assert np.abs(actions).max() <= 1 and actions.shape == (steps, 3, 7)
     # The labels are the same actions before the noise: equal gripper, position off by about the noise's std.
     labels = np.asarray(traj["labels"])
     assert np.abs(labels).max() <= 1 and labels.shape == actions.shape
@@ -34,10 +37,10 @@ def test_expert_solves_its_task(suite, name):
     np.testing.assert_array_equal(actions[..., 5], labels[..., 5])  # no yaw noise
     if "drawer" in name:  # it takes the drawer before the bowl: the pads meet its handle
         assert np.asarray(traj["qpos"])[-1, :, env.jadr["wooden_cabinet_1/top_region"]].max() < -0.14
-    if suite != "libero_goal":
+    if suite in ("libero_spatial", "libero_object"):
         # The smallest turn across the narrower side, none for a round object (bbq sauce), and none after the grasp
         # (the held object turns with the hand): no yaw beyond half the shape's symmetry period.
-        period = experts.Expert(env).yaw_period
+        period = experts.Expert(env).steps[0].yaw_period
         turned = np.abs(labels[..., 5]).sum(0) * ROT_SCALE
         assert (turned <= (0 if period is None else period / 2) + 1e-5).all(), turned
         assert (period is None) == (suite == "libero_object")
