@@ -8,6 +8,7 @@ from stmerge_jax.merge import (
     merge,
     merged_rope,
     pool,
+    raster_order,
     unmerge,
 )
 from stmerge_jax.positions import grid_coords, rope_2d
@@ -41,6 +42,7 @@ __all__ = [
     "merge",
     "merged_rope",
     "pool",
+    "raster_order",
     "removal_schedule",
     "rope_2d",
     "tome_config",

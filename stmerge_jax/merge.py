@@ -349,6 +349,27 @@ def pool(x0: jax.Array, state: MergeState) -> jax.Array:
     return (sums / state.size.reshape(state.size.shape + (1,) * (x0.ndim - 2))).astype(x0.dtype)
 
 
+def raster_order(x: jax.Array, state: MergeState) -> tuple[jax.Array, MergeState]:
+    """The same tokens reordered by the raster index of their centroid's patch (ties keep their order).
+
+    A lattice step leaves its anchors first and the surviving candidates after them, ToMe its own order; a model
+    that reads the tokens as a sequence (a decoder's positions) expects the raster order its patches had.
+    Args: x (B, N, ...) merged tokens and their state. Returns the permuted tokens and state (source remapped),
+    so that unmerge and pool give what they gave.
+    """
+    if x.ndim < 2 or x.shape[:2] != state.size.shape:
+        raise ValueError(f"x must be (B, N, ...) with (B, N) = {state.size.shape}, got {x.shape}")
+    t, h, w = state.grid
+    cell = jnp.round(state.pos).astype(jnp.int32)
+    key = (jnp.clip(cell[..., 0], 0, t - 1) * h + jnp.clip(cell[..., 1], 0, h - 1)) * w + jnp.clip(cell[..., 2], 0, w - 1)
+    order = jnp.argsort(key, axis=1, stable=True)  # (B, N): new slot -> old token
+    rank = jnp.argsort(order, axis=1)  # old token -> new slot
+    take = lambda a: jnp.take_along_axis(a, order.reshape(order.shape + (1,) * (a.ndim - 2)), axis=1)  # noqa: E731
+    new = MergeState(size=take(state.size), pos=take(state.pos), root=take(state.root),
+                     source=jnp.take_along_axis(rank, state.source, axis=1), grid=state.grid, spacing=None)
+    return take(x), new
+
+
 def attention_bias(state: MergeState) -> jax.Array:
     """Proportional attention (ToMe): log(size) added to the logits, (B, 1, 1, N)."""
     return jnp.log(state.size)[:, None, None, :]

@@ -209,11 +209,18 @@ class MergeStep:
 
 @dataclasses.dataclass(frozen=True)
 class MergeSchedule:
-    """Which layers merge, how many tokens each removes and how (static, hashable)."""
+    """Which layers merge, how many tokens each removes and how (static, hashable).
+
+    raster_output: the merged tokens leave the encoder in the raster order of their centroids (`merge.raster_order`)
+    instead of the order the merge leaves them in, for a decoder that reads them as a sequence (SigLIP only).
+    """
 
     steps: tuple[MergeStep, ...] = ()
+    raster_output: bool = False
 
     def __post_init__(self):
+        if not isinstance(self.raster_output, bool):
+            raise ValueError(f"raster_output must be a bool, got {self.raster_output!r}")
         steps = tuple(self.steps)
         if not all(isinstance(s, MergeStep) for s in steps):
             raise ValueError("MergeSchedule.steps must be MergeStep instances")
@@ -232,14 +239,17 @@ class MergeSchedule:
         return cls(tuple(MergeStep(layer, ri, config) for layer, ri in zip(layers, rs)))
 
     def to_dict(self) -> dict:
-        """JSON-ready form: {"steps": [{"layer", "r", "config": {MergeConfig fields}}, ...]}."""
-        return {"steps": [{"layer": s.layer, "r": s.r, "config": dataclasses.asdict(s.config)} for s in self.steps]}
+        """JSON-ready form: {"steps": [{"layer", "r", "config": {MergeConfig fields}}, ...]}, with "raster_output":
+        true where set (absent otherwise, so that the dicts of schedules without it are what they were)."""
+        out = {"steps": [{"layer": s.layer, "r": s.r, "config": dataclasses.asdict(s.config)} for s in self.steps]}
+        return {**out, "raster_output": True} if self.raster_output else out
 
     @classmethod
     def from_dict(cls, data: dict) -> MergeSchedule:
         """Inverse of `to_dict`; every field is checked as in the constructors."""
         try:
-            return cls(tuple(MergeStep(s["layer"], s["r"], MergeConfig(**s["config"])) for s in data["steps"]))
+            return cls(tuple(MergeStep(s["layer"], s["r"], MergeConfig(**s["config"])) for s in data["steps"]),
+                       raster_output=data.get("raster_output", False))  # files from before the option lack it
         except (KeyError, TypeError) as e:
             raise ValueError(f"not a merge schedule dict ({e}): {data!r}") from None
 

@@ -511,3 +511,24 @@ class TestBadInput:
         # Anchors at the centre offset 1 in full cells, clipped to the last row/column in partial ones.
         rows, cols = np.divmod(np.sort(np.asarray(new.root[0])), 5)
         assert set(rows.tolist()) == {1, 3, 4} and set(cols.tolist()) == {1, 3, 4}
+
+
+def test_raster_order_permutes_tokens_and_state_together():
+    """After ST-Merge (lattice first, candidates after) and after ToMe: the tokens come out in their centroids'
+    raster order, unmerge and pool give what they gave, and nothing but the order changes."""
+    grid = (1, 8, 8)
+    key = jax.random.key(3)
+    x = jax.random.normal(key, (2, 64, 6))
+    keys = jax.random.normal(jax.random.fold_in(key, 1), (2, 64, 6))
+    for config, r in [(sm.MergeConfig(sigma=2.0, window=2), 40), (sm.tome_config(), 20)]:
+        merged, state = sm.merge(x, keys, sm.init_state(2, grid), r, config)
+        ordered, new = sm.raster_order(merged, state)
+        cell = np.round(np.asarray(new.pos)).astype(int)
+        raster = cell[..., 1] * 8 + cell[..., 2]
+        assert (np.diff(raster, axis=1) >= 0).all()
+        np.testing.assert_array_equal(sm.unmerge(ordered, new), sm.unmerge(merged, state))
+        np.testing.assert_allclose(sm.pool(sm.unmerge(merged, state), new), ordered, atol=1e-5)
+        np.testing.assert_array_equal(np.sort(np.asarray(new.size), 1), np.sort(np.asarray(state.size), 1))
+        assert new.spacing is None  # no lattice heads the sequence any more
+    with pytest.raises(ValueError, match="x must be \\(B, N, ...\\)"):
+        sm.raster_order(x[:, :10], state)

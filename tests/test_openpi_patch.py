@@ -149,3 +149,25 @@ def test_report_counts_tokens_and_flops():
         openpi_patch.report(_Pi05Config(), masked_cameras=["top"])
     with pytest.raises(ValueError, match="smaller than one 14x14 patch"):
         openpi_patch.report(_Pi05Config(), resolution=(8, 8))
+
+
+def test_raster_output_reaches_openpis_prefix(openpi):
+    """A schedule whose tokens leave SigLIP in raster order gives openpi's prefix the same tokens, reordered."""
+    schedule = sm.keep_ratio_schedule((1, 16, 16), 0.3, ST_MERGE, [0])
+
+    def tokens():
+        model = _build()  # SigLIP's head starts at zero: give every weight some value
+        leaves, tree = jax.tree.flatten(model.params)
+        model.params = jax.tree.unflatten(tree, [p + 0.05 * jax.random.normal(jax.random.key(i), p.shape, p.dtype)
+                                                 for i, p in enumerate(leaves)])
+        return np.asarray(model.embed_prefix(_obs())[0])
+
+    with openpi_patch.enabled(schedule):
+        merged = tokens()
+    with openpi_patch.enabled(dataclasses.replace(schedule, raster_output=True)):
+        ordered = tokens()
+    assert ordered.shape == merged.shape and not np.array_equal(ordered, merged)
+    n = ordered.shape[1] // 3
+    for cam in range(3):  # per camera a permutation of the same tokens
+        a, b = (np.sort(t[:, cam * n:(cam + 1) * n].sum(-1), axis=1) for t in (merged, ordered))
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)

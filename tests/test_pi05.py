@@ -347,6 +347,11 @@ def test_lm_positions_keep_the_unmerged_places(fixture, merging):
         assert not np.allclose(a, sequential, atol=1e-4), mode
     assert pi05.Pi05Config.from_dict(json.loads(json.dumps(
         dataclasses.replace(merging.config, lm_positions="anchor").to_dict()))).lm_positions == "anchor"
+    # The tokens leaving SigLIP in raster order read as the same tokens numbered in raster order: one prefix.
+    ordered = pi05.Pi05(dataclasses.replace(
+        merging.config, schedule=dataclasses.replace(merging.config.schedule, raster_output=True)))
+    np.testing.assert_allclose(ordered.sample_actions(params, jax.random.key(0), obs, noise=data["sample/noise"]),
+                               actions["sorted"], atol=1e-4, rtol=0)
     with pytest.raises(ValueError, match="lm_positions must be one of"):
         dataclasses.replace(config, lm_positions="grid")
     with pytest.raises(ValueError, match="the 'unmerged' prefix has every patch's token"):

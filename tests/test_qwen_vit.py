@@ -121,6 +121,9 @@ class TestBadInput:
         with pytest.raises(ValueError, match="above the cap"):
             qwen_vit.QwenViT(SMALL, MergeSchedule.uniform(sm.MergeConfig(), [1], [4])).init(
                 jax.random.key(0), jnp.zeros((1, 2, 16, 16, 3)))
+        with pytest.raises(ValueError, match="raster_output is SigLIP's"):
+            qwen_vit.QwenViT(SMALL, MergeSchedule(MergeSchedule.uniform(sm.MergeConfig(), [1], [2]).steps,
+                                                  raster_output=True)).init(jax.random.key(0), jnp.zeros((1, 2, 16, 16, 3)))
 
     def test_config(self):
         with pytest.raises(ValueError, match="whole multiple of 4"):

@@ -76,6 +76,11 @@ def test_schedule_dict_round_trip():
     config = sm.MergeConfig(sigma=1.5, window=2, random_anchor=True)
     schedule = sm.keep_ratio_schedule((1, 16, 16), 0.1, config, [0, 1, 2])
     assert sm.MergeSchedule.from_dict(json.loads(json.dumps(schedule.to_dict()))) == schedule
+    ordered = dataclasses.replace(schedule, raster_output=True)
+    assert ordered.to_dict() == {**schedule.to_dict(), "raster_output": True} and "raster_output" not in schedule.to_dict()
+    assert sm.MergeSchedule.from_dict(json.loads(json.dumps(ordered.to_dict()))) == ordered != schedule
+    with pytest.raises(ValueError, match="raster_output must be a bool, got 1"):
+        sm.MergeSchedule(schedule.steps, raster_output=1)
     with pytest.raises(ValueError, match="not a merge schedule dict"):
         sm.MergeSchedule.from_dict({"steps": [{"layer": 0}]})
     with pytest.raises(ValueError, match="sigma must be"):

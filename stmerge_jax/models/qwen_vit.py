@@ -287,6 +287,8 @@ class QwenViT(nn.Module):
         """Validate the input shape and the schedule (merges in full-attention layers, within their caps)."""
         if not isinstance(self.schedule, MergeSchedule):
             raise ValueError(f"schedule must be a MergeSchedule, got {type(self.schedule).__name__}")
+        if self.schedule.raster_output:
+            raise ValueError("raster_output is SigLIP's: this encoder's tokens reach its merger as 2 x 2 groups")
         grid, per_unit = unit_grid(self.config, video_shape, self.merge_unit)
         window_layers = [s.layer for s in self.schedule.steps if s.r and s.layer not in self.config.full_attention]
         if window_layers:

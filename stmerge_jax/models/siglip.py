@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from stmerge_jax.flops import ViTSize
-from stmerge_jax.merge import attention_bias, init_state, merge
+from stmerge_jax.merge import attention_bias, init_state, merge, raster_order
 from stmerge_jax.schedule import MergeSchedule
 
 # (width, depth, mlp_dim, num_heads) of big_vision's ViT variants (Table 2 of arXiv:2106.04560, So400m from SigLIP).
@@ -342,6 +342,8 @@ class _Module(nn.Module):
             depth=self.depth, mlp_dim=self.mlp_dim, num_heads=self.num_heads, dropout=self.dropout, scan=self.scan,
             remat_policy=self.remat_policy, dtype_mm=self.dtype_mm, schedule=self.schedule, name="Transformer",
         )(x, state, deterministic=not train)
+        if self.schedule.raster_output and self.schedule.steps:
+            x, state = raster_order(x, state)
         out["encoded"], out["merge_state"] = x, state
         if self.pool_type == "gap":  # size-weighted: the mean over the original patches
             weights = state.size / state.size.sum(axis=1, keepdims=True)
