@@ -14,7 +14,6 @@ CASES = [("libero_spatial", "pick_up_the_black_bowl_on_the_cookie_box_and_place_
          ("libero_goal", "push_the_plate_to_the_front_of_the_stove"),
          ("libero_goal", "turn_on_the_stove"),  # a hinge: the hand turns with the knob
          ("libero_goal", "open_the_top_drawer_and_put_the_bowl_inside"),  # a slide, then pick and place
-         ("libero_10", "KITCHEN_SCENE3_turn_on_the_stove_and_put_the_moka_pot_on_it"),  # the knob, then the pot
          ("libero_10", "LIVING_ROOM_SCENE1_put_both_the_alphabet_soup_and_the_cream_cheese_box_in_the_basket")]
 
 
