@@ -146,6 +146,9 @@ class Expert(Policy):
         a part's longer side from its centre (objects that share it)."""
         env, (_, _, where) = self.env, pred
         kind, owner, part = env.task.resolve(where)
+        if slot and (kind in ("object", "fixture") or (kind == "region" and env.task.regions[part].ranges)):
+            raise scenes.SceneError(f"{env.task.name}: several objects onto {where}: only a part (a basket's inside, "
+                                    "a burner) is shared side by side")
         if kind == "region" and env.task.regions[part].ranges:
             x0, y0, x1, y1 = env.task.regions[part].ranges[0]
             return lambda data: (jnp.array([(x0 + x1) / 2, (y0 + y1) / 2]), jnp.asarray(env.scene.surface_z))

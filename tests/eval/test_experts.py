@@ -2,6 +2,8 @@
 table over every task comes from `stmerge-bench-experts`, see docs/scenes.md); seeds make
 episodes reproducible, whatever their batch companions."""
 
+import dataclasses
+
 import jax
 import numpy as np
 import pytest
@@ -80,3 +82,12 @@ def test_expert_opens_the_drawer_again_when_it_shuts():
     shut = state.replace(data=state.data.replace(qpos=state.data.qpos.at[:, j].set(0.005)))
     carry, _, _ = act(carry, shut, keys)
     assert int(carry.skill[0]) == 0 and int(carry.phase[0]) == experts.GRASP_ABOVE
+
+
+def test_expert_refuses_two_objects_onto_one_object():
+    """Objects that share a target are put side by side only in a part (a basket's inside); onto one plate is refused."""
+    task = scenes.get_task("libero_10", "LIVING_ROOM_SCENE5_put_the_white_mug_on_the_left_plate_and_put_the_yellow_and_"
+                                        "white_mug_on_the_right_plate")
+    both = dataclasses.replace(task, goal=(("On", "porcelain_mug_1", "plate_1"), ("On", "white_yellow_mug_1", "plate_1")))
+    with pytest.raises(scenes.SceneError, match="several objects onto plate_1"):
+        experts.Expert(Env(both))
