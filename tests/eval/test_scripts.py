@@ -214,6 +214,9 @@ def test_expert_success_smoke(tmp_path):
     assert row["episodes"] == 2 and row["successes"] == 2 and row["ci95"][0] > 0.1
     assert "| **spatial** | all 1 tasks | **2/2 (100.0%)** |" in (tmp_path / "expert_success_smoke.md").read_text()
     assert stats.wilson(0, 10)[0] == 0.0 and stats.wilson(10, 10)[1] == 1.0
+    assert "(seeds 0 to 1)" in (tmp_path / "expert_success_smoke.md").read_text()
+    with pytest.raises(SystemExit):
+        expert_success.main(["--first-seed", "-1", "--out", str(tmp_path)])
 
 
 def test_bench_env_smoke(tmp_path):
