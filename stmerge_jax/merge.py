@@ -47,7 +47,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from stmerge_jax.positions import check_grid, grid_coords
+from stmerge_jax.positions import centroid_raster, check_grid, grid_coords
 from stmerge_jax.schedule import MergeConfig, Triple, lattice_stride, step_cap, window_radius
 
 
@@ -359,10 +359,7 @@ def raster_order(x: jax.Array, state: MergeState) -> tuple[jax.Array, MergeState
     """
     if x.ndim < 2 or x.shape[:2] != state.size.shape:
         raise ValueError(f"x must be (B, N, ...) with (B, N) = {state.size.shape}, got {x.shape}")
-    t, h, w = state.grid
-    cell = jnp.round(state.pos).astype(jnp.int32)
-    key = (jnp.clip(cell[..., 0], 0, t - 1) * h + jnp.clip(cell[..., 1], 0, h - 1)) * w + jnp.clip(cell[..., 2], 0, w - 1)
-    order = jnp.argsort(key, axis=1, stable=True)  # (B, N): new slot -> old token
+    order = jnp.argsort(centroid_raster(state.pos, state.grid), axis=1, stable=True)  # (B, N): new slot -> old token
     rank = jnp.argsort(order, axis=1)  # old token -> new slot
     take = lambda a: jnp.take_along_axis(a, order.reshape(order.shape + (1,) * (a.ndim - 2)), axis=1)  # noqa: E731
     new = MergeState(size=take(state.size), pos=take(state.pos), root=take(state.root),

@@ -59,6 +59,13 @@ def rope_2d(coords: jax.Array, head_dim: int, theta: float = 10000.0) -> tuple[j
 SEQUENCE_MODES = ("sequential", "anchor", "centroid", "sorted")
 
 
+def centroid_raster(pos: jax.Array, grid: tuple[int, int, int]) -> jax.Array:
+    """int32 (...,) raster index of the patch nearest each (t, y, x) centroid in pos (..., 3) on `grid`."""
+    t, h, w = grid
+    cell = jnp.round(pos).astype(jnp.int32)  # a centroid lies inside the grid; the clip guards rounding at its edge
+    return (jnp.clip(cell[..., 0], 0, t - 1) * h + jnp.clip(cell[..., 1], 0, h - 1)) * w + jnp.clip(cell[..., 2], 0, w - 1)
+
+
 def sequence_index(root: jax.Array, pos: jax.Array, grid: tuple[int, int, int], mode: str) -> tuple[jax.Array, int]:
     """Where each merged token sits in a 1-D sequence of its image (a decoder's RoPE positions), and the
     image's span there.
@@ -84,9 +91,7 @@ def sequence_index(root: jax.Array, pos: jax.Array, grid: tuple[int, int, int], 
         return jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32), root.shape), n
     if mode == "anchor":
         return root.astype(jnp.int32), t * h * w
-    cell = jnp.round(pos).astype(jnp.int32)
-    raster = (jnp.clip(cell[..., 0], 0, t - 1) * h + jnp.clip(cell[..., 1], 0, h - 1)) * w + jnp.clip(
-        cell[..., 2], 0, w - 1)  # a centroid lies inside the grid; the clip only guards rounding at its edge
+    raster = centroid_raster(pos, (t, h, w))
     if mode == "centroid":
         return raster, t * h * w
     # ties (equal raster cells) keep the tokens' order: a stable sort
