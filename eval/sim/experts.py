@@ -9,7 +9,8 @@ Pushing (an object too wide to grasp, the plate): go behind it on the line to th
 closed fingers, push while re-aiming at the goal every step, retreat.
 Operating a moving part (a drawer, the stove's knob): come down over its handle with the fingers
 across it, close, pull along the slide or turn the hand with the hinge until the joint sits at the
-state the goal asks for, let go, rise. A goal that puts something into a closed drawer is done in
+state the goal asks for, let go, rise. A drawer is shut by pushing: the closed fingers come down just
+outside its handle and push it home. A goal that puts something into a closed drawer is done in
 two steps, open, then pick and place; if a later step undoes an earlier one (the drawer shuts), the
 expert goes back to it.
 
@@ -19,7 +20,8 @@ executed action the expert returns its intent, the same action before the noise:
 learner imitates (DART, Laskey et al. 2017: states from the noisy execution, targets without the
 noise that a learner could not predict anyway). Both stay inside [-1, 1]. The hand turns only where
 the object's shape asks for it: roll and pitch stay 0 (the hand is level), yaw gets no noise, and
-the hand keeps its yaw from the grasp on. With noise on roll and pitch, their labels were the
+the hand keeps its yaw from the grasp on, but for turning the object to fit a part narrower than it
+(a book into a caddy's slot) on the way there. With noise on roll and pitch, their labels were the
 corrections of a tilt of a fraction of a degree, which no camera shows and which pi05_libero's
 policy (no state input) cannot know, yet the per-dimension normalisation stretched them to the
 full action range, where they dominated the training loss. Turning toward a yaw of the object
@@ -41,13 +43,17 @@ import jax.numpy as jnp
 from flax import struct
 
 from stmerge_eval.sim import scenes
-from stmerge_eval.sim.env import GRIP_RATE, POS_SCALE, ROT_SCALE, Env, EnvState, Policy
+from stmerge_eval.sim.env import GANTRY, GRIP_RATE, POS_SCALE, ROT_SCALE, Env, EnvState, Policy
 from stmerge_eval.sim.rotations import yaw_of
 
 APPROACH, DESCEND, CLOSE, LIFT, CARRY, LOWER, RELEASE, RETREAT = range(8)
 PUSH_ABOVE, PUSH_DOWN, PUSH, PUSH_RETREAT = range(4)
 GRASP_ABOVE, GRASP_DOWN, GRASP_CLOSE, OPERATE, LET_GO, LEAVE, OPERATED = range(7)
 TURN_STEP = 0.1  # the most the hand turns a knob per control step, rad
+HAND_YAW = 3  # the gantry's yaw joint in qpos (x, y, z, yaw, pitch, roll)
+FIT_YAW = 0.05  # how far off a narrow part's yaw a held object may be lowered into it, rad
+PUSH_GAP = 0.03  # how far outside a drawer's handle the closed fingers come down to push it shut, m
+PUSH_OVER = 0.01  # how far past the shut position the push aims (the contact gives a little), m
 SIDE_BY_SIDE = 0.09  # how far apart objects put into one container are placed, m
 GRASPABLE_WIDTH = 2 * scenes.FINGER_OPEN - 0.015  # the widest side the open fingers straddle with margin
 PAD_BELOW = 0.025  # how far the finger pads reach below the grip point
@@ -64,15 +70,20 @@ class Move:
     yaw_period: float | None  # turns of the object that look the same to the fingers (None: any, a round one)
     place: Callable  # data -> (x-y of the place point [2], height of the surface to put the object on)
     goal: int
+    align: Callable | None = None  # data -> the yaw (modulo yaw_period) a part narrower than the object needs
+    rim: Callable | None = None  # data -> the top of the fixture whose part the object goes into (a caddy's walls)
 
 
 @dataclasses.dataclass(frozen=True)
 class Operation:
-    """A step of a plan: set a moving part's state (`Open`, `Turnon`, ...); goal: the predicate's index, if any."""
+    """A step of a plan: set a moving part's state (`Open`, `Turnon`, ...); goal: the predicate's index, if any;
+    serves: the goal predicates of what is put into the part (a drawer opened for them), which need it no longer
+    once they hold (a later step may shut it)."""
 
     part: tuple[str, str]
     state: str
     goal: int | None
+    serves: tuple[int, ...] = ()
 
     @property
     def name(self) -> str:
@@ -115,13 +126,17 @@ class Expert(Policy):
         env, goal = self.env, self.env.task.goal
         opening, moves, closing = [], [], []
         shared = {}  # target -> the moves into it, so that several objects into one container sit side by side
+        into = {}  # moving part -> the moves into it: open it first
         for i, pred in enumerate(goal):
             if pred[0] in ("On", "In"):
                 target = scenes.moving_part(env.task, pred[2])
-                if target in env.scene.articulated:  # a closed part to put something into: open it first
-                    opening.append(Operation(target, env.scene.articulation(*target).states[0], None))
+                if target in env.scene.articulated:
+                    into.setdefault(target, []).append(i)
                 shared.setdefault(pred[2], []).append(i)
-            else:
+        opening += [Operation(part, env.scene.articulation(*part).states[0], None, tuple(serves))
+                    for part, serves in into.items()]
+        for i, pred in enumerate(goal):
+            if pred[0] not in ("On", "In"):
                 part = scenes.moving_part(env.task, pred[1])
                 active = pred[0] == env.scene.articulation(*part).states[0]
                 (opening if active else closing).append(Operation(part, pred[0], i))
@@ -139,7 +154,31 @@ class Expert(Policy):
         round_ = scenes.OBJECTS[self.env.scene.entity_category(obj)].kind in ("can", "disc")
         return Move(obj=obj, half=(hx, hy, hz), push=2 * min(hx, hy) > GRASPABLE_WIDTH,
                     yaw_period=None if round_ else math.pi / 2 if hx == hy else math.pi,
-                    place=self._place_fn(pred, slot), goal=index)
+                    place=self._place_fn(pred, slot), goal=index, align=None if round_ else self._align_fn(pred),
+                    rim=self._rim_fn(pred))
+
+    def _rim_fn(self, pred):
+        """data -> the world height of the top of the fixture that holds the target part, or None for any other
+        target."""
+        kind, owner, part = self.env.task.resolve(pred[2])
+        if part is None or owner not in self.env.task.fixtures or (kind == "region" and self.env.task.regions[part].ranges):
+            return None
+        body, height = self.env.body[owner], self.env.scene.height(owner)
+        return lambda data: data.xpos[body, 2] + height
+
+    def _align_fn(self, pred):
+        """data -> the yaw the object needs to go into a part narrower than it (a caddy's slot: its longer side
+        along the part's), or None where it fits as it is held."""
+        scene, (_, obj, where) = self.env.scene, pred
+        kind, owner, part = self.env.task.resolve(where)
+        if part is None or (kind == "region" and self.env.task.regions[part].ranges):
+            return None
+        box, (hx, hy, _) = scene.part(owner, part), scene.half(obj)
+        if max(hx, hy) <= min(box.half[:2]):
+            return None
+        body = self.env.body[scene.part_body(owner, part)]
+        turn = 0.0 if (hx >= hy) == (box.half[0] >= box.half[1]) else math.pi / 2
+        return lambda data: yaw_of(data.xquat[body]) + turn
 
     def _place_fn(self, pred, slot: float = 0.0):
         """data -> (x-y of the place point [2], height of the surface to put the object on). slot: how far along
@@ -191,9 +230,11 @@ class Expert(Policy):
         return carry, actions, labels
 
     def _holds(self, step, data) -> jax.Array:
-        """Whether a step's aim holds: its part's state, or its goal predicate."""
+        """Whether a step's aim holds: its part's state (or what it was opened for, in), or its goal predicate."""
         if isinstance(step, Operation):
-            return self.env.scene.articulation(*step.part).holds(step.state, data.qpos[self.env.jadr[step.name]])
+            state = self.env.scene.articulation(*step.part).holds(step.state, data.qpos[self.env.jadr[step.name]])
+            served = [self.env.goal.terms[i](data) for i in step.serves]
+            return state | jnp.all(jnp.stack(served)) if served else state
         return self.env.goal.terms[step.goal](data)
 
     def _plan_one(self, carry: ExpertCarry, state: EnvState, key: jax.Array):
@@ -254,6 +295,8 @@ class Expert(Policy):
         resting = carry.phase <= CLOSE
         # High enough that the open pads clear the object's top and the held object clears the target.
         clear = jnp.maximum(obj[2] + 2 * hz + PAD_BELOW, place_floor + (grasp_z - obj[2]) + 0.02)
+        if move.rim is not None:  # and the fixture around the target (walls, a cabinet over its drawer)
+            clear = jnp.maximum(clear, move.rim(data) + (grasp_z - obj[2]) + 0.02)
         for other in env.scene.dynamic:  # the held object clears the others it could hit (they collide)
             if other != move.obj:
                 other_top = data.xpos[env.body[other], 2] + 2 * env.scene.half(other)[2]
@@ -274,18 +317,26 @@ class Expert(Policy):
              grip_pos],
             jnp.array([grip_pos[0], grip_pos[1], top + 0.05]))
         close = (p >= CLOSE) & (p <= LOWER)
-        # From the grasp on the hand keeps its yaw (the held object turns with it).
-        goal_yaw = jnp.where(p <= DESCEND, grasp_yaw, hand_yaw)
+        # From the grasp on the hand keeps its yaw (the held object turns with it), but for turning what it holds
+        # to fit a narrow part on the way there (from the hand's own yaw: its servo target runs ahead of it).
+        if move.align is None:
+            fit, carried_yaw = 0.0, hand_yaw
+        else:
+            fit = _wrap_period(move.align(data) - yaw, move.yaw_period)
+            carried_yaw = jnp.where((p == CARRY) | (p == LOWER), data.qpos[HAND_YAW] + fit, hand_yaw)
+        goal_yaw = jnp.where(p <= DESCEND, grasp_yaw, carried_yaw)
         executed_and_intended = self._act(state, goal, goal_yaw, jnp.where(close, 1.0, -1.0),
                                           jnp.where(p == LOWER, 0.35, carry.speed), key,
                                           fine=(p == DESCEND) | (p == CLOSE) | (p == LOWER) | (p == RELEASE))
         dropped = (p >= LIFT) & (p <= LOWER) & ~holding & (carry.timer > 2)
+        # The pads have reached the object's sides (a thin one, a book, takes longer than a full stroke's wait).
+        closed_on = jnp.max(data.qpos[GANTRY:GANTRY + 2]) < min(hx, hy) + 0.004
         advance = jnp.select(
             [p == APPROACH, p == DESCEND, p == CLOSE, p == LIFT, p == CARRY, p == LOWER, p == RELEASE],
             [(xy_err < 0.008) & (yaw_err < 0.08) & (jnp.abs(grip_pos[2] - top) < 0.03),
              (jnp.abs(grip_pos[2] - grasp_z) < 0.006) & (xy_err < 0.01),
-             carry.timer >= WAIT, jnp.abs(grip_pos[2] - top) < 0.02,
-             jnp.linalg.norm(obj[:2] - place_xy) < 0.006,
+             (carry.timer >= WAIT) & (closed_on | (carry.timer >= 2 * WAIT)), jnp.abs(grip_pos[2] - top) < 0.02,
+             (jnp.linalg.norm(obj[:2] - place_xy) < 0.006) & (jnp.abs(fit) < FIT_YAW),
              (obj[2] - place_floor < 0.012) | (carry.timer > 40), carry.timer >= WAIT], False)
         carry = self._next(carry, advance)
         carry = self._next(carry, dropped, to=APPROACH)
@@ -338,22 +389,27 @@ class Expert(Policy):
         grasp_z = handle[2] + 0.004  # the pads' bottoms clear what the handle stands on
         above = grasp_z + 0.06 + carry.lift / 2
         joint = env.mj_model.joint(name).id
+        axis = data.xaxis[joint]  # world direction in which q grows
+        # A drawer is shut by pushing its front with the closed fingers: the open fingers around its handle would
+        # come down on what it holds (a bowl in the bottom drawer stands higher than the handle).
+        push = art.kind == "slide" and goal == art.states[1]
+        start_xy = handle[:2] - axis[:2] * PUSH_GAP if push else handle[:2]
         p = carry.phase
         if art.kind == "slide":  # the handle moves with the joint along its world axis
-            move_pos, move_yaw = grip_pos + data.xaxis[joint] * (q_goal - q), hand_yaw
+            move_pos, move_yaw = grip_pos + axis * (q_goal - q + (PUSH_OVER if push else 0.0)), hand_yaw
         else:  # the hand turns with the hinge (about the vertical), held over the handle
             move_pos = jnp.concatenate([handle[:2], grasp_z[None]])
-            move_yaw = hand_yaw + jnp.clip((q_goal - q) * data.xaxis[joint][2], -TURN_STEP, TURN_STEP)
+            move_yaw = hand_yaw + jnp.clip((q_goal - q) * axis[2], -TURN_STEP, TURN_STEP)
         goal_pos = jnp.select(
             [p == GRASP_ABOVE, p == GRASP_DOWN, p == GRASP_CLOSE, p == OPERATE, p == LET_GO],
-            [jnp.concatenate([handle[:2], above[None]]), jnp.concatenate([handle[:2], grasp_z[None]]), grip_pos,
+            [jnp.concatenate([start_xy, above[None]]), jnp.concatenate([start_xy, grasp_z[None]]), grip_pos,
              move_pos, grip_pos],
             jnp.concatenate([grip_pos[:2], (above + 0.05)[None]]))
         goal_yaw = jnp.where(p <= GRASP_DOWN, grasp_yaw, jnp.where(p == OPERATE, move_yaw, hand_yaw))
-        closed = (p == GRASP_CLOSE) | (p == OPERATE)
+        closed = push | (p == GRASP_CLOSE) | (p == OPERATE)
         executed_and_intended = self._act(state, goal_pos, goal_yaw, jnp.where(closed, 1.0, -1.0),
                                           jnp.where(p == OPERATE, 0.3, carry.speed), key, fine=p != GRASP_ABOVE)
-        xy_err = jnp.linalg.norm(grip_pos[:2] - handle[:2])
+        xy_err = jnp.linalg.norm(grip_pos[:2] - start_xy)
         reached = art.holds(goal, q) & (jnp.abs(q - q_goal) < 0.02)
         advance = jnp.select(
             [p == GRASP_ABOVE, p == GRASP_DOWN, p == GRASP_CLOSE, p == OPERATE, p == LET_GO, p == LEAVE],
@@ -361,8 +417,8 @@ class Expert(Policy):
              (jnp.abs(grip_pos[2] - grasp_z) < 0.006) & (xy_err < 0.01), carry.timer >= WAIT, reached,
              carry.timer >= WAIT, grip_pos[2] > above], False)
         carry = self._next(carry, advance & (p < OPERATED))
-        # Lost the handle: take it again.
-        slipped = (p == OPERATE) & (jnp.linalg.norm(grip_pos - handle) > 0.03) & (carry.timer > 2)
+        # Lost the handle: take it again (a push has let go of nothing: it goes on pushing).
+        slipped = (p == OPERATE) & (jnp.linalg.norm(grip_pos - handle) > 0.03) & (carry.timer > 2) & ~push
         carry = self._next(carry, slipped, to=GRASP_ABOVE)
         return carry, executed_and_intended
 

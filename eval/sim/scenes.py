@@ -131,9 +131,9 @@ class Articulation:
         return {"<": q < threshold, ">": q > threshold, ">=": q >= threshold}[op]
 
 
-def _drawer(z: float) -> Articulation:
-    """A wooden cabinet's drawer whose front's centre is `z` above the cabinet's bottom: a tray inside the
-    cabinet that slides out of its front (+x) by up to 16 cm; q < 0 is out, as in LIBERO."""
+def _drawer(z: float, rgba: tuple[float, float, float, float]) -> Articulation:
+    """A cabinet's drawer whose front's centre is `z` above the cabinet's bottom: a tray inside the cabinet
+    that slides out of its front (+x) by up to 16 cm; q < 0 is out, as in LIBERO."""
     floor = z - 0.023
     return Articulation(
         kind="slide", axis=(-1.0, 0.0, 0.0), pivot=(0.0, 0.0, 0.0), range=(-0.16, 0.01),
@@ -142,7 +142,7 @@ def _drawer(z: float) -> Articulation:
                ((0.0, 0.0, floor), (0.085, 0.105, 0.004)),  # the tray's floor and walls
                ((0.0, 0.101, z), (0.085, 0.004, 0.02)), ((0.0, -0.101, z), (0.085, 0.004, 0.02)),
                ((-0.083, 0.0, z), (0.004, 0.105, 0.02))),
-        grip=0, rgba=(0.45, 0.3, 0.17, 1), states=("Open", "Close"), active=("<", -0.14), inactive=(">", 0.0),
+        grip=0, rgba=rgba, states=("Open", "Close"), active=("<", -0.14), inactive=(">", 0.0),
         active_q=-0.155, inactive_q=0.005, damping=4.0,
         approximates="drawer: a tray on a 16-cm slide with a bar handle (LIBERO: Open at q < -0.14, Close at q > 0)",
         part=Part((0.0, 0.0, floor + 0.004 + 0.03), (0.08, 0.1, 0.03)))
@@ -159,6 +159,22 @@ class FixtureShape:
     approximates: str
     accents: tuple = ()  # drawn-only boxes (centre, half, rgba): burners, handles
     moving: dict[str, Articulation] = dataclasses.field(default_factory=dict)
+
+
+def _cabinet(rgba, drawer_rgba, approximates: str) -> FixtureShape:
+    """A cabinet of three drawers (LIBERO's wooden and white ones): a box with the drawer fronts drawn on its
+    front (+x), each drawer a moving part by its region's name where a task needs it."""
+    fronts = (0.185, 0.11, 0.035)  # the drawers' fronts' centres above the bottom: top, middle, bottom
+    return FixtureShape(
+        boxes=(((0.0, 0.0, 0.11), (0.09, 0.13, 0.11)),), rgba=rgba,
+        parts={"top_side": Part((0.0, 0.0, 0.24), (0.08, 0.12, 0.02)),
+               "top_region": Part((0.17, 0.0, 0.17), (0.075, 0.1, 0.035)),
+               "middle_region": Part((0.0, 0.0, 0.1), (0.07, 0.11, 0.03)),
+               "bottom_region": Part((0.0, 0.0, 0.035), (0.07, 0.11, 0.03))},
+        approximates=f"{approximates}; drawer fronts drawn; an open top drawer is a tray 12 cm out",
+        accents=tuple(((0.091, 0.0, z), (0.002, 0.11, 0.028), drawer_rgba) for z in fronts),
+        moving={name: _drawer(z, drawer_rgba) for name, z in zip(("top_region", "middle_region", "bottom_region"),
+                                                                fronts)})
 
 
 _WOOD = (0.55, 0.38, 0.22, 1.0)
@@ -191,22 +207,16 @@ OBJECTS: dict[str, Shape] = {
     "red_coffee_mug": Shape("can", (0.038, 0.038, 0.045), (0.7, 0.08, 0.08, 1), 0.2, "cylinder r 3.8 cm, 9 cm tall"),
     "moka_pot": Shape("can", (0.035, 0.035, 0.065), (0.62, 0.62, 0.66, 1), 0.25, "cylinder r 3.5 cm, 13 cm tall"),
     "chefmate_8_frypan": Shape("disc", (0.1, 0.1, 0.02), (0.15, 0.15, 0.16, 1), 0.5, "disc 20 cm across, 4 cm thick"),
+    # LIBERO's collision box, standing as there. Light: the fingers' servos squeeze a 2.9-cm book with ~2 N each
+    # (a can with twice that), and at 0.2 kg it slid 3 cm down through them in a carry.
+    "black_book": Shape("box", (0.0145, 0.055, 0.067), (0.12, 0.12, 0.16, 1), 0.08, "book 2.9 x 11 x 13.4 cm, upright"),
 }
 OBJECT_PARTS = {"basket": {"contain_region": Part((0.0, 0.0, 0.045), (0.082, 0.112, 0.045))}}
 
 FIXTURES: dict[str, FixtureShape] = {
-    # The drawers are not articulated: a drawer that a task opens at the start is an open tray in front.
-    "wooden_cabinet": FixtureShape(
-        boxes=(((0.0, 0.0, 0.11), (0.09, 0.13, 0.11)),), rgba=_WOOD,
-        parts={"top_side": Part((0.0, 0.0, 0.24), (0.08, 0.12, 0.02)),
-               "top_region": Part((0.17, 0.0, 0.17), (0.075, 0.1, 0.035)),
-               "middle_region": Part((0.0, 0.0, 0.1), (0.07, 0.11, 0.03)),
-               "bottom_region": Part((0.0, 0.0, 0.035), (0.07, 0.11, 0.03))},
-        approximates="box 18 x 26 x 22 cm; drawer fronts drawn; an open top drawer is a tray 12 cm out",
-        accents=(((0.091, 0.0, 0.185), (0.002, 0.11, 0.028), (0.45, 0.3, 0.17, 1)),
-                 ((0.091, 0.0, 0.11), (0.002, 0.11, 0.028), (0.45, 0.3, 0.17, 1)),
-                 ((0.091, 0.0, 0.035), (0.002, 0.11, 0.028), (0.45, 0.3, 0.17, 1))),
-        moving={"top_region": _drawer(0.185), "middle_region": _drawer(0.11), "bottom_region": _drawer(0.035)}),
+    "wooden_cabinet": _cabinet(_WOOD, (0.45, 0.3, 0.17, 1), "box 18 x 26 x 22 cm"),
+    # LIBERO's white cabinet is 24 x 19 x 22 cm with the same three drawers: here the wooden one's shape
+    "white_cabinet": _cabinet((0.93, 0.93, 0.91, 1), (0.8, 0.8, 0.82, 1), "white box 18 x 26 x 22 cm"),
     "flat_stove": FixtureShape(
         boxes=(((0.0, 0.0, 0.015), (0.1, 0.1, 0.015)),), rgba=(0.25, 0.25, 0.27, 1),
         parts={"cook_region": Part((0.0, 0.0, 0.06), (0.075, 0.075, 0.03))},  # LIBERO's site: 15 x 15 cm
@@ -219,6 +229,20 @@ FIXTURES: dict[str, FixtureShape] = {
             damping=0.005, mount=(((0.13, 0.0, 0.01), (0.01, 0.01, 0.01)),),
             approximates="knob: a bar 1.4 x 4.4 cm on a post beside the slab (away from the robot), turning about "
                          "the vertical (LIBERO: Turnon at q >= 0.5, Turnoff at q < 0)")}),
+    # LIBERO's desk caddy (collision boxes of desk_caddy.xml, rounded): a tray 13 x 42 cm of three bays, the middle
+    # one split by a low wall into a back and a front compartment; its front wall is low
+    "desk_caddy": FixtureShape(
+        boxes=(((0.0, 0.0, 0.006), (0.067, 0.21, 0.006)),  # floor
+               ((0.064, 0.0, 0.085), (0.004, 0.21, 0.08)), ((-0.064, 0.0, 0.04), (0.004, 0.21, 0.035)),  # back, front
+               ((0.0, 0.206, 0.085), (0.06, 0.004, 0.08)), ((0.0, -0.206, 0.085), (0.06, 0.004, 0.08)),  # sides
+               ((0.0, 0.068, 0.085), (0.06, 0.003, 0.08)), ((0.0, -0.068, 0.085), (0.06, 0.003, 0.08)),  # bays
+               ((0.0, 0.0, 0.055), (0.003, 0.065, 0.043))),  # the middle bay's back / front wall
+        rgba=(0.3, 0.42, 0.55, 1),
+        parts={"back_contain_region": Part((0.032, 0.0, 0.072), (0.026, 0.062, 0.06)),
+               "front_contain_region": Part((-0.032, 0.0, 0.048), (0.026, 0.062, 0.036)),
+               "right_contain_region": Part((0.0, -0.137, 0.072), (0.056, 0.062, 0.06)),
+               "left_contain_region": Part((0.0, 0.137, 0.072), (0.056, 0.062, 0.06))},
+        approximates="tray 13 x 42 x 16.5 cm of three bays, the middle one split into back and front (5 cm each)"),
     "wine_rack": FixtureShape(
         boxes=(((0.0, 0.0, 0.06), (0.07, 0.1, 0.06)),), rgba=(0.4, 0.26, 0.14, 1),
         parts={"top_region": Part((0.0, 0.0, 0.15), (0.05, 0.08, 0.03))},
@@ -443,7 +467,7 @@ def _mjcf(scene: Scene) -> str:
             bottoms[entity] = names[0]
             return
         fixture = FIXTURES[category]
-        boxes = fixture.boxes + (_DRAWER_TRAY if category == "wooden_cabinet" and scene.open_drawer else ())
+        boxes = fixture.boxes + (_DRAWER_TRAY if category.endswith("_cabinet") and scene.open_drawer else ())
         for i, (pos, size) in enumerate(boxes):
             name = f"{entity}/g{i}"
             lines.append(f'<geom name="{name}" type="box" size="{_fmt(size)}" pos="{_fmt(pos)}" '
@@ -460,6 +484,7 @@ def _mjcf(scene: Scene) -> str:
                 lines.append(f'<geom type="box" size="{_fmt(size)}" pos="{_fmt(pos)}" rgba="{_fmt(art.rgba)}" '
                              f'contype="0" conaffinity="0" group="1"/>')
             lines.append(f'<body name="{entity}/{name}" pos="{_fmt(art.pivot)}">')
+            part_names = geoms_of.setdefault(f"{entity}/{name}", [])
             lines.append(f'<joint name="{entity}/{name}" type="{art.kind}" axis="{_fmt(art.axis)}" '
                          f'range="{_fmt(art.range)}" damping="{art.damping:g}" armature="0.0001"/>')
             for i, (pos, size) in enumerate(art.boxes):
@@ -467,6 +492,7 @@ def _mjcf(scene: Scene) -> str:
                 lines.append(f'<geom name="{gname}" type="box" size="{_fmt(size)}" pos="{_fmt(pos)}" '
                              f'rgba="{_fmt(art.rgba)}" mass="0.05"/>')
                 names.append(gname)
+                part_names.append(gname)
                 if i == art.grip:
                     handles.append(gname)
             lines.append("</body>")
@@ -491,14 +517,20 @@ def _mjcf(scene: Scene) -> str:
     for i, a in enumerate(scene.dynamic):  # objects that the goal moves all may meet (two into one basket)
         pairs += [(g, h) for b in scene.dynamic[i + 1:] for g in geoms_of[a] for h in geoms_of[b]]
     pairs += [(pad, h) for h in handles for pad in pads]
+    # What a moved object rests on: its support, its goal's target: an entity, or a moving part's body alone
+    # (a drawer: the object rides in the tray into the cabinet's box, which holds the tray's place).
+    def target(where: str) -> str:
+        _, owner, part = task.resolve(where)
+        return scene.part_body(owner, part) if part else owner
+
     touching = {(p.entity, p.support) for p in scene.placements if p.support} | {
-        (pred[1], task.resolve(pred[2])[1]) for pred in task.goal if pred[0] in ("On", "In")}
+        (pred[1], target(pred[2])) for pred in task.goal if pred[0] in ("On", "In")}
     for a, b in sorted(touching):
         if a in scene.dynamic and b in geoms_of:
             # The bottom of a moved object rests on its support or target; a container's walls hold it.
             targets = geoms_of[b]
             pairs += [(bottoms[a], g) for g in targets]
-            support = OBJECTS.get(scene.entity_category(b))
+            support = OBJECTS.get(scene.entity_category(b)) if b in scene.task.objects else None
             if support is not None and support.kind == "container":
                 pairs += [(g, t) for g in geoms_of[a][1:] for t in targets]
     pair_xml = "\n".join(f'<pair geom1="{a}" geom2="{b}"/>' for a, b in dict.fromkeys(pairs))

@@ -16,7 +16,10 @@ CASES = [("libero_spatial", "pick_up_the_black_bowl_on_the_cookie_box_and_place_
          ("libero_goal", "push_the_plate_to_the_front_of_the_stove"),
          ("libero_goal", "turn_on_the_stove"),  # a hinge: the hand turns with the knob
          ("libero_goal", "open_the_top_drawer_and_put_the_bowl_inside"),  # a slide, then pick and place
-         ("libero_10", "LIVING_ROOM_SCENE1_put_both_the_alphabet_soup_and_the_cream_cheese_box_in_the_basket")]
+         ("libero_10", "LIVING_ROOM_SCENE1_put_both_the_alphabet_soup_and_the_cream_cheese_box_in_the_basket"),
+         # into a drawer that starts open, then pushed shut (the opening step is not undone by the closing one)
+         ("libero_10", "KITCHEN_SCENE4_put_the_black_bowl_in_the_bottom_drawer_of_the_cabinet_and_close_it"),
+         ("libero_10", "STUDY_SCENE1_pick_up_the_book_and_place_it_in_the_back_compartment_of_the_caddy")]  # turned to fit
 
 
 @pytest.mark.parametrize("suite,name", CASES)
@@ -36,8 +39,15 @@ def test_expert_solves_its_task(suite, name):
     np.testing.assert_array_equal(actions[..., 3:5], 0)  # the hand stays level: no roll or pitch
     np.testing.assert_array_equal(labels[..., 3:5], 0)
     np.testing.assert_array_equal(actions[..., 5], labels[..., 5])  # no yaw noise
-    if "drawer" in name:  # it takes the drawer before the bowl: the pads meet its handle
+    if "top_drawer" in name:  # it takes the drawer before the bowl: the pads meet its handle
         assert np.asarray(traj["qpos"])[-1, :, env.jadr["wooden_cabinet_1/top_region"]].max() < -0.14
+    if "close_it" in name:  # pushed home past LIBERO's Close threshold, from open
+        q = np.asarray(traj["qpos"])[:, :, env.jadr["white_cabinet_1/bottom_region"]]
+        assert (q[0] < -0.14).all() and (q[-1] > 0).all()
+    if "book" in name:  # the book (turned by up to a quarter turn at reset) stands along the slot
+        book, caddy = (np.asarray(final.data.xquat[:, env.body[n]]) for n in ("black_book_1", "desk_caddy_1"))
+        yaw = [2 * np.arctan2(q[:, 3], q[:, 0]) for q in (book, caddy)]
+        np.testing.assert_allclose(np.sin(yaw[0] - yaw[1]), 0, atol=0.1)
     if suite in ("libero_spatial", "libero_object"):
         # The smallest turn across the narrower side, none for a round object (bbq sauce), and none after the grasp
         # (the held object turns with the hand): no yaw beyond half the shape's symmetry period.

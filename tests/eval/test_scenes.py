@@ -20,26 +20,27 @@ def test_covered_tasks():
     by_suite = {s: [t.name for t in tasks if t.suite == s] for s in scenes.COVERED_SUITES}
     for suite in ("libero_spatial", "libero_object", "libero_goal"):  # all of them, drawers and the knob included
         assert by_suite[suite] == [t.name for t in bddl.load_suite(suite)]
-    assert len(by_suite["libero_10"]) == 7  # two objects in turn, the stove then the pot, mugs onto plates
+    assert len(by_suite["libero_10"]) == 9  # two objects in turn, the stove then the pot, a drawer, the caddy
     articulated = {t.name: scenes.build_scene(t).articulated for t in tasks if scenes.build_scene(t).articulated}
     assert articulated == {"open_the_middle_drawer_of_the_cabinet": (("wooden_cabinet_1", "middle_region"),),
                            "open_the_top_drawer_and_put_the_bowl_inside": (("wooden_cabinet_1", "top_region"),),
                            "turn_on_the_stove": (("flat_stove_1", "button"),),
                            "KITCHEN_SCENE3_turn_on_the_stove_and_put_the_moka_pot_on_it": (("flat_stove_1", "button"),),
-                           "KITCHEN_SCENE8_put_both_moka_pots_on_the_stove": (("flat_stove_1", "button"),)}
+                           "KITCHEN_SCENE8_put_both_moka_pots_on_the_stove": (("flat_stove_1", "button"),),
+                           "KITCHEN_SCENE4_put_the_black_bowl_in_the_bottom_drawer_of_the_cabinet_and_close_it":
+                               (("white_cabinet_1", "bottom_region"),)}
     with pytest.raises(scenes.SceneError, match="not covered"):
         scenes.build_scene(bddl.load_suite("libero_90")[0])
-    # What is not modelled is refused by name, never simplified: libero_10's white cabinet and microwave (moving
-    # parts not modelled yet), its book (no approximation); a moving part that no fixture has (the wine rack), a
-    # drawer other than the top one open at the start with no goal acting on it.
-    refused = {t.name.split("_put_")[0].split("_pick_")[0]: t for t in bddl.load_suite("libero_10")
-               if t.name not in by_suite["libero_10"]}
-    assert sorted(refused) == ["KITCHEN_SCENE4", "KITCHEN_SCENE6", "STUDY_SCENE1"]
-    for scene, message in [("KITCHEN_SCENE4", "'white_cabinet_1_bottom_region'\\) names a moving part"),
-                           ("KITCHEN_SCENE6", "'microwave_1'\\) names a moving part"),
-                           ("STUDY_SCENE1", "no approximation for 'black_book'")]:
-        with pytest.raises(scenes.SceneError, match=message):
-            scenes.build_scene(refused[scene])
+    # What is not modelled is refused by name, never simplified: libero_10's microwave (its door not modelled yet);
+    # an object without an approximation; a moving part that no fixture has (the wine rack), a drawer other than
+    # the top one open at the start with no goal acting on it.
+    refused = [t for t in bddl.load_suite("libero_10") if t.name not in by_suite["libero_10"]]
+    assert [t.name.split("_put_")[0] for t in refused] == ["KITCHEN_SCENE6"]
+    with pytest.raises(scenes.SceneError, match="'microwave_1'\\) names a moving part"):
+        scenes.build_scene(refused[0])
+    book = scenes.get_task("libero_10", "STUDY_SCENE1_pick_up_the_book_and_place_it_in_the_back_compartment_of_the_caddy")
+    with pytest.raises(scenes.SceneError, match="no approximation for 'yellow_book'"):
+        scenes.build_scene(dataclasses.replace(book, objects={**book.objects, "black_book_1": "yellow_book"}))
     middle = scenes.get_task("libero_goal", "open_the_middle_drawer_of_the_cabinet")
     with pytest.raises(scenes.SceneError, match="names a moving part that the scenes do not model"):
         scenes.build_scene(dataclasses.replace(middle, goal=(("Open", "wine_rack_1_top_region"),)))
