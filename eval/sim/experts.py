@@ -9,8 +9,10 @@ Pushing (an object too wide to grasp, the plate): go behind it on the line to th
 closed fingers, push while re-aiming at the goal every step, retreat.
 Operating a moving part (a drawer, the stove's knob): come down over its handle with the fingers
 across it, close, pull along the slide or turn the hand with the hinge until the joint sits at the
-state the goal asks for, let go, rise. A drawer is shut by pushing: the closed fingers come down just
-outside its handle and push it home. A goal that puts something into a closed drawer is done in
+state the goal asks for, let go, rise. A drawer or a door is shut by pushing: the closed fingers come
+down just outside its handle and push it home, along the slide or about the hinge. A part under a roof
+(the microwave's cavity) is entered from its front: the object is carried in low, let go, and the
+open fingers withdrawn the way they came. A goal that puts something into a closed drawer is done in
 two steps, open, then pick and place; if a later step undoes an earlier one (the drawer shuts), the
 expert goes back to it.
 
@@ -46,12 +48,16 @@ from stmerge_eval.sim import scenes
 from stmerge_eval.sim.env import GANTRY, GRIP_RATE, POS_SCALE, ROT_SCALE, Env, EnvState, Policy
 from stmerge_eval.sim.rotations import yaw_of
 
-APPROACH, DESCEND, CLOSE, LIFT, CARRY, LOWER, RELEASE, RETREAT = range(8)
+APPROACH, DESCEND, CLOSE, LIFT, CARRY, LOWER, RELEASE, RETREAT, INSERT, WITHDRAW = range(10)
 PUSH_ABOVE, PUSH_DOWN, PUSH, PUSH_RETREAT = range(4)
 GRASP_ABOVE, GRASP_DOWN, GRASP_CLOSE, OPERATE, LET_GO, LEAVE, OPERATED = range(7)
 TURN_STEP = 0.1  # the most the hand turns a knob per control step, rad
+ENTRY_CLEARANCE = 0.02  # how high over a roofed part's floor an object is carried in, m
+ENTRY_MARGIN = 0.03  # how far in front of a roofed part's opening the object lines up, m
 HAND_YAW = 3  # the gantry's yaw joint in qpos (x, y, z, yaw, pitch, roll)
 FIT_YAW = 0.05  # how far off a narrow part's yaw a held object may be lowered into it, rad
+DOOR_RADIUS = 0.05  # a hinge whose handle is farther than this from its axis is a door, m
+DOOR_STEP = 0.12  # the most the hand swings a door per control step, rad
 PUSH_GAP = 0.03  # how far outside a drawer's handle the closed fingers come down to push it shut, m
 PUSH_OVER = 0.01  # how far past the shut position the push aims (the contact gives a little), m
 SIDE_BY_SIDE = 0.09  # how far apart objects put into one container are placed, m
@@ -72,6 +78,7 @@ class Move:
     goal: int
     align: Callable | None = None  # data -> the yaw (modulo yaw_period) a part narrower than the object needs
     rim: Callable | None = None  # data -> the top of the fixture whose part the object goes into (a caddy's walls)
+    entry: Callable | None = None  # data -> x-y in front of the way into a part under a roof (a microwave's)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -152,10 +159,36 @@ class Expert(Policy):
         hx, hy, hz = self.env.scene.half(obj)
         # Turns of the object that look the same to the fingers (None: any, a round object).
         round_ = scenes.OBJECTS[self.env.scene.entity_category(obj)].kind in ("can", "disc")
+        entry = self._entry_fn(pred)
+        if entry is not None and not round_:
+            raise scenes.SceneError(f"{self.env.task.name}: {obj} into {pred[2]} from the side: only a round object "
+                                    "is put in from the side (the fingers must slide out past it)")
         return Move(obj=obj, half=(hx, hy, hz), push=2 * min(hx, hy) > GRASPABLE_WIDTH,
                     yaw_period=None if round_ else math.pi / 2 if hx == hy else math.pi,
                     place=self._place_fn(pred, slot), goal=index, align=None if round_ else self._align_fn(pred),
-                    rim=self._rim_fn(pred))
+                    rim=self._rim_fn(pred), entry=entry)
+
+    def _entry_fn(self, pred):
+        """data -> the x-y in front of the way into a part entered from its side (`scenes.Part.entry`), as far
+        out as the part's half depth and the object's half width and a margin; None for a part entered from above."""
+        scene, (_, obj, where) = self.env.scene, pred
+        kind, owner, part = self.env.task.resolve(where)
+        if part is None or (kind == "region" and self.env.task.regions[part].ranges):
+            return None
+        box = scene.part(owner, part)
+        if box.entry is None:
+            return None
+        ex, ey = box.entry
+        depth = abs(ex) * box.half[0] + abs(ey) * box.half[1]
+        reach = jnp.array([box.centre[0] + ex * (depth + max(scene.half(obj)[:2]) + ENTRY_MARGIN),
+                           box.centre[1] + ey * (depth + max(scene.half(obj)[:2]) + ENTRY_MARGIN)])
+        body = self.env.body[scene.part_body(owner, part)]
+
+        def front(data):
+            yaw = yaw_of(data.xquat[body])
+            c, s = jnp.cos(yaw), jnp.sin(yaw)
+            return data.xpos[body, :2] + jnp.array([c * reach[0] - s * reach[1], s * reach[0] + c * reach[1]])
+        return front
 
     def _rim_fn(self, pred):
         """data -> the world height of the top of the fixture that holds the target part, or None for any other
@@ -287,6 +320,9 @@ class Expert(Policy):
         # smallest turn of the hand; a round object needs none.
         grasp_yaw = hand_yaw if move.yaw_period is None else (
             hand_yaw + _wrap_period((yaw - math.pi / 2 if hx <= hy else yaw) - hand_yaw, move.yaw_period))
+        if move.entry is not None:  # a round object put in from the side: the fingers across the way in, so that
+            way = move.entry(data) - move.place(data)[0]  # they slide out past it when they let go
+            grasp_yaw = hand_yaw + _wrap_half(jnp.arctan2(way[1], way[0]) - hand_yaw)
         c, s = jnp.cos(yaw), jnp.sin(yaw)
         grasp_xy = obj[:2] + jnp.array([c * carry.offset[0] - s * carry.offset[1],
                                         s * carry.offset[0] + c * carry.offset[1]])
@@ -295,28 +331,37 @@ class Expert(Policy):
         resting = carry.phase <= CLOSE
         # High enough that the open pads clear the object's top and the held object clears the target.
         clear = jnp.maximum(obj[2] + 2 * hz + PAD_BELOW, place_floor + (grasp_z - obj[2]) + 0.02)
-        if move.rim is not None:  # and the fixture around the target (walls, a cabinet over its drawer)
+        if move.rim is not None and move.entry is None:  # and the fixture around the target (walls, a cabinet)
             clear = jnp.maximum(clear, move.rim(data) + (grasp_z - obj[2]) + 0.02)
         for other in env.scene.dynamic:  # the held object clears the others it could hit (they collide)
             if other != move.obj:
                 other_top = data.xpos[env.body[other], 2] + 2 * env.scene.half(other)[2]
                 clear = jnp.maximum(clear, other_top + (grasp_z - obj[2]) + 0.02)
-        top = jnp.where(resting, clear + carry.lift, carry.top)
+        if move.entry is None:
+            top = jnp.where(resting, clear + carry.lift, carry.top)
+            approach_z = top
+        else:  # under a roof: carried in low, from the front
+            top = jnp.where(resting, place_floor + ENTRY_CLEARANCE + (grasp_z - obj[2]), carry.top)
+            approach_z = jnp.maximum(top, obj[2] + 2 * hz + PAD_BELOW) + carry.lift
+            front_xy = move.entry(data)
         carry = carry.replace(top=top)
         held_offset = obj - grip_pos  # where the object hangs relative to the grip point
         holding = (jnp.linalg.norm(held_offset[:2]) < 0.03) & (jnp.abs(held_offset[2] + (grasp_z - obj[2])) < 0.03)
         xy_err = jnp.linalg.norm(grip_pos[:2] - grasp_xy)
         yaw_err = jnp.abs(grasp_yaw - hand_yaw)
         p = carry.phase
+        carry_xy = place_xy if move.entry is None else front_xy  # where CARRY takes the object
         goal = jnp.select(
-            [p == APPROACH, p == DESCEND, p == CLOSE, p == LIFT, p == CARRY, p == LOWER, p == RELEASE],
-            [jnp.array([grasp_xy[0], grasp_xy[1], top]), jnp.array([grasp_xy[0], grasp_xy[1], grasp_z]),
+            [p == APPROACH, p == DESCEND, p == CLOSE, p == LIFT, p == CARRY, p == LOWER, p == RELEASE,
+             p == INSERT, p == WITHDRAW],
+            [jnp.array([grasp_xy[0], grasp_xy[1], approach_z]), jnp.array([grasp_xy[0], grasp_xy[1], grasp_z]),
              grip_pos, jnp.array([grip_pos[0], grip_pos[1], top]),
-             jnp.concatenate([place_xy - held_offset[:2], top[None]]),
+             jnp.concatenate([carry_xy - held_offset[:2], top[None]]),
              jnp.concatenate([place_xy - held_offset[:2], (grip_pos[2] + place_floor + 0.008 - obj[2])[None]]),
-             grip_pos],
+             grip_pos, jnp.concatenate([place_xy - held_offset[:2], top[None]]),
+             jnp.concatenate([carry_xy, grip_pos[2:]])],
             jnp.array([grip_pos[0], grip_pos[1], top + 0.05]))
-        close = (p >= CLOSE) & (p <= LOWER)
+        close = ((p >= CLOSE) & (p <= LOWER)) | (p == INSERT)
         # From the grasp on the hand keeps its yaw (the held object turns with it), but for turning what it holds
         # to fit a narrow part on the way there (from the hand's own yaw: its servo target runs ahead of it).
         if move.align is None:
@@ -326,19 +371,29 @@ class Expert(Policy):
             carried_yaw = jnp.where((p == CARRY) | (p == LOWER), data.qpos[HAND_YAW] + fit, hand_yaw)
         goal_yaw = jnp.where(p <= DESCEND, grasp_yaw, carried_yaw)
         executed_and_intended = self._act(state, goal, goal_yaw, jnp.where(close, 1.0, -1.0),
-                                          jnp.where(p == LOWER, 0.35, carry.speed), key,
-                                          fine=(p == DESCEND) | (p == CLOSE) | (p == LOWER) | (p == RELEASE))
-        dropped = (p >= LIFT) & (p <= LOWER) & ~holding & (carry.timer > 2)
+                                          jnp.where((p == LOWER) | (p == INSERT), 0.35, carry.speed), key,
+                                          fine=(p == DESCEND) | (p == CLOSE) | (p == LOWER) | (p == RELEASE)
+                                          | (p == INSERT) | (p == WITHDRAW))
+        dropped = (((p >= LIFT) & (p <= LOWER)) | (p == INSERT)) & ~holding & (carry.timer > 2)
         # The pads have reached the object's sides (a thin one, a book, takes longer than a full stroke's wait).
         closed_on = jnp.max(data.qpos[GANTRY:GANTRY + 2]) < min(hx, hy) + 0.004
         advance = jnp.select(
             [p == APPROACH, p == DESCEND, p == CLOSE, p == LIFT, p == CARRY, p == LOWER, p == RELEASE],
-            [(xy_err < 0.008) & (yaw_err < 0.08) & (jnp.abs(grip_pos[2] - top) < 0.03),
+            [(xy_err < 0.008) & (yaw_err < 0.08) & (jnp.abs(grip_pos[2] - approach_z) < 0.03),
              (jnp.abs(grip_pos[2] - grasp_z) < 0.006) & (xy_err < 0.01),
              (carry.timer >= WAIT) & (closed_on | (carry.timer >= 2 * WAIT)), jnp.abs(grip_pos[2] - top) < 0.02,
-             (jnp.linalg.norm(obj[:2] - place_xy) < 0.006) & (jnp.abs(fit) < FIT_YAW),
+             (jnp.linalg.norm(obj[:2] - carry_xy) < (0.006 if move.entry is None else 0.012))
+             & (jnp.abs(fit) < FIT_YAW),
              (obj[2] - place_floor < 0.012) | (carry.timer > 40), carry.timer >= WAIT], False)
-        carry = self._next(carry, advance)
+        if move.entry is None:
+            carry = self._next(carry, advance)
+        else:  # CARRY -> INSERT -> LOWER, RELEASE -> WITHDRAW -> RETREAT
+            inserted = jnp.linalg.norm(obj[:2] - place_xy) < 0.006
+            withdrawn = jnp.linalg.norm(grip_pos[:2] - front_xy) < 0.01
+            to = jnp.select([p == CARRY, p == INSERT, p == RELEASE, p == WITHDRAW], [INSERT, LOWER, WITHDRAW, RETREAT],
+                            p + 1)
+            carry = self._next(carry, jnp.where(p == INSERT, inserted, jnp.where(p == WITHDRAW, withdrawn, advance)),
+                               to=to)
         carry = self._next(carry, dropped, to=APPROACH)
         return carry, executed_and_intended
 
@@ -389,15 +444,32 @@ class Expert(Policy):
         grasp_z = handle[2] + 0.004  # the pads' bottoms clear what the handle stands on
         above = grasp_z + 0.06 + carry.lift / 2
         joint = env.mj_model.joint(name).id
-        axis = data.xaxis[joint]  # world direction in which q grows
-        # A drawer is shut by pushing its front with the closed fingers: the open fingers around its handle would
+        axis = data.xaxis[joint]  # the slide's world direction in which q grows, or the hinge's axis
+        # A door: a hinge whose handle is off its axis (a knob's is on it).
+        radius = math.hypot(*art.boxes[art.grip][0][:2])
+        door = art.kind == "hinge" and radius > DOOR_RADIUS
+        # A drawer or a door is shut by pushing its handle with the closed fingers: the open fingers around it would
         # come down on what it holds (a bowl in the bottom drawer stands higher than the handle).
-        push = art.kind == "slide" and goal == art.states[1]
-        start_xy = handle[:2] - axis[:2] * PUSH_GAP if push else handle[:2]
+        push = (art.kind == "slide" or door) and goal == art.states[1]
+        sign = math.copysign(1.0, art.inactive_q - art.active_q)  # which way q goes to shut it
+        pivot = data.xanchor[joint]
+        if art.kind == "slide":
+            way = axis[:2]  # where the handle goes as q grows
+        else:
+            arm = handle[:2] - pivot[:2]
+            way = axis[2] * jnp.array([-arm[1], arm[0]]) / jnp.maximum(jnp.linalg.norm(arm), 1e-6)
+        start_xy = handle[:2] - sign * way * PUSH_GAP if push else handle[:2]
         p = carry.phase
         if art.kind == "slide":  # the handle moves with the joint along its world axis
-            move_pos, move_yaw = grip_pos + axis * (q_goal - q + (PUSH_OVER if push else 0.0)), hand_yaw
-        else:  # the hand turns with the hinge (about the vertical), held over the handle
+            move_pos, move_yaw = grip_pos + axis * (q_goal - q + (sign * PUSH_OVER if push else 0.0)), hand_yaw
+        elif door:  # the hand swings with the door about its hinge, a little at a time
+            turn = axis[2] * jnp.clip(q_goal - q + (sign * PUSH_OVER / radius if push else 0.0), -DOOR_STEP, DOOR_STEP)
+            c, s = jnp.cos(turn), jnp.sin(turn)
+            arm = grip_pos[:2] - pivot[:2]
+            move_pos = jnp.concatenate([pivot[:2] + jnp.array([c * arm[0] - s * arm[1], s * arm[0] + c * arm[1]]),
+                                        grasp_z[None]])
+            move_yaw = hand_yaw
+        else:  # the hand turns with the knob (about the vertical), held over the handle
             move_pos = jnp.concatenate([handle[:2], grasp_z[None]])
             move_yaw = hand_yaw + jnp.clip((q_goal - q) * axis[2], -TURN_STEP, TURN_STEP)
         goal_pos = jnp.select(

@@ -13,7 +13,7 @@ Every other object and every fixture is a static prop placed at reset (a mocap b
 and supports what starts on it or is put on it, but the gripper passes through it. Objects that
 the task never brings together do not collide with each other; contact pairs are listed explicitly
 because MJX's cost grows with every candidate pair. A fixture's moving part (a cabinet's drawer on a
-slide joint, the stove's knob on a hinge: `Articulation`) is modelled in the tasks whose goal acts
+slide joint, the stove's knob or the microwave's door on a hinge: `Articulation`) is modelled in the tasks whose goal acts
 on it, or puts something into it while it starts closed; its handle collides with the finger pads
 and LIBERO's `Open` / `Close` / `Turnon` / `Turnoff` read its joint. Elsewhere the drawers are
 drawn shut on the cabinet and the stove has no knob.
@@ -85,6 +85,7 @@ class Part:
 
     centre: tuple[float, float, float]
     half: tuple[float, float, float]
+    entry: tuple[float, float] | None = None  # the horizontal way in (owner's frame) under a roof; None: from above
 
 
 Box = tuple[tuple[float, float, float], tuple[float, float, float]]  # centre, half extents
@@ -243,6 +244,24 @@ FIXTURES: dict[str, FixtureShape] = {
                "right_contain_region": Part((0.0, -0.137, 0.072), (0.056, 0.062, 0.06)),
                "left_contain_region": Part((0.0, 0.137, 0.072), (0.056, 0.062, 0.06))},
         approximates="tray 13 x 42 x 16.5 cm of three bays, the middle one split into back and front (5 cm each)"),
+    # LIBERO's microwave (microwave.xml's collision boxes): its door on the front (-y), hinged at the left
+    "microwave": FixtureShape(
+        boxes=(((-0.158, 0.0115, 0.0935), (0.0145, 0.0995, 0.0935)), ((0.118, 0.0115, 0.0935), (0.0545, 0.0995, 0.0935)),
+               ((-0.0405, 0.0955, 0.0935), (0.1035, 0.015, 0.0935)), ((-0.04, -0.0035, 0.1775), (0.1035, 0.0845, 0.0095)),
+               ((-0.04, -0.004, 0.012), (0.1035, 0.084, 0.012)), ((0.13, -0.0985, 0.0935), (0.0425, 0.012, 0.0935))),
+        rgba=(0.82, 0.82, 0.85, 1),
+        parts={"heating_region": Part((-0.04, -0.004, 0.084), (0.095, 0.078, 0.06), entry=(0.0, -1.0)),
+               "top_side": Part((-0.02, 0.01, 0.197), (0.1, 0.08, 0.01))},
+        approximates="box 35 x 20 x 19 cm, open at the front: a cavity 21 x 17 x 14 cm beside a control panel",
+        moving={"door": Articulation(
+            kind="hinge", axis=(0.0, 0.0, 1.0), pivot=(-0.1725, -0.088, 0.096), range=(-2.094, 0.0),
+            boxes=(((0.2375, -0.054, 0.0), (0.01, 0.01, 0.065)),  # the handle, a vertical bar
+                   ((0.1295, -0.013, 0.0), (0.1295, 0.012, 0.0925)),  # the door
+                   ((0.2375, -0.0375, 0.055), (0.008, 0.0165, 0.008)), ((0.2375, -0.0375, -0.055), (0.008, 0.0165, 0.008))),
+            grip=0, rgba=(0.25, 0.25, 0.28, 1), states=("Open", "Close"), active=("<", -1.3), inactive=(">", -0.005),
+            active_q=-1.75, inactive_q=-0.001, damping=0.05,
+            approximates="door: a panel 26 x 18.5 cm on a vertical hinge with a bar handle (LIBERO: Open at q < -1.3, "
+                         "Close at q > -0.005)")}),
     "wine_rack": FixtureShape(
         boxes=(((0.0, 0.0, 0.06), (0.07, 0.1, 0.06)),), rgba=(0.4, 0.26, 0.14, 1),
         parts={"top_region": Part((0.0, 0.0, 0.15), (0.05, 0.08, 0.03))},

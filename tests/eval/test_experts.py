@@ -19,7 +19,9 @@ CASES = [("libero_spatial", "pick_up_the_black_bowl_on_the_cookie_box_and_place_
          ("libero_10", "LIVING_ROOM_SCENE1_put_both_the_alphabet_soup_and_the_cream_cheese_box_in_the_basket"),
          # into a drawer that starts open, then pushed shut (the opening step is not undone by the closing one)
          ("libero_10", "KITCHEN_SCENE4_put_the_black_bowl_in_the_bottom_drawer_of_the_cabinet_and_close_it"),
-         ("libero_10", "STUDY_SCENE1_pick_up_the_book_and_place_it_in_the_back_compartment_of_the_caddy")]  # turned to fit
+         ("libero_10", "STUDY_SCENE1_pick_up_the_book_and_place_it_in_the_back_compartment_of_the_caddy"),  # turned to fit
+         # in from the front under the roof, then the door swung shut by its handle
+         ("libero_10", "KITCHEN_SCENE6_put_the_yellow_and_white_mug_in_the_microwave_and_close_it")]
 
 
 @pytest.mark.parametrize("suite,name", CASES)
@@ -41,9 +43,14 @@ def test_expert_solves_its_task(suite, name):
     np.testing.assert_array_equal(actions[..., 5], labels[..., 5])  # no yaw noise
     if "top_drawer" in name:  # it takes the drawer before the bowl: the pads meet its handle
         assert np.asarray(traj["qpos"])[-1, :, env.jadr["wooden_cabinet_1/top_region"]].max() < -0.14
-    if "close_it" in name:  # pushed home past LIBERO's Close threshold, from open
+    if "drawer_of_the_cabinet_and_close_it" in name:  # pushed home past LIBERO's Close threshold, from open
         q = np.asarray(traj["qpos"])[:, :, env.jadr["white_cabinet_1/bottom_region"]]
         assert (q[0] < -0.14).all() and (q[-1] > 0).all()
+    if "microwave" in name:  # the mug never above the roof: it went in from the front; the door from open to shut
+        mug = np.asarray(traj["qpos"])[:, :, env.qadr["white_yellow_mug_1"] + 2]
+        assert mug.max() < env.scene.surface_z + 0.168 - 0.09  # under the cavity's ceiling, less its height
+        q = np.asarray(traj["qpos"])[:, :, env.jadr["microwave_1/door"]]
+        assert (q[0] < -1.3).all() and (q.max(0) > -0.005).all()
     if "book" in name:  # the book (turned by up to a quarter turn at reset) stands along the slot
         book, caddy = (np.asarray(final.data.xquat[:, env.body[n]]) for n in ("black_book_1", "desk_caddy_1"))
         yaw = [2 * np.arctan2(q[:, 3], q[:, 0]) for q in (book, caddy)]
@@ -92,6 +99,15 @@ def test_expert_opens_the_drawer_again_when_it_shuts():
     shut = state.replace(data=state.data.replace(qpos=state.data.qpos.at[:, j].set(0.005)))
     carry, _, _ = act(carry, shut, keys)
     assert int(carry.skill[0]) == 0 and int(carry.phase[0]) == experts.GRASP_ABOVE
+
+
+def test_expert_refuses_a_square_object_in_from_the_side():
+    """A part under a roof is entered from its front, and only a round object can be let go of there (the fingers
+    across the way in slide out past it); anything else is refused by name."""
+    task = scenes.get_task("libero_10", "KITCHEN_SCENE6_put_the_yellow_and_white_mug_in_the_microwave_and_close_it")
+    boxed = dataclasses.replace(task, objects={**task.objects, "white_yellow_mug_1": "butter"})
+    with pytest.raises(scenes.SceneError, match="only a round object is put in from the side"):
+        experts.Expert(Env(boxed))
 
 
 def test_expert_refuses_two_objects_onto_one_object():

@@ -18,9 +18,8 @@ from stmerge_eval.sim.env import Env, check_actions, openpi_observation
 def test_covered_tasks():
     tasks = scenes.covered_tasks()
     by_suite = {s: [t.name for t in tasks if t.suite == s] for s in scenes.COVERED_SUITES}
-    for suite in ("libero_spatial", "libero_object", "libero_goal"):  # all of them, drawers and the knob included
+    for suite in scenes.COVERED_SUITES:  # all 40, the drawers, the knob and the microwave's door included
         assert by_suite[suite] == [t.name for t in bddl.load_suite(suite)]
-    assert len(by_suite["libero_10"]) == 9  # two objects in turn, the stove then the pot, a drawer, the caddy
     articulated = {t.name: scenes.build_scene(t).articulated for t in tasks if scenes.build_scene(t).articulated}
     assert articulated == {"open_the_middle_drawer_of_the_cabinet": (("wooden_cabinet_1", "middle_region"),),
                            "open_the_top_drawer_and_put_the_bowl_inside": (("wooden_cabinet_1", "top_region"),),
@@ -28,16 +27,13 @@ def test_covered_tasks():
                            "KITCHEN_SCENE3_turn_on_the_stove_and_put_the_moka_pot_on_it": (("flat_stove_1", "button"),),
                            "KITCHEN_SCENE8_put_both_moka_pots_on_the_stove": (("flat_stove_1", "button"),),
                            "KITCHEN_SCENE4_put_the_black_bowl_in_the_bottom_drawer_of_the_cabinet_and_close_it":
-                               (("white_cabinet_1", "bottom_region"),)}
+                               (("white_cabinet_1", "bottom_region"),),
+                           "KITCHEN_SCENE6_put_the_yellow_and_white_mug_in_the_microwave_and_close_it":
+                               (("microwave_1", "door"),)}
     with pytest.raises(scenes.SceneError, match="not covered"):
         scenes.build_scene(bddl.load_suite("libero_90")[0])
-    # What is not modelled is refused by name, never simplified: libero_10's microwave (its door not modelled yet);
-    # an object without an approximation; a moving part that no fixture has (the wine rack), a drawer other than
-    # the top one open at the start with no goal acting on it.
-    refused = [t for t in bddl.load_suite("libero_10") if t.name not in by_suite["libero_10"]]
-    assert [t.name.split("_put_")[0] for t in refused] == ["KITCHEN_SCENE6"]
-    with pytest.raises(scenes.SceneError, match="'microwave_1'\\) names a moving part"):
-        scenes.build_scene(refused[0])
+    # What is not modelled is refused by name, never simplified: an object without an approximation; a moving part
+    # that no fixture has (the wine rack), a drawer other than the top one open at the start with no goal acting on it.
     book = scenes.get_task("libero_10", "STUDY_SCENE1_pick_up_the_book_and_place_it_in_the_back_compartment_of_the_caddy")
     with pytest.raises(scenes.SceneError, match="no approximation for 'yellow_book'"):
         scenes.build_scene(dataclasses.replace(book, objects={**book.objects, "black_book_1": "yellow_book"}))
