@@ -3,9 +3,10 @@
 Environment steps per second (one step = one 20 Hz control step = 10 physics steps, the jitted,
 vmapped `Env.step` with the scripted expert's actions) at each batch size, and rendered frames
 per second (one frame = one camera image, `stmerge_eval.sim.render`, EGL) at each resolution, for a
-libero_spatial and a libero_object scene.
+libero_spatial and a libero_object scene and two of libero_10's: two objects moved in turn, and the
+microwave (a door on a hinge and the most contact pairs).
 
-  stmerge-bench-scenes                       # batch 1, 8, 64; 128, 224, 512 px (~5 min)
+  stmerge-bench-scenes                       # batch 1, 8, 64; 128, 224, 512 px (~10 min)
   stmerge-bench-scenes --readme docs/scenes.md   # refresh the docs table
   stmerge-bench-scenes --smoke               # tiny, for CI
 """
@@ -31,7 +32,9 @@ from stmerge_eval.report.timing import machine_info
 from stmerge_eval.sim import experts, render, scenes
 from stmerge_eval.sim.env import Env
 
-TASKS = (("libero_spatial", "0"), ("libero_object", "0"))
+TASKS = (("libero_spatial", "0"), ("libero_object", "0"),
+         ("libero_10", "LIVING_ROOM_SCENE2_put_both_the_alphabet_soup_and_the_tomato_sauce_in_the_basket"),
+         ("libero_10", "KITCHEN_SCENE6_put_the_yellow_and_white_mug_in_the_microwave_and_close_it"))
 
 
 def step_rate(env: Env, batch: int, steps: int) -> float:
@@ -80,17 +83,21 @@ def main(argv=None) -> dict:
     rows = []
     for suite, index in tasks:
         env = Env(scenes.get_task(suite, index))
-        row = {"suite": suite, "task": env.task.name, "steps_per_s": {}, "frames_per_s": {}}
+        row = {"suite": suite, "task": env.task.name, "contact_pairs": int(env.mj_model.npair), "steps_per_s": {},
+               "frames_per_s": {}}
         for batch in args.batches:
             row["steps_per_s"][batch] = step_rate(env, batch, args.steps)
         for res in args.resolutions:
             row["frames_per_s"][res] = {b: frame_rate(env, res, b) for b in args.batches}
         rows.append(row)
-    lines = ["| scene | batch | env-steps/s | " + " | ".join(f"frames/s at {r} px" for r in args.resolutions) + " |",
-             "|---" * (3 + len(args.resolutions)) + "|"]
+    lines = ["| scene | contact pairs | batch | env-steps/s | "
+             + " | ".join(f"frames/s at {r} px" for r in args.resolutions) + " |",
+             "|---" * (4 + len(args.resolutions)) + "|"]
     for row in rows:
+        # libero_10's task names begin with their scene's (KITCHEN_SCENE6_...)
+        scene = row["suite"] + (" " + "_".join(row["task"].split("_")[:2]) if "SCENE" in row["task"] else "")
         for b in args.batches:
-            lines.append(f"| {row['suite']} | {b} | {row['steps_per_s'][b]:.0f} | "
+            lines.append(f"| {scene} | {row['contact_pairs']} | {b} | {row['steps_per_s'][b]:.0f} | "
                          + " | ".join(f"{row['frames_per_s'][r][b]:.0f}" for r in args.resolutions) + " |")
     table = "\n".join(lines) + "\n"
     result = {"rows": rows, "machine": machine_info(), "args": {k: v for k, v in vars(args).items()}}

@@ -223,4 +223,4 @@ def test_bench_env_smoke(tmp_path):
     result = bench_env.main(["--smoke", "--out", str(tmp_path)])
     (row,) = result["rows"]
     assert set(row["steps_per_s"]) == {2} and row["steps_per_s"][2] > 0 and row["frames_per_s"][64][2] > 0
-    assert (tmp_path / "bench_env_smoke.md").read_text().count("| libero_spatial | 2 |") == 1
+    assert (tmp_path / "bench_env_smoke.md").read_text().count(f"| libero_spatial | {row['contact_pairs']} | 2 |") == 1
