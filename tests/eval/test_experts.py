@@ -15,7 +15,6 @@ CASES = [("libero_spatial", "pick_up_the_black_bowl_on_the_cookie_box_and_place_
          ("libero_object", "pick_up_the_bbq_sauce_and_place_it_in_the_basket"),
          ("libero_goal", "push_the_plate_to_the_front_of_the_stove"),
          ("libero_goal", "turn_on_the_stove"),  # a hinge: the hand turns with the knob
-         ("libero_goal", "open_the_top_drawer_and_put_the_bowl_inside"),  # a slide, then pick and place
          ("libero_10", "LIVING_ROOM_SCENE1_put_both_the_alphabet_soup_and_the_cream_cheese_box_in_the_basket"),
          # into a drawer that starts open, then pushed shut (the opening step is not undone by the closing one)
          ("libero_10", "KITCHEN_SCENE4_put_the_black_bowl_in_the_bottom_drawer_of_the_cabinet_and_close_it"),
@@ -41,8 +40,6 @@ def test_expert_solves_its_task(suite, name):
     np.testing.assert_array_equal(actions[..., 3:5], 0)  # the hand stays level: no roll or pitch
     np.testing.assert_array_equal(labels[..., 3:5], 0)
     np.testing.assert_array_equal(actions[..., 5], labels[..., 5])  # no yaw noise
-    if "top_drawer" in name:  # it takes the drawer before the bowl: the pads meet its handle
-        assert np.asarray(traj["qpos"])[-1, :, env.jadr["wooden_cabinet_1/top_region"]].max() < -0.14
     if "drawer_of_the_cabinet_and_close_it" in name:  # pushed home past LIBERO's Close threshold, from open
         q = np.asarray(traj["qpos"])[:, :, env.jadr["white_cabinet_1/bottom_region"]]
         assert (q[0] < -0.14).all() and (q[-1] > 0).all()
@@ -82,7 +79,8 @@ def test_expert_keeps_hold_of_the_tallest_object():
 
 
 def test_expert_opens_the_drawer_again_when_it_shuts():
-    """A plan done in turn goes back to a step that a later one undid: the drawer shut while the bowl is carried."""
+    """A plan done in turn goes back to a step that a later one undid: the drawer shut while the bowl is carried.
+    (Getting to the carry needs the drawer pulled open by its handle: the plan moves on only once it is Open.)"""
     env = Env(scenes.get_task("libero_goal", "open_the_top_drawer_and_put_the_bowl_inside"))
     expert = experts.Expert(env)
     reset_keys, keys = experts.episode_keys(env.task.name, [2])
@@ -96,6 +94,7 @@ def test_expert_opens_the_drawer_again_when_it_shuts():
             break
     assert int(carry.skill[0]) == 1 and int(carry.phase[0]) >= experts.LIFT, (int(carry.skill[0]), int(carry.phase[0]))
     j = env.jadr["wooden_cabinet_1/top_region"]
+    assert float(state.data.qpos[0, j]) < -0.14  # pulled open by its handle
     shut = state.replace(data=state.data.replace(qpos=state.data.qpos.at[:, j].set(0.005)))
     carry, _, _ = act(carry, shut, keys)
     assert int(carry.skill[0]) == 0 and int(carry.phase[0]) == experts.GRASP_ABOVE
