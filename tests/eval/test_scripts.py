@@ -192,8 +192,8 @@ def test_demos_smoke_writes_a_loadable_dataset(tmp_path, capsys):
     demos.main(["--smoke", "--out", str(out)])  # again: nothing missing, nothing added
     assert len(dataset.Dataset(out)) == 2
     with pytest.raises(SystemExit):
-        demos.main(["--suite", "libero_10", "--tasks", "STUDY_SCENE1", "--out", str(out)])  # the book: not modelled
-    assert "no covered task 'STUDY_SCENE1'" in capsys.readouterr().err
+        demos.main(["--suite", "libero_10", "--tasks", "STUDY_SCENE1_read_the_book", "--out", str(out)])  # no such task
+    assert "no covered task 'STUDY_SCENE1_read_the_book'" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         demos.main(["--resolution", "4096", "--out", str(out)])
     # the same episodes drawn again at 32 px from their positions: frames as a direct render, the rest kept
