@@ -168,44 +168,45 @@ class Expert(Policy):
                     place=self._place_fn(pred, slot), goal=index, align=None if round_ else self._align_fn(pred),
                     rim=self._rim_fn(pred), entry=entry)
 
+    def _target_part(self, pred) -> tuple[str, str] | None:
+        """(owner, part) of the part an On / In predicate puts its object into or onto (a basket's inside, a
+        drawer, a caddy's compartment), or None for an object, a fixture or a table region."""
+        kind, owner, part = self.env.task.resolve(pred[2])
+        if part is None or (kind == "region" and self.env.task.regions[part].ranges):
+            return None
+        return owner, part
+
     def _entry_fn(self, pred):
         """data -> the x-y in front of the way into a part entered from its side (`scenes.Part.entry`), as far
         out as the part's half depth and the object's half width and a margin; None for a part entered from above."""
-        scene, (_, obj, where) = self.env.scene, pred
-        kind, owner, part = self.env.task.resolve(where)
-        if part is None or (kind == "region" and self.env.task.regions[part].ranges):
+        scene, obj, target = self.env.scene, pred[1], self._target_part(pred)
+        if target is None or scene.part(*target).entry is None:
             return None
+        owner, part = target
         box = scene.part(owner, part)
-        if box.entry is None:
-            return None
         ex, ey = box.entry
         depth = abs(ex) * box.half[0] + abs(ey) * box.half[1]
         reach = jnp.array([box.centre[0] + ex * (depth + max(scene.half(obj)[:2]) + ENTRY_MARGIN),
                            box.centre[1] + ey * (depth + max(scene.half(obj)[:2]) + ENTRY_MARGIN)])
         body = self.env.body[scene.part_body(owner, part)]
-
-        def front(data):
-            yaw = yaw_of(data.xquat[body])
-            c, s = jnp.cos(yaw), jnp.sin(yaw)
-            return data.xpos[body, :2] + jnp.array([c * reach[0] - s * reach[1], s * reach[0] + c * reach[1]])
-        return front
+        return lambda data: _in_world(data, body, reach)
 
     def _rim_fn(self, pred):
         """data -> the world height of the top of the fixture that holds the target part, or None for any other
         target."""
-        kind, owner, part = self.env.task.resolve(pred[2])
-        if part is None or owner not in self.env.task.fixtures or (kind == "region" and self.env.task.regions[part].ranges):
+        target = self._target_part(pred)
+        if target is None or target[0] not in self.env.task.fixtures:
             return None
-        body, height = self.env.body[owner], self.env.scene.height(owner)
+        body, height = self.env.body[target[0]], self.env.scene.height(target[0])
         return lambda data: data.xpos[body, 2] + height
 
     def _align_fn(self, pred):
         """data -> the yaw the object needs to go into a part narrower than it (a caddy's slot: its longer side
         along the part's), or None where it fits as it is held."""
-        scene, (_, obj, where) = self.env.scene, pred
-        kind, owner, part = self.env.task.resolve(where)
-        if part is None or (kind == "region" and self.env.task.regions[part].ranges):
+        scene, obj, target = self.env.scene, pred[1], self._target_part(pred)
+        if target is None:
             return None
+        owner, part = target
         box, (hx, hy, _) = scene.part(owner, part), scene.half(obj)
         if max(hx, hy) <= min(box.half[:2]):
             return None
@@ -234,12 +235,7 @@ class Expert(Policy):
         body = env.body[env.scene.part_body(owner, part)]  # a drawer's inside moves with the drawer
         centre = (p.centre[0] + slot, p.centre[1]) if p.half[0] > p.half[1] else (p.centre[0], p.centre[1] + slot)
 
-        def place(data):
-            yaw = yaw_of(data.xquat[body])
-            c, s = jnp.cos(yaw), jnp.sin(yaw)
-            xy = data.xpos[body, :2] + jnp.array([c * centre[0] - s * centre[1], s * centre[0] + c * centre[1]])
-            return xy, data.xpos[body, 2] + p.centre[2] - p.half[2]
-        return place
+        return lambda data: (_in_world(data, body, centre), data.xpos[body, 2] + p.centre[2] - p.half[2])
 
     def init(self, state: EnvState, keys: jax.Array) -> ExpertCarry:
         return jax.vmap(self._init_one)(keys)
@@ -513,6 +509,13 @@ def run_episodes(env: Env, seeds: list[int], batch: int, noise: float = 0.1) -> 
         reset_keys, run_keys = episode_keys(env.task.name, chunk)
         final, traj = env.rollout(expert, env.reset(reset_keys), run_keys)
         yield chunk, jax.device_get(final), jax.device_get(traj)
+
+
+def _in_world(data, body: int, xy) -> jax.Array:
+    """World x-y [2] of a point given in a body's frame (its yaw alone: the bodies stand upright)."""
+    yaw = yaw_of(data.xquat[body])
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+    return data.xpos[body, :2] + jnp.array([c * xy[0] - s * xy[1], s * xy[0] + c * xy[1]])
 
 
 def _wrap(angle):
