@@ -11,23 +11,23 @@ import pytest
 from stmerge_eval.sim import experts, scenes
 from stmerge_eval.sim.env import ROT_SCALE, Env
 
-CASES = [("libero_spatial", "pick_up_the_black_bowl_on_the_cookie_box_and_place_it_on_the_plate"),
-         ("libero_object", "pick_up_the_bbq_sauce_and_place_it_in_the_basket"),
-         ("libero_goal", "push_the_plate_to_the_front_of_the_stove"),
-         ("libero_goal", "turn_on_the_stove"),  # a hinge: the hand turns with the knob
-         ("libero_10", "LIVING_ROOM_SCENE1_put_both_the_alphabet_soup_and_the_cream_cheese_box_in_the_basket"),
+# (suite, task, control steps: the longest of the three episodes here plus a margin)
+CASES = [("libero_spatial", "pick_up_the_black_bowl_on_the_cookie_box_and_place_it_on_the_plate", 160),
+         ("libero_object", "pick_up_the_bbq_sauce_and_place_it_in_the_basket", 160),
+         ("libero_goal", "push_the_plate_to_the_front_of_the_stove", 160),
+         ("libero_goal", "turn_on_the_stove", 160),  # a hinge: the hand turns with the knob
+         ("libero_10", "LIVING_ROOM_SCENE1_put_both_the_alphabet_soup_and_the_cream_cheese_box_in_the_basket", 180),
          # into a drawer that starts open, then pushed shut (the opening step is not undone by the closing one)
-         ("libero_10", "KITCHEN_SCENE4_put_the_black_bowl_in_the_bottom_drawer_of_the_cabinet_and_close_it"),
-         ("libero_10", "STUDY_SCENE1_pick_up_the_book_and_place_it_in_the_back_compartment_of_the_caddy"),  # turned to fit
+         ("libero_10", "KITCHEN_SCENE4_put_the_black_bowl_in_the_bottom_drawer_of_the_cabinet_and_close_it", 180),
+         ("libero_10", "STUDY_SCENE1_pick_up_the_book_and_place_it_in_the_back_compartment_of_the_caddy", 120),
          # in from the front under the roof, then the door swung shut by its handle
-         ("libero_10", "KITCHEN_SCENE6_put_the_yellow_and_white_mug_in_the_microwave_and_close_it")]
+         ("libero_10", "KITCHEN_SCENE6_put_the_yellow_and_white_mug_in_the_microwave_and_close_it", 220)]
 
 
-@pytest.mark.parametrize("suite,name", CASES)
-def test_expert_solves_its_task(suite, name):
+@pytest.mark.parametrize("suite,name,steps", CASES)
+def test_expert_solves_its_task(suite, name, steps):
     env = Env(scenes.get_task(suite, name))
     keys = jax.random.split(jax.random.key(7), 3)
-    steps = 220 if suite == "libero_10" else 160  # two steps in turn take longer
     final, traj = env.rollout(experts.Expert(env), env.reset_seed(5, 3), keys, steps=steps)
     assert np.asarray(final.success).all(), np.asarray(final.t)
     assert np.isfinite(np.asarray(traj["qpos"])).all() and not np.asarray(final.invalid_actions).any()
