@@ -32,7 +32,7 @@ from stmerge_eval.sim import experts, scenes
 from stmerge_eval.sim.env import Env
 
 
-def main(argv=None) -> dict:
+def main(argv=None) -> None:
     p = argparse.ArgumentParser(prog="stmerge-bench-experts", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--episodes", type=positive_int, default=50, help="episodes per task")
     p.add_argument("--first-seed", type=nonnegative_int, default=0,
@@ -78,7 +78,6 @@ def main(argv=None) -> dict:
     result = {"rows": rows, "summary": summary, "machine": machine_info(), "args": vars(args)}
     write_results(pathlib.Path(args.out), "expert_success_smoke" if args.smoke else "expert_success", result, table,
                   pathlib.Path(args.readme) if args.readme else None, "expert_success")
-    return result
 
 
 if __name__ == "__main__":

@@ -64,7 +64,7 @@ def frame_rate(env: Env, resolution: int, batch: int) -> float:
         return batch * len(render.CAMERAS) / (time.perf_counter() - start)
 
 
-def main(argv=None) -> dict:
+def main(argv=None) -> None:
     p = argparse.ArgumentParser(prog="stmerge-bench-scenes", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--batches", type=positive_int, nargs="+", default=[1, 8, 64])
     p.add_argument("--resolutions", type=int, nargs="+", default=[128, 224, 512])
@@ -103,7 +103,6 @@ def main(argv=None) -> dict:
     result = {"rows": rows, "machine": machine_info(), "args": {k: v for k, v in vars(args).items()}}
     write_results(pathlib.Path(args.out), "bench_env_smoke" if args.smoke else "bench_env", result, table,
                   pathlib.Path(args.readme) if args.readme else None, "bench_env")
-    return result
 
 
 if __name__ == "__main__":

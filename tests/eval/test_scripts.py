@@ -209,8 +209,8 @@ def test_demos_smoke_writes_a_loadable_dataset(tmp_path, capsys):
 
 
 def test_expert_success_smoke(tmp_path):
-    result = expert_success.main(["--smoke", "--out", str(tmp_path)])
-    (row,) = result["rows"]
+    expert_success.main(["--smoke", "--out", str(tmp_path)])  # a console script: it returns nothing (exit 0)
+    (row,) = json.loads((tmp_path / "expert_success_smoke.json").read_text())["rows"]
     assert row["episodes"] == 2 and row["successes"] == 2 and row["ci95"][0] > 0.1
     assert "| **spatial** | all 1 tasks | **2/2 (100.0%)** |" in (tmp_path / "expert_success_smoke.md").read_text()
     assert stats.wilson(0, 10)[0] == 0.0 and stats.wilson(10, 10)[1] == 1.0
@@ -220,7 +220,7 @@ def test_expert_success_smoke(tmp_path):
 
 
 def test_bench_env_smoke(tmp_path):
-    result = bench_env.main(["--smoke", "--out", str(tmp_path)])
-    (row,) = result["rows"]
-    assert set(row["steps_per_s"]) == {2} and row["steps_per_s"][2] > 0 and row["frames_per_s"][64][2] > 0
+    bench_env.main(["--smoke", "--out", str(tmp_path)])
+    (row,) = json.loads((tmp_path / "bench_env_smoke.json").read_text())["rows"]
+    assert set(row["steps_per_s"]) == {"2"} and row["steps_per_s"]["2"] > 0 and row["frames_per_s"]["64"]["2"] > 0
     assert (tmp_path / "bench_env_smoke.md").read_text().count(f"| libero_spatial | {row['contact_pairs']} | 2 |") == 1
