@@ -4,7 +4,7 @@ Environment steps per second (one step = one 20 Hz control step = 10 physics ste
 vmapped `Env.step` with the scripted expert's actions) at each batch size, and rendered frames
 per second (one frame = one camera image, `stmerge_eval.sim.render`, EGL) at each resolution, for a
 libero_spatial and a libero_object scene and two of libero_10's: two objects moved in turn, and the
-microwave (a door on a hinge and the most contact pairs).
+microwave (a door on a hinge). Each row gives its scene's contact pairs, what MJX's cost grows with.
 
   stmerge-bench-scenes                       # batch 1, 8, 64; 128, 224, 512 px (~10 min)
   stmerge-bench-scenes --readme docs/scenes.md   # refresh the docs table
@@ -21,6 +21,7 @@ runtime.configure()  # an entry point: XLA's flag and headless OpenGL before jax
 
 import argparse
 import pathlib
+import re
 import time
 
 import jax
@@ -64,6 +65,20 @@ def frame_rate(env: Env, resolution: int, batch: int) -> float:
         return batch * len(render.CAMERAS) / (time.perf_counter() - start)
 
 
+def markdown(rows: list[dict], batches, resolutions) -> str:
+    """The results' table: a row per scene and batch size."""
+    lines = ["| scene | contact pairs | batch | env-steps/s | "
+             + " | ".join(f"frames/s at {r} px" for r in resolutions) + " |",
+             "|---" * (4 + len(resolutions)) + "|"]
+    for row in rows:
+        scene = re.match(r"[A-Z_]+_SCENE\d+", row["task"])  # libero_10's task names begin with their scene's
+        label = row["suite"] + (f" {scene.group(0)}" if scene else "")
+        for b in batches:
+            lines.append(f"| {label} | {row['contact_pairs']} | {b} | {row['steps_per_s'][b]:.0f} | "
+                         + " | ".join(f"{row['frames_per_s'][r][b]:.0f}" for r in resolutions) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(prog="stmerge-bench-scenes", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--batches", type=positive_int, nargs="+", default=[1, 8, 64])
@@ -90,16 +105,7 @@ def main(argv=None) -> None:
         for res in args.resolutions:
             row["frames_per_s"][res] = {b: frame_rate(env, res, b) for b in args.batches}
         rows.append(row)
-    lines = ["| scene | contact pairs | batch | env-steps/s | "
-             + " | ".join(f"frames/s at {r} px" for r in args.resolutions) + " |",
-             "|---" * (4 + len(args.resolutions)) + "|"]
-    for row in rows:
-        # libero_10's task names begin with their scene's (KITCHEN_SCENE6_...)
-        scene = row["suite"] + (" " + "_".join(row["task"].split("_")[:2]) if "SCENE" in row["task"] else "")
-        for b in args.batches:
-            lines.append(f"| {scene} | {row['contact_pairs']} | {b} | {row['steps_per_s'][b]:.0f} | "
-                         + " | ".join(f"{row['frames_per_s'][r][b]:.0f}" for r in args.resolutions) + " |")
-    table = "\n".join(lines) + "\n"
+    table = markdown(rows, args.batches, args.resolutions)
     result = {"rows": rows, "machine": machine_info(), "args": {k: v for k, v in vars(args).items()}}
     write_results(pathlib.Path(args.out), "bench_env_smoke" if args.smoke else "bench_env", result, table,
                   pathlib.Path(args.readme) if args.readme else None, "bench_env")
