@@ -316,14 +316,15 @@ class Expert(Policy):
         # smallest turn of the hand; a round object needs none.
         grasp_yaw = hand_yaw if move.yaw_period is None else (
             hand_yaw + _wrap_period((yaw - math.pi / 2 if hx <= hy else yaw) - hand_yaw, move.yaw_period))
+        place_xy, place_floor = move.place(data)
+        front_xy = None if move.entry is None else move.entry(data)  # where a side entry lines up
         if move.entry is not None:  # a round object put in from the side: the fingers across the way in, so that
-            way = move.entry(data) - move.place(data)[0]  # they slide out past it when they let go
+            way = front_xy - place_xy  # they slide out past it when they let go
             grasp_yaw = hand_yaw + _wrap_half(jnp.arctan2(way[1], way[0]) - hand_yaw)
         c, s = jnp.cos(yaw), jnp.sin(yaw)
         grasp_xy = obj[:2] + jnp.array([c * carry.offset[0] - s * carry.offset[1],
                                         s * carry.offset[0] + c * carry.offset[1]])
         grasp_z = obj[2] + jnp.clip(hz, PAD_BELOW + 0.003, 0.06)
-        place_xy, place_floor = move.place(data)
         resting = carry.phase <= CLOSE
         # High enough that the open pads clear the object's top and the held object clears the target.
         clear = jnp.maximum(obj[2] + 2 * hz + PAD_BELOW, place_floor + (grasp_z - obj[2]) + 0.02)
@@ -339,7 +340,6 @@ class Expert(Policy):
         else:  # under a roof: carried in low, from the front
             top = jnp.where(resting, place_floor + ENTRY_CLEARANCE + (grasp_z - obj[2]), carry.top)
             approach_z = jnp.maximum(top, obj[2] + 2 * hz + PAD_BELOW) + carry.lift
-            front_xy = move.entry(data)
         carry = carry.replace(top=top)
         held_offset = obj - grip_pos  # where the object hangs relative to the grip point
         holding = (jnp.linalg.norm(held_offset[:2]) < 0.03) & (jnp.abs(held_offset[2] + (grasp_z - obj[2])) < 0.03)
