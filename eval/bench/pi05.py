@@ -15,7 +15,8 @@ are freshly initialised: latency does not depend on their values (fidelity of th
 by the evaluation, not here). The results file is rewritten after each resolution.
 
   stmerge-bench-pi05                        # scaled stack at 224, 512, 1024 px (~15 min)
-  stmerge-bench-pi05 --stack full --warmup 0 --readme docs/models.md   # the real size (hours)
+  stmerge-bench-pi05 --stack full --drop-masked --warmup 0 --stem bench_pi05_full_libero --readme docs/models.md
+                                            # the real size, LIBERO's 2 cameras (about an hour)
   stmerge-bench-pi05 --resolutions 224 512 --keeps 0.3
   stmerge-bench-pi05 --smoke                # tiny, for CI
   stmerge-bench-pi05 --readme docs/models.md   # refresh the docs table
@@ -160,7 +161,8 @@ def _describe(config: pi05.Pi05Config) -> str:
     v, lm, ex = config.vision_size, config.lm, config.expert
     return (f"SigLIP width {v.width} x {v.depth} layers (patch {v.patch[0]}), LM width {lm.width} x {lm.depth} "
             f"(mlp {lm.mlp_dim}), action expert width {ex.width} (mlp {ex.mlp_dim}), {lm.num_heads} heads "
-            f"(MQA, head_dim {lm.head_dim}), {len(config.cameras)} cameras, prompt {config.max_token_len} tokens, "
+            f"(MQA, head_dim {lm.head_dim}), {len(config.prefix_cameras)} of {len(config.cameras)} cameras in the "
+            f"prefix, prompt {config.max_token_len} tokens, "
             f"horizon {config.action_horizon}")
 
 
@@ -201,15 +203,15 @@ def main(argv=None) -> None:
     parser.add_argument("--drop-masked", action="store_true",
                         help=f"2 cameras: {MASKED_CAMERA} masked and left out of the prefix (LIBERO's case)")
     parser.add_argument("--warmup", type=nonnegative_int, default=1, help="untimed calls after compiling, per row")
-    parser.add_argument("--stem", help="results file name (default: bench_pi05 for the cpu stack, else "
-                                       "bench_pi05_<stack>)")
+    parser.add_argument("--stem", help="results file name and the docs page's block (default: bench_pi05 for the "
+                                       "cpu stack, else bench_pi05_<stack>)")
     args = parser.parse_args(argv)
     if args.smoke:
         apply_smoke(args, "bench pi05")
     size = STACKS[args.stack].vision_size
     check_schedule_arguments(args, size.depth, size.patch[0])
-    block = "bench_pi05" if args.stack == "cpu" else f"bench_pi05_{args.stack}"  # the docs page's table
-    stem = args.stem or ("bench_pi05_smoke" if args.smoke else block)
+    block = args.stem or ("bench_pi05" if args.stack == "cpu" else f"bench_pi05_{args.stack}")  # the docs' table
+    stem = "bench_pi05_smoke" if args.smoke and not args.stem else block
 
     def save(result):
         write_results(args.out, stem, result, markdown(result), args.readme, block)

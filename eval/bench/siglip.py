@@ -16,6 +16,7 @@ baseline's tokens. The timed encoder has random weights: latency does not depend
   stmerge-bench-siglip --smoke                  # tiny, for CI
   stmerge-bench-siglip --readme docs/models.md   # refresh the docs table
   stmerge-bench-siglip --variant So400m/14 --resolutions 224 512 --readme docs/models.md --block bench_siglip_so400m
+  stmerge-bench-siglip --variant So400m/14 --layouts stacked per-layer   # openpi's scans against per-layer weights
 """
 
 from __future__ import annotations
@@ -99,31 +100,44 @@ def fidelity(agent, grid, schedules: dict, count: int) -> dict[str, float | None
             for name, schedule in schedules.items()}
 
 
-def run(variant: str, resolutions, keeps, layers, count: int, repeats: int, agent, agent_name: str) -> dict:
-    """Timing rows of `variant` (random weights) with fidelity scored through `agent`'s SigLIP."""
+LAYOUTS = ("stacked", "per-layer")  # layers stacked and run as scans (openpi's tree), or each with its own parameters
+
+
+def run(variant: str, resolutions, keeps, layers, count: int, repeats: int, agent, agent_name: str,
+        layouts=("stacked",)) -> dict:
+    """Timing rows of `variant` (random weights) with fidelity scored through `agent`'s SigLIP, every method in each
+    parameter layout of `layouts` (a scan copies each layer's weights out of the stack on every call on CPU)."""
+    if not layouts or set(layouts) - set(LAYOUTS):
+        raise ValueError(f"layouts must be some of {LAYOUTS}, got {layouts}")
     rows = []
     for resolution in tqdm(resolutions, desc="bench_siglip", unit="res"):
         probe = siglip.Module(variant=variant, pool_type="none", scan=True)
         grid = probe.grid((1, count, resolution, resolution, 3))
         images = jnp.asarray(views(resolution, count))
         schedules = methods(probe.size, grid, keeps, layers)
-        params = random_params(probe, images.shape)
+        stacked = random_params(probe, images.shape)
+        trees = {"stacked": stacked, "per-layer": siglip.convert_layout(stacked, scan=False)
+                 if "per-layer" in layouts else None}
         scores = fidelity(agent, grid, schedules, count)
-        base_ms = base_flops = None
-        for name, schedule in tqdm(schedules.items(), desc=f"{resolution}px", unit="method", leave=False):
-            model = siglip.Module(variant=variant, pool_type="none", scan=True, schedule=schedule)
-            ms = time_call(jax.jit(lambda p, x, model=model: model.apply({"params": p}, x)[0]), params, images,
+        base, stacked_ms = {}, {}  # per layout its baseline (ms, FLOPs); per method its stacked row's ms
+        runs = [(layout, name, schedule) for layout in layouts for name, schedule in schedules.items()]
+        for layout, name, schedule in tqdm(runs, desc=f"{resolution}px", unit="row", leave=False):
+            model = siglip.Module(variant=variant, pool_type="none", scan=layout == "stacked", schedule=schedule)
+            ms = time_call(jax.jit(lambda p, x, model=model: model.apply({"params": p}, x)[0]), trees[layout], images,
                            repeats=repeats)
             flops = count * vit_flops(model.size, grid, schedule)["total"]
-            base_ms, base_flops = (ms, flops) if base_ms is None else (base_ms, base_flops)
+            base_ms, base_flops = base.setdefault(layout, (ms, flops))
+            if layout == "stacked":
+                stacked_ms[name] = ms
             tokens = schedule.plan(grid, model.depth)[-1][1]
             rows.append({
-                "resolution": resolution, "method": name, "tokens_per_view": tokens, "ms": ms,
+                "resolution": resolution, "method": name, "layout": layout, "tokens_per_view": tokens, "ms": ms,
+                "over_stacked": stacked_ms[name] / ms if layout != "stacked" and name in stacked_ms else None,
                 "speedup": base_ms / ms, "predicted_speedup": base_flops / flops,
                 "measured_over_predicted": (base_ms / ms) / (base_flops / flops), "gflops": flops / 1e9,
                 "cosine": scores[name], "schedule": [(s.layer, s.r, s.config.stride) for s in schedule.steps],
             })
-    return {"variant": variant, "views": count, "layers": list(layers), "repeats": repeats,
+    return {"variant": variant, "views": count, "layers": list(layers), "repeats": repeats, "layouts": list(layouts),
             "fidelity_agent": agent_name,
             "machine": machine_info(), "rows": rows}
 
@@ -131,8 +145,11 @@ def run(variant: str, resolutions, keeps, layers, count: int, repeats: int, agen
 def markdown(result: dict) -> str:
     lines = ["| px | method | tokens/view | ms per 3 views | speed-up | predicted (FLOPs) | measured/predicted "
              "| cosine to baseline |", "|---|---|---|---|---|---|---|---|"]
+    several = len(result.get("layouts", ["stacked"])) > 1
     for r in result["rows"]:
-        lines.append(f"| {r['resolution']} | {r['method']} | {r['tokens_per_view']} | {r['ms']:.0f} | "
+        method = f"{r['method']}, {r['layout']} ({r['over_stacked']:.2f}x the stacked row)" if several and r.get(
+            "over_stacked") else r["method"]
+        lines.append(f"| {r['resolution']} | {method} | {r['tokens_per_view']} | {r['ms']:.0f} | "
                      f"{r['speedup']:.2f}x | {r['predicted_speedup']:.2f}x | {r['measured_over_predicted']:.2f} | "
                      f"{'-' if r['cosine'] is None else format(r['cosine'], '.3f')} |")
     m = result["machine"]
@@ -151,6 +168,9 @@ def main(argv=None) -> None:
     parser.add_argument("--variant", default="B/14", help="ViT variant, e.g. B/14, So400m/14 (default B/14)")
     parser.add_argument("--views", type=positive_int, default=3)
     parser.add_argument("--block", default="bench_siglip", help="name of the docs page's block (default bench_siglip)")
+    parser.add_argument("--layouts", nargs="+", choices=LAYOUTS, default=["stacked"],
+                        help="parameter layouts to time, each with every method: stacked (openpi's tree, layers as "
+                             "scans; the default) and per-layer")
     parser.add_argument("--fidelity-agent", default=FIDELITY_AGENT, type=pathlib.Path,
                         help="agent directory whose trained SigLIP scores fidelity (default agents/ft128)")
     args = parser.parse_args(argv)
@@ -167,7 +187,7 @@ def main(argv=None) -> None:
         raise SystemExit(f"--layers: the fidelity agent's SigLIP ({args.fidelity_agent}) has {depth} layers, "
                          f"so merge layers must be < {depth}; got {args.layers}")
     result = run(args.variant, args.resolutions, args.keeps, args.layers, args.views, args.repeats, agent,
-                 os.path.relpath(args.fidelity_agent, ROOT))
+                 os.path.relpath(args.fidelity_agent, ROOT), tuple(dict.fromkeys(args.layouts)))
     stem = "bench_siglip_smoke" if args.smoke else args.block
     write_results(args.out, stem, result, markdown(result), args.readme, args.block)
 

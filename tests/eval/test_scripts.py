@@ -119,6 +119,18 @@ def test_bench_siglip_smoke(tmp_path):
             assert 0.0 < rows[(res, f"{method} 50%")]["cosine"] <= 1.0 + 1e-6
 
 
+def test_bench_siglip_times_both_parameter_layouts(tmp_path):
+    bench_siglip.main(["--smoke", "--resolutions", "112", "--out", str(tmp_path), "--layouts", "stacked", "per-layer"])
+    result = json.loads((tmp_path / "bench_siglip_smoke.json").read_text())
+    rows = {(r["layout"], r["method"]): r for r in result["rows"]}
+    assert len(rows) == 2 * 7 and result["layouts"] == ["stacked", "per-layer"]
+    for (layout, method), r in rows.items():
+        assert (r["over_stacked"] is None) == (layout == "stacked")
+        if layout == "per-layer":
+            assert r["over_stacked"] == pytest.approx(rows["stacked", method]["ms"] / r["ms"])
+    assert "per-layer (" in (tmp_path / "bench_siglip_smoke.md").read_text()
+
+
 def test_bench_siglip_rejects_bad_arguments(capsys):
     with pytest.raises(ValueError, match="unknown variant"):
         bench_siglip.main(["--variant", "Q/14"])
