@@ -141,6 +141,11 @@ def test_bench_siglip_rejects_bad_arguments(capsys):
         bench_siglip.main(["--smoke", "--fidelity-agent", "docs"])
     with pytest.raises(SystemExit, match="--layers: the fidelity agent's SigLIP .* has 4 layers"):
         bench_siglip.main(["--layers", "0", "5"])
+    with pytest.raises(SystemExit):
+        bench_siglip.main(["--layouts", "scan"])
+    assert "argument --layouts: invalid choice: 'scan'" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="layouts must be some of"):
+        bench_siglip.run("mu/14", [112], [], [0], 1, 1, None, "", layouts=())
 
 
 def test_bench_pi05_smoke(tmp_path):
