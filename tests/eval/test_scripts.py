@@ -120,14 +120,14 @@ def test_bench_siglip_smoke(tmp_path):
 
 
 def test_bench_siglip_times_both_parameter_layouts(tmp_path):
-    bench_siglip.main(["--smoke", "--resolutions", "112", "--out", str(tmp_path), "--layouts", "stacked", "per-layer"])
+    bench_siglip.main(["--smoke", "--out", str(tmp_path), "--layouts", "stacked", "per-layer"])  # 112, 224 px
     result = json.loads((tmp_path / "bench_siglip_smoke.json").read_text())
-    rows = {(r["layout"], r["method"]): r for r in result["rows"]}
-    assert len(rows) == 2 * 7 and result["layouts"] == ["stacked", "per-layer"]
-    for (layout, method), r in rows.items():
+    rows = {(r["resolution"], r["layout"], r["method"]): r for r in result["rows"]}
+    assert len(rows) == len(result["rows"]) == 2 * 2 * 7 and result["layouts"] == ["stacked", "per-layer"]
+    for (res, layout, method), r in rows.items():
         assert (r["over_stacked"] is None) == (layout == "stacked")
         if layout == "per-layer":
-            assert r["over_stacked"] == pytest.approx(rows["stacked", method]["ms"] / r["ms"])
+            assert r["over_stacked"] == pytest.approx(rows[res, "stacked", method]["ms"] / r["ms"])
     assert "per-layer (" in (tmp_path / "bench_siglip_smoke.md").read_text()
 
 
