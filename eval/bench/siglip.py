@@ -116,8 +116,9 @@ def run(variant: str, resolutions, keeps, layers, count: int, repeats: int, agen
         images = jnp.asarray(views(resolution, count))
         schedules = methods(probe.size, grid, keeps, layers)
         stacked = random_params(probe, images.shape)
-        trees = {"stacked": stacked, "per-layer": siglip.convert_layout(stacked, scan=False)
-                 if "per-layer" in layouts else None}
+        trees = {"stacked": stacked}
+        if "per-layer" in layouts:
+            trees["per-layer"] = siglip.convert_layout(stacked, scan=False)
         scores = fidelity(agent, grid, schedules, count)
         base, stacked_ms = {}, {}  # per layout its baseline (ms, FLOPs); per method its stacked row's ms
         runs = [(layout, name, schedule) for layout in layouts for name, schedule in schedules.items()]
@@ -153,7 +154,8 @@ def markdown(result: dict) -> str:
                      f"{r['speedup']:.2f}x | {r['predicted_speedup']:.2f}x | {r['measured_over_predicted']:.2f} | "
                      f"{'-' if r['cosine'] is None else format(r['cosine'], '.3f')} |")
     m = result["machine"]
-    lines += ["", f"{result['variant']}, {result['views']} views per batch, float32, merges in layers "
+    lines += ["", f"{result['variant']}, {result['views']} views per batch, float32, parameters "
+              f"{' and '.join(result.get('layouts', ['stacked']))}, merges in layers "
               f"{result['layers']}; median of {result['repeats']} calls after one compile call; jax {m['jax']} on "
               f"{m['backend']} ({m['cpu']}), {m['date']}. Cosine: the trained SigLIP of "
               f"`{result['fidelity_agent']}` (position embedding resampled) on tabletop images at the same patch grid, "
