@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import json
 import pathlib
 import time
 
@@ -27,10 +26,10 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from stmerge_eval.files import atomic_write
 from stmerge_eval.parallel import DataParallel
 from stmerge_eval.policy.agent import Agent
 from stmerge_eval.presets import SPLITS
+from stmerge_eval.report.files import Progress
 from stmerge_eval.report.results import Row, TaskResult, summarise
 from stmerge_eval.report.timing import time_interleaved
 from stmerge_eval.sim.bddl import Task
@@ -109,28 +108,6 @@ class Entry:
     name: str  # e.g. "baseline", "tome 10%", "+queues 10%"
     agent: Agent
     trained: str  # how its weights were trained, e.g. "no merging" or "st-merge 10%"
-
-
-class Progress:
-    """The finished (entry, task) runs of one evaluation, written to a JSON file after each: an evaluation
-    killed and started again with the same arguments runs only what is missing (a run's seeds fix its
-    episodes and noise, so the rows are those of an uninterrupted evaluation; only the latency is timed anew)."""
-
-    def __init__(self, path: pathlib.Path, key: dict):
-        self.path, self.key = path, json.loads(json.dumps(key))
-        self.done: dict[str, dict] = {}
-        if path.exists():
-            saved = json.loads(path.read_text())
-            before = saved.get("key", {})
-            if before != self.key:
-                changed = sorted(k for k in set(before) | set(self.key) if before.get(k) != self.key.get(k))
-                raise ValueError(f"{path} holds the progress of another evaluation (it differs in {changed}): "
-                                 f"remove it to start afresh, or write this one elsewhere")
-            self.done = saved["done"]
-
-    def record(self, run: str, result: dict) -> None:
-        self.done[run] = result
-        atomic_write(self.path, json.dumps({"key": self.key, "done": self.done}).encode())
 
 
 def weights_digest(params) -> str:

@@ -31,3 +31,25 @@ def write_results(out: pathlib.Path, stem: str, result: dict, table: str, readme
     if readme is not None:
         replace_block(readme, name, table)
     print(table)
+
+
+class Progress:
+    """The finished runs of one long job (an evaluation's (entry, task) runs, a benchmark's tasks), written to a JSON
+    file after each: a job killed and started again with the same arguments (`key`) runs only what is missing (a
+    run's seeds fix its episodes and noise, so the rows are those of an uninterrupted job)."""
+
+    def __init__(self, path: pathlib.Path, key: dict):
+        self.path, self.key = path, json.loads(json.dumps(key))
+        self.done: dict[str, dict] = {}
+        if path.exists():
+            saved = json.loads(path.read_text())
+            before = saved.get("key", {})
+            if before != self.key:
+                changed = sorted(k for k in set(before) | set(self.key) if before.get(k) != self.key.get(k))
+                raise ValueError(f"{path} holds the progress of another job (it differs in {changed}): "
+                                 f"remove it to start afresh, or write this one elsewhere")
+            self.done = saved["done"]
+
+    def record(self, run: str, result: dict) -> None:
+        self.done[run] = result
+        atomic_write(self.path, json.dumps({"key": self.key, "done": self.done}).encode())

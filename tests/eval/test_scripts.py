@@ -236,6 +236,26 @@ def test_expert_success_smoke(tmp_path):
         expert_success.main(["--first-seed", "-1", "--out", str(tmp_path)])
 
 
+def test_expert_success_resumes_after_its_last_finished_task(tmp_path, monkeypatch, capsys):
+    """Killed after its task (here: before writing the table), the run leaves a progress file; started again with
+    the same arguments it takes the task from it without simulating anything; with other arguments it refuses."""
+    def killed(*args, **kwargs):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(expert_success, "write_results", killed)
+    with pytest.raises(KeyboardInterrupt):
+        expert_success.main(["--smoke", "--out", str(tmp_path)])
+    progress = tmp_path / "expert_success_smoke.progress.json"
+    (done,) = json.loads(progress.read_text())["done"].values()
+    with pytest.raises(SystemExit):
+        expert_success.main(["--smoke", "--noise", "0.2", "--out", str(tmp_path)])
+    assert "progress of another job (it differs in ['noise'])" in capsys.readouterr().err
+    monkeypatch.undo()
+    monkeypatch.setattr(expert_success.experts, "run_episodes", killed)  # nothing is simulated again
+    expert_success.main(["--smoke", "--out", str(tmp_path)])
+    (row,) = json.loads((tmp_path / "expert_success_smoke.json").read_text())["rows"]
+    assert row == done and not progress.exists()
+
+
 def test_bench_env_smoke(tmp_path):
     bench_env.main(["--smoke", "--out", str(tmp_path)])
     (row,) = json.loads((tmp_path / "bench_env_smoke.json").read_text())["rows"]

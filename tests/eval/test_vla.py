@@ -333,7 +333,7 @@ def test_a_killed_evaluation_resumes_from_its_progress_file(data, tmp_path, monk
     again = closed_loop.evaluate(entries, [TASK], 2, 5, 1, max_steps=12, progress=False, resume=progress)
     untimed = [dataclasses.replace(r, latency_ms=0.0) for r in rows]  # only the latency is timed anew
     assert [dataclasses.replace(r, latency_ms=0.0) for r in again] == untimed
-    with pytest.raises(ValueError, match=r"progress of another evaluation \(it differs in \['episodes'\]\)"):
+    with pytest.raises(ValueError, match=r"progress of another job \(it differs in \['episodes'\]\)"):
         closed_loop.evaluate(entries, [TASK], 1, 5, 1, max_steps=12, progress=False, resume=progress)
     other = dataclasses.replace(agent, params=jax.tree.map(lambda x: x + 1, agent.params))  # other weights
     with pytest.raises(ValueError, match=r"it differs in \['entries'\]"):
