@@ -49,7 +49,7 @@ def object_categories() -> tuple[str, ...]:
     cats = set()
     for task in (t for t in scenes.covered_tasks() if t.suite in SUITES):
         scene = scenes.build_scene(task)
-        cats.update(scene.entity_category(name) for name in scene.dynamic)
+        cats.update(scene.entity_category(name) for name in scene.moved)
     return tuple(sorted(cats))
 
 
@@ -83,7 +83,7 @@ def moving_object(object_pos: dict[str, np.ndarray]) -> str | None:
 def answers(object_pos: dict[str, np.ndarray], fingers: np.ndarray, category: dict[str, str], reversed_: bool) -> list[int]:
     """The answer index of every question for one clip, from the positions of its frames in display order.
 
-    object_pos: name -> [T, 3] of each object with a free joint; fingers: [T] gripper opening (m);
+    object_pos: name -> [T, 3] of each object the task moves; fingers: [T] gripper opening (m);
     category: name -> category; reversed_: the clip is played backwards.
     """
     mover = moving_object(object_pos)
@@ -133,8 +133,8 @@ def make_split(demos: Dataset, episodes: list[int], resolution: int, frames: int
                 scene = scenes.build_scene(scenes.get_task(task["suite"], task["name"]))
                 renderer = render.Renderer(scene.mj_model, resolution, cameras=("agentview",))
                 m = scene.mj_model
-                qadr = {n: int(m.jnt_qposadr[m.joint(f"{n}/free").id]) for n in scene.dynamic}
-                renderers[entry["task"]] = (renderer, qadr, {n: scene.entity_category(n) for n in scene.dynamic})
+                qadr = {n: int(m.jnt_qposadr[m.joint(f"{n}/free").id]) for n in scene.moved}
+                renderers[entry["task"]] = (renderer, qadr, {n: scene.entity_category(n) for n in scene.moved})
             renderer, qadr, category = renderers[entry["task"]]
             episode = demos.episode(episodes[e])
             idx = start + step * np.arange(frames)
@@ -179,7 +179,7 @@ def clip_segments(demos: Dataset, split: dict[str, np.ndarray], clips: list[int]
                 task = tasks[entry["task"]]
                 scene = scenes.build_scene(scenes.get_task(task["suite"], task["name"]))
                 m = scene.mj_model
-                qadr = {n: int(m.jnt_qposadr[m.joint(f"{n}/free").id]) for n in scene.dynamic}
+                qadr = {n: int(m.jnt_qposadr[m.joint(f"{n}/free").id]) for n in scene.moved}
                 robot = np.flatnonzero(m.body_rootid == m.body("gripper").id)
                 scenes_of[entry["task"]] = (render.Renderer(m, resolution, cameras=("agentview",)), m, qadr, robot)
             renderer, m, qadr, robot = scenes_of[entry["task"]]

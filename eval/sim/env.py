@@ -24,6 +24,7 @@ import io
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 from flax import struct
 
@@ -42,6 +43,8 @@ STATE_DIM = 8  # openpi's LIBERO state: eef position, eef axis-angle, the two fi
 MAX_STEPS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520}  # LIBERO's, 20 Hz
 GANTRY = 6  # x, y, z, yaw, pitch, roll: the first joints and actuators
 GRIP_RATE = 0.25  # change of the fingers' command per step, in [-1, 1] units (robosuite's Panda gripper)
+PLACEMENT_TRIES = 16  # draws per body at reset, the first that overlaps nothing taken
+PLACEMENT_GAP = 0.01  # the least gap between the footprints of bodies placed on the table, m
 
 
 @struct.dataclass
@@ -55,6 +58,9 @@ class EnvState:
     done: jax.Array  # [B] success reached or step limit
     success: jax.Array  # [B] every goal predicate held at once at some step
     invalid_actions: jax.Array  # [B] actions not applied (non-finite or outside [-1, 1])
+    crowded_steps: jax.Array  # [B] control steps ending with more box pairs near (bounding spheres overlapping)
+    # than MJX's broad phase keeps (`scenes.BROAD_PHASE_PAIRS`): a contact may have been left out there
+    most_near: jax.Array  # [B] the most box pairs near at once at the end of a control step (to size the broad phase)
 
 
 def quat_to_axis_angle(q: jax.Array) -> jax.Array:
@@ -63,6 +69,24 @@ def quat_to_axis_angle(q: jax.Array) -> jax.Array:
     sin = jnp.linalg.norm(q[..., 1:], axis=-1, keepdims=True)
     angle = 2 * jnp.arctan2(sin, q[..., :1])
     return q[..., 1:] * jnp.where(sin > 1e-8, angle / jnp.maximum(sin, 1e-8), 2.0)
+
+
+def _overlap(centre, yaw, half, other_centre, other_yaw, other_half) -> jax.Array:
+    """How deep rectangles overlap in x-y (separating axes): centre [..., 2], yaw [...], half extents [2] against
+    one other rectangle; <= 0 where they do not."""
+    def axes(angle):  # the rectangle's own x and y directions [..., 2, 2]
+        c, s = jnp.cos(angle), jnp.sin(angle)
+        return jnp.stack([jnp.stack([c, s], -1), jnp.stack([-s, c], -1)], -2)
+
+    mine, theirs = axes(yaw), jnp.broadcast_to(axes(other_yaw), axes(yaw).shape)
+    gap = other_centre - centre
+    depth = jnp.inf
+    for k in range(2):
+        for axis in (mine[..., k, :], theirs[..., k, :]):
+            reach = (jnp.abs(jnp.einsum("...ij,...j->...i", mine, axis)) @ half
+                     + jnp.abs(jnp.einsum("...ij,...j->...i", theirs, axis)) @ other_half)
+            depth = jnp.minimum(depth, reach - jnp.abs(jnp.sum(gap * axis, -1)))
+    return depth
 
 
 def check_actions(actions, num_envs: int) -> np.ndarray:
@@ -106,6 +130,9 @@ class Env:
         self._limits = (jnp.asarray(lo), jnp.asarray(hi))
         self._home = np.asarray(m.key("home").qpos)
         self.goal = predicates.Goal(self.scene, self.body)
+        box = mujoco.mjtGeom.mjGEOM_BOX
+        self._box_pairs = np.array([(a, b) for a, b in zip(m.pair_geom1, m.pair_geom2)
+                                    if m.geom_type[a] == box and m.geom_type[b] == box], np.int32).reshape(-1, 2)
 
     # Equal for the same task, so jitted functions that take an Env as a static argument compile once.
     def __eq__(self, other):
@@ -117,15 +144,27 @@ class Env:
     # -- reset ---------------------------------------------------------------------------------
     def sample_poses(self, key: jax.Array) -> dict[str, tuple[jax.Array, jax.Array]]:
         """(position of the bottom centre [3], yaw) of every placed body of one scene, sampled inside
-        its BDDL region (or on its support) in placement order."""
+        its BDDL region (or on its support) in placement order. Nothing starts inside anything: of
+        `PLACEMENT_TRIES` draws in its region, a body takes the first whose footprint keeps `PLACEMENT_GAP`
+        from those placed on the table before it (as LIBERO's samplers reject colliding placements), or
+        the least overlapping one where none does (the region too small for it)."""
         poses, z0 = {}, self.scene.surface_z
+        placed = []  # (centre [2], yaw, footprint half extents [2]) on the table
         for placement, k in zip(self.scene.placements, jax.random.split(key, len(self.scene.placements))):
             kxy, kyaw = jax.random.split(k)
             if placement.kind == "region":
                 x0, y0, x1, y1 = placement.box
-                xy = jax.random.uniform(kxy, (2,), minval=jnp.array([x0, y0]), maxval=jnp.array([x1, y1]))
+                xy = jax.random.uniform(kxy, (PLACEMENT_TRIES, 2), minval=jnp.array([x0, y0]),
+                                        maxval=jnp.array([x1, y1]))
+                yaw = jax.random.uniform(kyaw, (PLACEMENT_TRIES,), minval=placement.yaw[0], maxval=placement.yaw[1])
+                half = jnp.asarray(self.scene.footprint(placement.entity)) + PLACEMENT_GAP / 2
+                depth = jnp.zeros(PLACEMENT_TRIES)
+                for centre, other_yaw, other_half in placed:
+                    depth = jnp.maximum(depth, _overlap(xy, yaw, half, centre, other_yaw, other_half))
+                best = jnp.argmin(depth)  # the first draw that overlaps nothing, if any
+                xy, yaw = xy[best], yaw[best]
+                placed.append((xy, yaw, half))
                 pos = jnp.array([xy[0], xy[1], z0])
-                yaw = jax.random.uniform(kyaw, (), minval=placement.yaw[0], maxval=placement.yaw[1])
             else:
                 spos, syaw = poses[placement.support]
                 if placement.kind == "on_entity":
@@ -163,8 +202,9 @@ class Env:
                                                  ctrl=jnp.asarray(self.mj_model.key("home").ctrl))
         data = mjx.forward(self.model_at(data), data)
         false = jnp.zeros((), bool)
-        return EnvState(data=data, target=qpos[:GANTRY], grip=jnp.array(-1.0, jnp.float32), t=jnp.zeros((), jnp.int32),
-                        done=false, success=false, invalid_actions=jnp.zeros((), jnp.int32))
+        zero = jnp.zeros((), jnp.int32)
+        return EnvState(data=data, target=qpos[:GANTRY], grip=jnp.array(-1.0, jnp.float32), t=zero,
+                        done=false, success=false, invalid_actions=zero, crowded_steps=zero, most_near=self.near(data))
 
     def model_at(self, data):
         """The MJX model with the carriers of moving parts at their mocap poses (the model itself without any)."""
@@ -173,6 +213,14 @@ class Env:
             return self.model
         return self.model.replace(body_pos=self.model.body_pos.at[bodies].set(data.mocap_pos[mocaps]),
                                   body_quat=self.model.body_quat.at[bodies].set(data.mocap_quat[mocaps]))
+
+    def near(self, data) -> jax.Array:
+        """How many box pairs have overlapping bounding spheres (one env): MJX's broad phase keeps the nearest
+        `scenes.BROAD_PHASE_PAIRS`, so beyond that a contact may be left out."""
+        a, b = self._box_pairs[:, 0], self._box_pairs[:, 1]
+        rbound = self.model.geom_rbound
+        gap = jnp.linalg.norm(data.geom_xpos[a] - data.geom_xpos[b], axis=-1) - rbound[a] - rbound[b]
+        return jnp.sum(gap <= 0).astype(jnp.int32)
 
     def reset(self, keys: jax.Array) -> EnvState:
         """keys: typed keys [B] (or raw uint32 [B, 2]) -> EnvState of B freshly placed scenes."""
@@ -199,11 +247,14 @@ class Env:
         data = state.data.replace(ctrl=jnp.concatenate([target, jnp.stack([finger, finger])]))
         model = self.model_at(data)  # props stay where reset put them
         data = jax.lax.fori_loop(0, SUBSTEPS, lambda _, d: mjx.step(model, d), data)
+        near = self.near(data)
         live = ~state.done
         success = state.success | (live & self.goal.holds(data))
         t = state.t + live.astype(jnp.int32)
         return EnvState(data=data, target=target, grip=grip, t=t, done=success | (t >= self.max_steps),
-                        success=success, invalid_actions=state.invalid_actions + (~valid).astype(jnp.int32))
+                        success=success, invalid_actions=state.invalid_actions + (~valid).astype(jnp.int32),
+                        crowded_steps=state.crowded_steps + (near > scenes.BROAD_PHASE_PAIRS).astype(jnp.int32),
+                        most_near=jnp.maximum(state.most_near, near))
 
     def step(self, state: EnvState, actions: jax.Array) -> EnvState:
         """(EnvState of B, actions [B, 7]) -> EnvState after one 20 Hz control step (jitted, vmapped).

@@ -1,14 +1,20 @@
 """Scripted experts for the covered tasks: privileged state machines that emit LIBERO actions.
 
 Pick and place (every goal but pushing): approach above the object with the fingers turned across
-its narrower side (by the smallest turn that does so: none for a round object, at most an eighth of
-a turn for a square one, a quarter for an oblong one), descend, close, lift, carry the object (not
-the gripper) over the place point, lower it onto the target, release, retreat. If the object slips
-out on the way, start again.
+its narrower side (by the smallest turn that does so: at most an eighth of a turn for a square one,
+a quarter for an oblong one; for a round one, to the nearest quarter turn of the hand's home yaw),
+descend, close (half way up the object, or high enough that the palm clears a tall one's top), lift,
+carry the object (not the gripper) over the place point, lower it onto the target, release, retreat.
+Everything is solid: the open fingers go to the object, and the object to its place, over whatever
+lies near the way (`_highest_near`). If the object slips out on the way, start again.
 Pushing (an object too wide to grasp, the plate): go behind it on the line to the goal, lower the
-closed fingers, push while re-aiming at the goal every step, retreat.
+closed fingers with the palm along the line, push while re-aiming at the goal every step, retreat;
+where something stands behind it on that line (a cabinet), push it first toward the point, of rings
+around it, from which the hand can get behind it, by the shortest way there and on to the goal.
 Operating a moving part (a drawer, the stove's knob): come down over its handle with the fingers
-across it, close, pull along the slide or turn the hand with the hinge until the joint sits at the
+across it, opened only part way (`HANDLE_GRIP`: wide open, the inner one would land on the front or
+the slab behind the handle; a drawer's bar by its two ends, as across it the palm would land on the
+cabinet), close, pull along the slide or turn the hand with the hinge until the joint sits at the
 state the goal asks for, let go, rise. A drawer or a door is shut by pushing: the closed fingers come
 down just outside its handle and push it home, along the slide or about the hinge. A part under a roof
 (the microwave's cavity) is entered from its front: the object is carried in low, let go, and the
@@ -63,6 +69,14 @@ PUSH_OVER = 0.01  # how far past the shut position the push aims (the contact gi
 SIDE_BY_SIDE = 0.09  # how far apart objects put into one container are placed, m
 GRASPABLE_WIDTH = 2 * scenes.FINGER_OPEN - 0.015  # the widest side the open fingers straddle with margin
 PAD_BELOW = 0.025  # how far the finger pads reach below the grip point
+PALM_ABOVE = 0.03  # how far above the grip point the palm's underside is (it collides: tall objects are taken high)
+FINGER_REACH = 0.075  # how far from the grip point the open fingers reach across, with a margin
+OVER = 0.02  # how far over what it passes the gripper or what it carries goes
+HANDLE_GRIP = 0.5  # the fingers' command coming down on a handle: 2.75 cm apart, clear of the front behind it
+PUSHER_REACH = 0.02  # how far around the point the closed fingers come down at must be free to push from there, m
+PUSH_CLEARANCE = 0.005  # how high above the surface something there may stand (nothing: a free spot), m
+DETOUR, DETOURS = (0.08, 0.12, 0.16), 16  # a push that cannot start straight goes first toward one of these rings
+TOP_MARGIN = 0.03  # how far below the gantry's highest reach the carry stays
 WAIT = round(2 / GRIP_RATE)  # control steps to let the fingers close or open: a full stroke
 
 
@@ -77,7 +91,6 @@ class Move:
     place: Callable  # data -> (x-y of the place point [2], height of the surface to put the object on)
     goal: int
     align: Callable | None = None  # data -> the yaw (modulo yaw_period) a part narrower than the object needs
-    rim: Callable | None = None  # data -> the top of the fixture whose part the object goes into (a caddy's walls)
     entry: Callable | None = None  # data -> x-y in front of the way into a part under a roof (a microwave's)
 
 
@@ -120,6 +133,14 @@ class Expert(Policy):
         m = env.mj_model
         self._handles = {f"{f}/{n}": m.geom(f"{f}/{n}/g{env.scene.articulation(f, n).grip}").id
                          for f, n in env.scene.articulated}
+        # What the gripper, or what it carries, must go over: every colliding geom of the objects and fixtures.
+        solid = sorted({int(g) for g in (*m.pair_geom1, *m.pair_geom2)} - {m.geom(n).id for n in
+                                                                          (*scenes.GRIPPER_GEOMS, "surface")})
+        self._solid = jnp.asarray(solid, jnp.int32)
+        self._owner = {name: jnp.asarray([m.geom_bodyid[g] == env.body[name] for g in solid])
+                       for name in env.scene.dynamic}
+        self._highest = float(m.jnt_range[2, 1]) - TOP_MARGIN  # the gantry's z reach
+        self._palm_half = float(m.geom("palm").size[1])  # the palm's half length, across the fingers' travel
 
     def __eq__(self, other):
         return isinstance(other, Expert) and (other.env, other.noise) == (self.env, self.noise)
@@ -166,7 +187,7 @@ class Expert(Policy):
         return Move(obj=obj, half=(hx, hy, hz), push=2 * min(hx, hy) > GRASPABLE_WIDTH,
                     yaw_period=None if round_ else math.pi / 2 if hx == hy else math.pi,
                     place=self._place_fn(pred, slot), goal=index, align=None if round_ else self._align_fn(pred),
-                    rim=self._rim_fn(pred), entry=entry)
+                    entry=entry)
 
     def _target_part(self, pred) -> tuple[str, str] | None:
         """(owner, part) of the part an On / In predicate puts its object into or onto (a basket's inside, a
@@ -190,15 +211,6 @@ class Expert(Policy):
                            box.centre[1] + ey * (depth + max(scene.half(obj)[:2]) + ENTRY_MARGIN)])
         body = self.env.body[scene.part_body(owner, part)]
         return lambda data: _in_world(data, body, reach)
-
-    def _rim_fn(self, pred):
-        """data -> the world height of the top of the fixture that holds the target part, or None for any other
-        target."""
-        target = self._target_part(pred)
-        if target is None or target[0] not in self.env.task.fixtures:
-            return None
-        body, height = self.env.body[target[0]], self.env.scene.height(target[0])
-        return lambda data: data.xpos[body, 2] + height
 
     def _align_fn(self, pred):
         """data -> the yaw the object needs to go into a part narrower than it (a caddy's slot: its longer side
@@ -289,6 +301,18 @@ class Expert(Policy):
                              timer=jnp.where(finished, 0, carry.timer)), out
 
     # -- helpers -------------------------------------------------------------------------------
+    def _highest_near(self, data, start, end, reach: float, held: str | None = None):
+        """The highest top of a colliding geom (but the `held` object's) whose x-y extent (its world-aligned bounding
+        box) comes within `reach` of the x-y segment start -> end; the surface's height where none does."""
+        ids = self._solid
+        rot = jnp.abs(data.geom_xmat[ids])  # [G, 3, 3]
+        extent = jnp.einsum("gij,gj->gi", rot, self.env.model.geom_size[ids])  # world half extents of each box
+        xy = data.geom_xpos[ids, :2]
+        near = _segment_box_distance(start - xy, end - xy, extent[:, :2]) < reach
+        if held is not None:
+            near = near & ~self._owner[held]
+        return jnp.max(jnp.where(near, data.geom_xpos[ids, 2] + extent[:, 2], self.env.scene.surface_z))
+
     def _act(self, state, goal_pos, goal_yaw, grip, speed, key, fine):
         """(executed, intended) actions that move the servo targets toward a goal: the intended one
         plus noise on position (a third of it when `fine`: near contact), both inside [-1, 1]."""
@@ -313,8 +337,11 @@ class Expert(Policy):
         yaw = yaw_of(data.xquat[env.body[move.obj]])
         hand_yaw = state.target[3]
         # Close across the narrower side (the gripper's finger axis, its y, along that side's normal), by the
-        # smallest turn of the hand; a round object needs none.
-        grasp_yaw = hand_yaw if move.yaw_period is None else (
+        # smallest turn of the hand. A round object (which collides as its upright box, turned by up to
+        # OBJECT_YAW_JITTER, invisibly) is taken with the hand square to the table, its yaw a multiple of a quarter
+        # turn: held turned by an eighth of a turn or more (after turning the stove's knob), the fingers met the
+        # box's edges and a moka pot slipped out.
+        grasp_yaw = hand_yaw + _wrap_period(-hand_yaw, math.pi / 2) if move.yaw_period is None else (
             hand_yaw + _wrap_period((yaw - math.pi / 2 if hx <= hy else yaw) - hand_yaw, move.yaw_period))
         place_xy, place_floor = move.place(data)
         front_xy = None if move.entry is None else move.entry(data)  # where a side entry lines up
@@ -324,29 +351,34 @@ class Expert(Policy):
         c, s = jnp.cos(yaw), jnp.sin(yaw)
         grasp_xy = obj[:2] + jnp.array([c * carry.offset[0] - s * carry.offset[1],
                                         s * carry.offset[0] + c * carry.offset[1]])
-        grasp_z = obj[2] + jnp.clip(hz, PAD_BELOW + 0.003, 0.06)
+        # Half way up, or high enough that the palm clears the top of a tall object.
+        hold = max(min(max(hz, PAD_BELOW + 0.003), 0.06), 2 * hz - PALM_ABOVE + 0.005)
+        grasp_z = obj[2] + hold
         resting = carry.phase <= CLOSE
-        # High enough that the open pads clear the object's top and the held object clears the target.
-        clear = jnp.maximum(obj[2] + 2 * hz + PAD_BELOW, place_floor + (grasp_z - obj[2]) + 0.02)
-        if move.rim is not None and move.entry is None:  # and the fixture around the target (walls, a cabinet)
-            clear = jnp.maximum(clear, move.rim(data) + (grasp_z - obj[2]) + 0.02)
-        for other in env.scene.dynamic:  # the held object clears the others it could hit (they collide)
-            if other != move.obj:
-                other_top = data.xpos[env.body[other], 2] + 2 * env.scene.half(other)[2]
-                clear = jnp.maximum(clear, other_top + (grasp_z - obj[2]) + 0.02)
+        carry_xy = place_xy if move.entry is None else front_xy  # where CARRY takes the object
+        # High enough that the open pads clear the object's top and the held object clears the target and
+        # whatever it passes on its way there.
+        clear = jnp.maximum(obj[2] + 2 * hz + PAD_BELOW, place_floor + hold + OVER)
+        reach = math.hypot(hx, hy) + 0.01
         if move.entry is None:
-            top = jnp.where(resting, clear + carry.lift, carry.top)
+            clear = jnp.maximum(clear, self._highest_near(data, obj[:2], carry_xy, reach, move.obj) + hold + OVER)
+            top = jnp.where(resting, jnp.minimum(clear + carry.lift, self._highest), carry.top)
             approach_z = top
         else:  # under a roof: carried in low, from the front
-            top = jnp.where(resting, place_floor + ENTRY_CLEARANCE + (grasp_z - obj[2]), carry.top)
+            top = jnp.where(resting, place_floor + ENTRY_CLEARANCE + hold, carry.top)
             approach_z = jnp.maximum(top, obj[2] + 2 * hz + PAD_BELOW) + carry.lift
+        # The open fingers go over whatever lies on their way to the object.
+        approach_z = jnp.maximum(approach_z, self._highest_near(data, grip_pos[:2], obj[:2], FINGER_REACH)
+                                 + PAD_BELOW + OVER)
         carry = carry.replace(top=top)
         held_offset = obj - grip_pos  # where the object hangs relative to the grip point
-        holding = (jnp.linalg.norm(held_offset[:2]) < 0.03) & (jnp.abs(held_offset[2] + (grasp_z - obj[2])) < 0.03)
+        # Held: the object's point at the grasp height still at the fingers (its base swings out further than that
+        # on a tall one, a wine bottle taken near its top, tilted by a few degrees in a fast carry).
+        grasped = obj + data.xmat[env.body[move.obj]][:, 2] * hold - grip_pos
+        holding = (jnp.linalg.norm(grasped[:2]) < 0.03) & (jnp.abs(grasped[2]) < 0.03)
         xy_err = jnp.linalg.norm(grip_pos[:2] - grasp_xy)
         yaw_err = jnp.abs(grasp_yaw - hand_yaw)
         p = carry.phase
-        carry_xy = place_xy if move.entry is None else front_xy  # where CARRY takes the object
         goal = jnp.select(
             [p == APPROACH, p == DESCEND, p == CLOSE, p == LIFT, p == CARRY, p == LOWER, p == RELEASE,
              p == INSERT, p == WITHDRAW],
@@ -399,17 +431,36 @@ class Expert(Policy):
         grip_pos = data.site_xpos[env.grip_site]
         obj = data.xpos[env.body[move.obj]]
         goal_xy, floor = move.place(data)
-        to_goal = goal_xy - obj[:2]
-        dist = jnp.linalg.norm(to_goal)
-        direction = to_goal / jnp.maximum(dist, 1e-6)
+        dist = jnp.linalg.norm(goal_xy - obj[:2])
         reach = max(move.half[:2]) + 0.02
+
+        def free(at, toward):  # nothing but the pushed object stands where the hand would go down to push from
+            way = toward - at  # `at` toward `toward`: under the fingers or under the palm, which lies along the way
+            way = way / jnp.maximum(jnp.linalg.norm(way), 1e-6)
+            xy, along = at - way * (reach + 0.02), way * self._palm_half
+            return self._highest_near(data, xy - along, xy + along, PUSHER_REACH, move.obj) < floor + PUSH_CLEARANCE
+
+        # Straight at the goal where the hand can get behind the object; else toward the detour point (of rings
+        # around it) from which it can, by the shortest way there and on (a cabinet right behind the plate): the
+        # ring moves with the object, so it is pushed that way until the straight push is free.
+        angles = jnp.arange(DETOURS) * (2 * math.pi / DETOURS)
+        ring = jnp.stack([jnp.cos(angles), jnp.sin(angles)], -1)
+        detours = obj[:2] + (jnp.asarray(DETOUR)[:, None, None] * ring).reshape(-1, 2)
+        usable = jax.vmap(lambda w: free(obj[:2], w) & free(w, goal_xy))(detours)
+        cost = (jnp.linalg.norm(detours - obj[:2], axis=-1) + jnp.linalg.norm(goal_xy - detours, axis=-1)
+                + jnp.where(usable, 0.0, jnp.inf))
+        straight = free(obj[:2], goal_xy) | ~jnp.any(usable)
+        aim = jnp.where(straight, goal_xy, detours[jnp.argmin(cost)])
+        direction = (aim - obj[:2]) / jnp.maximum(jnp.linalg.norm(aim - obj[:2]), 1e-6)
         behind = obj[:2] - direction * (reach + 0.02)
         push_z = floor + PAD_BELOW + 0.004
-        pusher_yaw = _wrap_half(jnp.arctan2(direction[1], direction[0]))  # pads side by side across the push
+        pusher_yaw = _wrap_half(jnp.arctan2(direction[1], direction[0]) - math.pi / 2)  # the palm along the push
         p = carry.phase
+        above = jnp.maximum(push_z + carry.lift, self._highest_near(data, grip_pos[:2], behind, FINGER_REACH)
+                            + PAD_BELOW + OVER)  # over whatever lies on the way there
         goal = jnp.select(
             [p == PUSH_ABOVE, p == PUSH_DOWN, p == PUSH],
-            [jnp.concatenate([behind, (push_z + carry.lift)[None]]), jnp.concatenate([behind, push_z[None]]),
+            [jnp.concatenate([behind, above[None]]), jnp.concatenate([behind, push_z[None]]),
              jnp.concatenate([obj[:2] - direction * reach + direction * 0.03, push_z[None]])],
             jnp.concatenate([grip_pos[:2], (push_z + 0.15)[None]]))
         executed_and_intended = self._act(state, goal, pusher_yaw, 1.0, jnp.where(p == PUSH, 0.3, carry.speed),
@@ -417,7 +468,7 @@ class Expert(Policy):
         xy_err = jnp.linalg.norm(grip_pos[:2] - behind)
         advance = jnp.select(
             [p == PUSH_ABOVE, p == PUSH_DOWN, p == PUSH],
-            [(xy_err < 0.01) & (jnp.abs(grip_pos[2] - push_z - carry.lift) < 0.03),
+            [(xy_err < 0.01) & (jnp.abs(grip_pos[2] - above) < 0.03),
              jnp.abs(grip_pos[2] - push_z) < 0.006, dist < 0.012], False)
         carry = self._next(carry, advance)
         # Lost contact (the object turned away from the pads): go behind it again.
@@ -435,8 +486,12 @@ class Expert(Policy):
         handle = data.geom_xpos[self._handles[name]]
         grip_pos = data.site_xpos[env.grip_site]
         hand_yaw = state.target[3]
-        # The fingers close across the handle's narrow side (its x): the hand's y along the moving body's x.
-        grasp_yaw = hand_yaw + _wrap_period(yaw_of(data.xquat[env.body[name]]) - math.pi / 2 - hand_yaw, math.pi)
+        # A knob's or a door's handle is taken across its narrow side (its x: the hand's y along the moving body's
+        # x); a drawer's bar by its two ends (the hand's y along the bar), as across it the palm, as wide as the
+        # open fingers, would come down on the cabinet above the drawer.
+        across = art.kind != "slide"
+        grasp_yaw = hand_yaw + _wrap_period(yaw_of(data.xquat[env.body[name]]) - (math.pi / 2 if across else 0.0)
+                                            - hand_yaw, math.pi)
         grasp_z = handle[2] + 0.004  # the pads' bottoms clear what the handle stands on
         above = grasp_z + 0.06 + carry.lift / 2
         joint = env.mj_model.joint(name).id
@@ -455,6 +510,8 @@ class Expert(Policy):
             arm = handle[:2] - pivot[:2]
             way = axis[2] * jnp.array([-arm[1], arm[0]]) / jnp.maximum(jnp.linalg.norm(arm), 1e-6)
         start_xy = handle[:2] - sign * way * PUSH_GAP if push else handle[:2]
+        # Over whatever lies on the way there (the fixture itself: a cabinet's top above its middle drawer).
+        above = jnp.maximum(above, self._highest_near(data, grip_pos[:2], start_xy, FINGER_REACH) + PAD_BELOW + OVER)
         p = carry.phase
         if art.kind == "slide":  # the handle moves with the joint along its world axis
             move_pos, move_yaw = grip_pos + axis * (q_goal - q + (sign * PUSH_OVER if push else 0.0)), hand_yaw
@@ -475,7 +532,11 @@ class Expert(Policy):
             jnp.concatenate([grip_pos[:2], (above + 0.05)[None]]))
         goal_yaw = jnp.where(p <= GRASP_DOWN, grasp_yaw, jnp.where(p == OPERATE, move_yaw, hand_yaw))
         closed = push | (p == GRASP_CLOSE) | (p == OPERATE)
-        executed_and_intended = self._act(state, goal_pos, goal_yaw, jnp.where(closed, 1.0, -1.0),
+        # Across a handle the fingers open only part way (wide open, the inner one would come down on the front or
+        # the slab behind the handle, or push the part when letting go): the command held at HANDLE_GRIP. A drawer's
+        # bar, taken by its ends, needs them wide open.
+        ajar = jnp.sign(HANDLE_GRIP - state.grip) if across else -1.0
+        executed_and_intended = self._act(state, goal_pos, goal_yaw, jnp.where(closed, 1.0, ajar),
                                           jnp.where(p == OPERATE, 0.3, carry.speed), key, fine=p != GRASP_ABOVE)
         xy_err = jnp.linalg.norm(grip_pos[:2] - start_xy)
         reached = art.holds(goal, q) & (jnp.abs(q - q_goal) < 0.02)
@@ -516,6 +577,28 @@ def _in_world(data, body: int, xy) -> jax.Array:
     yaw = yaw_of(data.xquat[body])
     c, s = jnp.cos(yaw), jnp.sin(yaw)
     return data.xpos[body, :2] + jnp.array([c * xy[0] - s * xy[1], s * xy[0] + c * xy[1]])
+
+
+def _segment_box_distance(p0, p1, half) -> jax.Array:
+    """Distance [G] in x-y from the segments p0 -> p1 [G, 2] to the boxes centred at the origin with half extents
+    `half` [G, 2] (0 where a segment crosses its box): the least of the ends' distances to the box and the box's
+    corners' distances to the segment, unless the segment enters the box (slab clipping)."""
+    def to_box(p):
+        return jnp.linalg.norm(jnp.maximum(jnp.abs(p) - half, 0.0), axis=-1)
+
+    seg = p1 - p0
+    corners = half[:, None, :] * jnp.array([[1, 1], [1, -1], [-1, 1], [-1, -1]])  # [G, 4, 2]
+    t = jnp.clip(jnp.einsum("gcd,gd->gc", corners - p0[:, None], seg) / jnp.maximum(
+        jnp.sum(seg * seg, -1, keepdims=True), 1e-12), 0.0, 1.0)
+    to_corner = jnp.linalg.norm(corners - (p0[:, None] + t[..., None] * seg[:, None]), axis=-1).min(-1)
+    safe = jnp.where(jnp.abs(seg) < 1e-12, 1e-12, seg)
+    lo, hi = (-half - p0) / safe, (half - p0) / safe
+    # A coordinate that does not change along the segment must lie inside the slab throughout.
+    flat_inside = jnp.abs(p0) <= half
+    enter = jnp.where(jnp.abs(seg) < 1e-12, jnp.where(flat_inside, -jnp.inf, jnp.inf), jnp.minimum(lo, hi)).max(-1)
+    leave = jnp.where(jnp.abs(seg) < 1e-12, jnp.where(flat_inside, jnp.inf, -jnp.inf), jnp.maximum(lo, hi)).min(-1)
+    crosses = (enter <= leave) & (leave >= 0) & (enter <= 1)
+    return jnp.where(crosses, 0.0, jnp.minimum(jnp.minimum(to_box(p0), to_box(p1)), to_corner))
 
 
 def _wrap(angle):

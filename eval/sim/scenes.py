@@ -7,16 +7,20 @@ position actuators, LIBERO's robot base drawn as a pedestal): a Panda arm needs 
 meshes and an operational-space controller, and the gantry gives the same end-effector action
 space at a fraction of the cost (see the speed table in docs/scenes.md).
 
-Which objects are simulated: the objects a task's goal moves get free joints and collide with the
-gripper's finger pads, the surface (table or floor), the geoms they start on and the goal's target.
-Every other object and every fixture is a static prop placed at reset (a mocap body): it is drawn
-and supports what starts on it or is put on it, but the gripper passes through it. Objects that
-the task never brings together do not collide with each other; contact pairs are listed explicitly
-because MJX's cost grows with every candidate pair. A fixture's moving part (a cabinet's drawer on a
-slide joint, the stove's knob or the microwave's door on a hinge: `Articulation`) is modelled in the tasks whose goal acts
-on it, or puts something into it while it starts closed; its handle collides with the finger pads
-and LIBERO's `Open` / `Close` / `Turnon` / `Turnoff` read its joint. Elsewhere the drawers are
-drawn shut on the cabinet and the stove has no knob.
+Nothing passes through anything: every object is a free body, and fixtures (cabinets, the stove, the
+rack, the caddy, the microwave's body) are static but solid (mocap bodies placed at reset). Every
+object collides with the surface, with every other object and with every fixture, moving parts
+included; the gripper's finger pads and palm collide with all of them. Two geoms stand for what is
+empty space and are left out: a cabinet is one solid box around its drawers, so what goes into a
+modelled drawer (or starts in it) does not meet that box, into which the drawer carries it; and the
+gripper's wrist above the palm collides with nothing (it reaches into the microwave). Contact pairs
+are listed explicitly, and MJX's broad phase (`BROAD_PHASE_PAIRS`) keeps only the box pairs whose
+bounding spheres are nearest at each step, so that the cost grows with what is close, not with every
+candidate pair (`Env` counts the steps where more pairs overlapped than it keeps). A fixture's moving
+part (a cabinet's drawer on a slide joint, the stove's knob or the microwave's door on a hinge:
+`Articulation`) is modelled in the tasks whose goal acts on it, or puts something into it while it
+starts closed; LIBERO's `Open` / `Close` / `Turnon` / `Turnoff` read its joint. Elsewhere the drawers
+are drawn shut on the cabinet and the stove has no knob.
 
 Frames follow LIBERO: the table's centre is the world origin in x-y, its top at z = 0.90 (the floor
 scenes of libero_object at z = 0), regions' ranges are x-y boxes in the table frame, the robot
@@ -59,6 +63,11 @@ COVERED_SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
 FINGER_OPEN = 0.055  # each finger's travel: a 0.11 m opening, closed faces touch
 TIMESTEP = 0.005  # physics step; LIBERO's 20 Hz control is 10 of them
 OBJECT_YAW_JITTER = math.pi / 8  # objects without a yaw range start turned by up to this much
+# Box pairs that MJX's broad phase hands to the narrow phase each step: those whose bounding spheres are nearest.
+# Chosen from the most pairs whose spheres overlap at once in the experts' episodes (docs/scenes.md): 60 on
+# development seeds 0-7, in a scene whose open drawer holds a bowl beside the cabinet's other boxes.
+BROAD_PHASE_PAIRS = 64
+GRIPPER_GEOMS = ("finger_l/pad", "finger_r/pad", "palm")  # what of the gripper collides
 
 
 @dataclasses.dataclass(frozen=True)
@@ -188,9 +197,10 @@ OBJECTS: dict[str, Shape] = {
     "cookies": Shape("box", (0.04, 0.07, 0.025), (0.8, 0.15, 0.12, 1), 0.1, "box 8 x 14 x 5 cm"),
     "basket": Shape("container", (0.09, 0.12, 0.04), (0.62, 0.45, 0.25, 1), 0.5,
                     "open box 18 x 24 x 8 cm", wall=0.008),
-    # As light as the other cans: at 0.4 kg it crept about 3 cm down through the fingers (soft contacts) in a
-    # second's carry and the expert dropped it in 32 of the 100 episodes of its two tasks.
-    "wine_bottle": Shape("can", (0.032, 0.032, 0.13), (0.1, 0.35, 0.15, 1), 0.2, "cylinder r 3.2 cm, 26 cm tall"),
+    # Light: at 0.4 kg it crept about 3 cm down through the fingers (soft contacts) in a second's carry and the
+    # expert dropped it in 32 of the 100 episodes of its two tasks; at 0.2 kg, taken by its top (the palm clears
+    # it), it slipped out of them in 2 of 8 development episodes of "on top of the cabinet".
+    "wine_bottle": Shape("can", (0.032, 0.032, 0.13), (0.1, 0.35, 0.15, 1), 0.1, "cylinder r 3.2 cm, 26 cm tall"),
     "cream_cheese": Shape("box", (0.02, 0.03, 0.018), (0.75, 0.85, 0.95, 1), 0.08, "box 4 x 6 x 3.6 cm"),
     "tomato_sauce": Shape("can", (0.03, 0.03, 0.06), (0.85, 0.1, 0.05, 1), 0.2, "cylinder r 3 cm, 12 cm tall"),
     "milk": Shape("box", (0.03, 0.03, 0.075), (0.95, 0.95, 0.98, 1), 0.2, "carton 6 x 6 x 15 cm"),
@@ -263,9 +273,11 @@ FIXTURES: dict[str, FixtureShape] = {
             approximates="door: a panel 26 x 18.5 cm on a vertical hinge with a bar handle (LIBERO: Open at q < -1.3, "
                          "Close at q > -0.005)")}),
     "wine_rack": FixtureShape(
-        boxes=(((0.0, 0.0, 0.06), (0.07, 0.1, 0.06)),), rgba=(0.4, 0.26, 0.14, 1),
-        parts={"top_region": Part((0.0, 0.0, 0.15), (0.05, 0.08, 0.03))},
-        approximates="block 14 x 20 x 12 cm; the bottle stands on its top"),
+        # Lower than the cabinet's middle drawer: libero_goal's layout puts the rack 29 cm in front of the
+        # cabinet, in the way of that drawer pulled open (16 cm) and of the fingers pulling it, which pass over it.
+        boxes=(((0.0, 0.0, 0.0375), (0.07, 0.1, 0.0375)),), rgba=(0.4, 0.26, 0.14, 1),
+        parts={"top_region": Part((0.0, 0.0, 0.105), (0.05, 0.08, 0.03))},
+        approximates="block 14 x 20 x 7.5 cm, below the cabinet's middle drawer; the bottle stands on its top"),
 }
 _DRAWER_TRAY = (((0.17, 0.0, 0.13), (0.08, 0.11, 0.005)), ((0.25, 0.0, 0.15), (0.005, 0.11, 0.02)),
                 ((0.17, 0.105, 0.15), (0.08, 0.005, 0.02)), ((0.17, -0.105, 0.15), (0.08, 0.005, 0.02)))
@@ -316,10 +328,15 @@ class Scene:
     surface: str  # a `SURFACES` name
     xml: str
     placements: tuple[Placement, ...]
-    dynamic: tuple[str, ...]  # objects with free joints, in qpos order after the gripper's 8 and the joints
-    props: tuple[str, ...]  # mocap bodies (static objects and fixtures), in mocap order
+    dynamic: tuple[str, ...]  # every object (free joints): the moved ones first, in qpos order after the gripper's 8
+    props: tuple[str, ...]  # the fixtures (mocap bodies), in mocap order
     open_drawer: bool
     articulated: tuple[tuple[str, str], ...] = ()  # (fixture, moving part) with a joint, in qpos order
+
+    @property
+    def moved(self) -> tuple[str, ...]:
+        """The objects the goal moves (its On / In predicates' first arguments), in its order: `dynamic`'s first."""
+        return tuple(dict.fromkeys(p[1] for p in self.task.goal if p[0] in ("On", "In")))
 
     @property
     def surface_z(self) -> float:
@@ -337,6 +354,17 @@ class Scene:
     def half(self, name: str) -> tuple[float, float, float]:
         """Half extents of an object's bounding box."""
         return OBJECTS[self.task.objects[name]].half
+
+    def footprint(self, name: str) -> tuple[float, float]:
+        """Half extents in x-y of an entity's bounding box about its origin, in its own frame (fixtures: their
+        boxes and moving parts at q = 0)."""
+        category = self.entity_category(name)
+        if category in OBJECTS:
+            return OBJECTS[category].half[:2]
+        fixture = FIXTURES[category]
+        boxes = list(fixture.boxes) + [((a.pivot[0] + c[0], a.pivot[1] + c[1], 0.0), h)
+                                       for a in fixture.moving.values() for c, h in a.boxes]
+        return (max(abs(c[0]) + h[0] for c, h in boxes), max(abs(c[1]) + h[1] for c, h in boxes))
 
     def height(self, name: str) -> float:
         """Height of an entity's top above its origin (for placing things on it)."""
@@ -447,8 +475,9 @@ def build_scene(task: bddl.Task) -> Scene:
         raise SceneError(f"{task.name}: expected the table or the floor as first fixture, got {task.fixtures}")
     surface = surfaces[0]
     placements = _placements(task, surface)
-    dynamic = tuple(dict.fromkeys(p[1] for p in task.goal if p[0] in ("On", "In")))
-    props = tuple(p.entity for p in placements if p.entity not in dynamic)
+    moved = tuple(dict.fromkeys(p[1] for p in task.goal if p[0] in ("On", "In")))
+    dynamic = moved + tuple(p.entity for p in placements if p.entity in task.objects and p.entity not in moved)
+    props = tuple(p.entity for p in placements if p.entity not in task.objects)
     articulated = _articulated(task)
     # A drawer that starts open and that no goal acts on is a static tray in front of the cabinet.
     open_drawer = any(p[0] == "Open" and p[1].endswith("_top_region") and moving_part(task, p[1]) not in articulated
@@ -465,8 +494,7 @@ def build_scene(task: bddl.Task) -> Scene:
 def _mjcf(scene: Scene) -> str:
     task, z0 = scene.task, scene.surface_z
     geoms_of: dict[str, list[str]] = {}  # entity -> names of its colliding geoms (its moving parts' included)
-    bottoms: dict[str, str] = {}  # dynamic object -> its bottom geom
-    handles: list[str] = []  # the geoms the fingers take on the moving parts
+    boxes_of: dict[str, list[str]] = {}  # fixture -> the geoms of its body's boxes (not an open drawer's tray)
 
     def body_geoms(entity: str, lines: list[str]) -> None:
         category = scene.entity_category(entity)
@@ -483,7 +511,6 @@ def _mjcf(scene: Scene) -> str:
                              f'rgba="{_fmt(rgba)}" mass="{mass:.4g}"/>')
                 if collides:
                     names.append(name)
-            bottoms[entity] = names[0]
             return
         fixture = FIXTURES[category]
         boxes = fixture.boxes + (_DRAWER_TRAY if category.endswith("_cabinet") and scene.open_drawer else ())
@@ -492,6 +519,7 @@ def _mjcf(scene: Scene) -> str:
             lines.append(f'<geom name="{name}" type="box" size="{_fmt(size)}" pos="{_fmt(pos)}" '
                          f'rgba="{_fmt(fixture.rgba)}"/>')
             names.append(name)
+        boxes_of[entity] = names[:len(fixture.boxes)]
         for pos, size, rgba in fixture.accents:
             lines.append(f'<geom type="box" size="{_fmt(size)}" pos="{_fmt(pos)}" rgba="{_fmt(rgba)}" '
                          f'contype="0" conaffinity="0" group="1"/>')
@@ -503,7 +531,6 @@ def _mjcf(scene: Scene) -> str:
                 lines.append(f'<geom type="box" size="{_fmt(size)}" pos="{_fmt(pos)}" rgba="{_fmt(art.rgba)}" '
                              f'contype="0" conaffinity="0" group="1"/>')
             lines.append(f'<body name="{entity}/{name}" pos="{_fmt(art.pivot)}">')
-            part_names = geoms_of.setdefault(f"{entity}/{name}", [])
             lines.append(f'<joint name="{entity}/{name}" type="{art.kind}" axis="{_fmt(art.axis)}" '
                          f'range="{_fmt(art.range)}" damping="{art.damping:g}" armature="0.0001"/>')
             for i, (pos, size) in enumerate(art.boxes):
@@ -511,9 +538,6 @@ def _mjcf(scene: Scene) -> str:
                 lines.append(f'<geom name="{gname}" type="box" size="{_fmt(size)}" pos="{_fmt(pos)}" '
                              f'rgba="{_fmt(art.rgba)}" mass="0.05"/>')
                 names.append(gname)
-                part_names.append(gname)
-                if i == art.grip:
-                    handles.append(gname)
             lines.append("</body>")
 
     world: list[str] = []
@@ -526,32 +550,22 @@ def _mjcf(scene: Scene) -> str:
         body_geoms(entity, world)
         world.append("</body>")
 
-    pairs = []
-    pads = ("finger_l/pad", "finger_r/pad")
-    for entity in scene.dynamic:
-        for g in geoms_of[entity]:
-            pairs.append(("surface", g))
-            pairs += [(pad, g) for pad in pads]
-    pairs += [("surface", pad) for pad in pads]
-    for i, a in enumerate(scene.dynamic):  # objects that the goal moves all may meet (two into one basket)
+    # Everything that moves meets everything: objects, the gripper's pads and palm, the surface, the fixtures and
+    # their moving parts (fixtures do not meet each other: they do not move). What goes into a modelled drawer, or
+    # starts in one, does not meet its cabinet's box, which stands for the drawers' space too.
+    drawered = {}  # object -> the cabinets whose box it does not meet
+    for pred in (*task.init, *task.goal):
+        target = moving_part(task, pred[2]) if pred[0] in ("On", "In") else None
+        if target in scene.articulated and scene.articulation(*target).kind == "slide":
+            drawered.setdefault(pred[1], set()).add(target[0])
+    object_geoms = [g for o in scene.dynamic for g in geoms_of[o]]
+    pairs = [("surface", g) for g in (*GRIPPER_GEOMS, *object_geoms)]
+    pairs += [(h, g) for h in GRIPPER_GEOMS for g in (*object_geoms, *(g for f in scene.props for g in geoms_of[f]))]
+    for i, a in enumerate(scene.dynamic):
         pairs += [(g, h) for b in scene.dynamic[i + 1:] for g in geoms_of[a] for h in geoms_of[b]]
-    pairs += [(pad, h) for h in handles for pad in pads]
-    # What a moved object rests on: its support, its goal's target: an entity, or a moving part's body alone
-    # (a drawer: the object rides in the tray into the cabinet's box, which holds the tray's place).
-    def target(where: str) -> str:
-        _, owner, part = task.resolve(where)
-        return scene.part_body(owner, part) if part else owner
-
-    touching = {(p.entity, p.support) for p in scene.placements if p.support} | {
-        (pred[1], target(pred[2])) for pred in task.goal if pred[0] in ("On", "In")}
-    for a, b in sorted(touching):
-        if a in scene.dynamic and b in geoms_of:
-            # The bottom of a moved object rests on its support or target; a container's walls hold it.
-            targets = geoms_of[b]
-            pairs += [(bottoms[a], g) for g in targets]
-            support = OBJECTS.get(scene.entity_category(b)) if b in scene.task.objects else None
-            if support is not None and support.kind == "container":
-                pairs += [(g, t) for g in geoms_of[a][1:] for t in targets]
+        for f in scene.props:
+            solid = [g for g in geoms_of[f] if not (f in drawered.get(a, ()) and g in boxes_of[f])]
+            pairs += [(g, h) for g in geoms_of[a] for h in solid]
     pair_xml = "\n".join(f'<pair geom1="{a}" geom2="{b}"/>' for a, b in dict.fromkeys(pairs))
 
     surface = SURFACES[scene.surface]
@@ -575,6 +589,7 @@ def _mjcf(scene: Scene) -> str:
   </option>
   <visual><global offwidth="1024" offheight="1024"/><quality shadowsize="0"/>
     <headlight ambient="0.45 0.45 0.45" diffuse="0.5 0.5 0.5" specular="0.05 0.05 0.05"/></visual>
+  <custom><numeric name="max_geom_pairs" data="{BROAD_PHASE_PAIRS}"/></custom>
   <default><geom contype="0" conaffinity="0" friction="1.2 0.01 0.001" solref="0.01 1"/>
     <pair friction="1.2 1.2 0.01 0.001 0.001" solref="0.01 1"/></default>
   <worldbody>
@@ -593,7 +608,7 @@ def _mjcf(scene: Scene) -> str:
       <joint name="pitch" type="hinge" axis="0 1 0" range="-0.8 0.8" damping="3" armature="0.02"/>
       <joint name="roll" type="hinge" axis="1 0 0" range="-0.8 0.8" damping="3" armature="0.02"/>
       <site name="grip" pos="0 0 0" size="0.004" rgba="1 0 0 0"/>
-      <geom type="box" size="0.02 0.07 0.012" pos="0 0 0.042" rgba="0.2 0.2 0.22 1" mass="0.3"/>
+      <geom name="palm" type="box" size="0.02 0.07 0.012" pos="0 0 0.042" rgba="0.2 0.2 0.22 1" mass="0.3"/>
       <geom type="cylinder" size="0.03 0.2" pos="0 0 0.25" rgba="0.9 0.9 0.92 1" mass="0.2"/>
       <camera name="wrist" pos="0.04 0 0.065" xyaxes="0 -1 0 1 0 0.3" fovy="75"/>
       <body name="finger_l" gravcomp="1">

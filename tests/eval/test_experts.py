@@ -14,7 +14,7 @@ from stmerge_eval.sim.env import ROT_SCALE, Env
 # (suite, task, control steps: the longest of the three episodes here plus a margin)
 CASES = [("libero_spatial", "pick_up_the_black_bowl_on_the_cookie_box_and_place_it_on_the_plate", 160),
          ("libero_object", "pick_up_the_bbq_sauce_and_place_it_in_the_basket", 160),
-         ("libero_goal", "push_the_plate_to_the_front_of_the_stove", 160),
+         ("libero_goal", "push_the_plate_to_the_front_of_the_stove", 220),  # first away from the cabinet
          ("libero_goal", "turn_on_the_stove", 160),  # a hinge: the hand turns with the knob
          ("libero_10", "LIVING_ROOM_SCENE1_put_both_the_alphabet_soup_and_the_cream_cheese_box_in_the_basket", 180),
          # into a drawer that starts open, then pushed shut (the opening step is not undone by the closing one)
@@ -72,7 +72,8 @@ def test_expert_solves_its_task(suite, name, steps):
 
 def test_expert_keeps_hold_of_the_tallest_object():
     """The wine bottle (26 cm, lifted the highest): at 0.4 kg it crept down through the fingers and the
-    expert dropped it in each of these episodes of `stmerge_eval.bench.experts`."""
+    expert dropped it in each of these episodes of `stmerge_eval.bench.experts`; taken by its top (the palm is
+    solid), its base swung 3.5 cm off the fingers in seed 0's carry, which the expert took for a drop and let go."""
     env = Env(scenes.get_task("libero_goal", "put_the_wine_bottle_on_the_rack"))
     (_, final, _), = experts.run_episodes(env, [0, 1, 3], batch=3)
     assert np.asarray(final.success).all(), np.asarray(final.t)
@@ -116,3 +117,18 @@ def test_expert_refuses_two_objects_onto_one_object():
     both = dataclasses.replace(task, goal=(("On", "porcelain_mug_1", "plate_1"), ("On", "white_yellow_mug_1", "plate_1")))
     with pytest.raises(scenes.SceneError, match="several objects onto plate_1"):
         experts.Expert(Env(both))
+
+
+def test_segment_box_distance_matches_dense_sampling():
+    """The experts' clearance test (what lies near a path): exact x-y distance from a segment to a box, against the
+    least distance over 20001 points along the segment; crossing, degenerate (a point) and axis-parallel ones too."""
+    rng = np.random.default_rng(0)
+    p0, p1 = rng.uniform(-0.3, 0.3, (2, 200, 2))
+    p1[:20] = p0[:20]  # points
+    p1[20:40, 0] = p0[20:40, 0]  # along y only
+    half = rng.uniform(0.01, 0.15, (200, 2))
+    got = np.asarray(experts._segment_box_distance(p0, p1, half))
+    pts = p0[:, None] + np.linspace(0, 1, 20001)[None, :, None] * (p1 - p0)[:, None]
+    want = np.linalg.norm(np.maximum(np.abs(pts) - half[:, None], 0), axis=-1).min(-1)
+    np.testing.assert_allclose(got, want, atol=1e-4)
+    assert (want == 0).sum() > 20  # some cross their box

@@ -52,7 +52,8 @@ def test_covered_tasks():
 @pytest.mark.parametrize("task", scenes.covered_tasks(), ids=lambda t: f"{t.suite}-{t.name[:40]}")
 def test_every_scene_builds_places_and_settles(task):
     """The placement sampled inside the BDDL regions, then 2 s of physics (MuJoCo's C engine on
-    the same model, to keep this fast): nothing NaN, every moved object still resting where it was put."""
+    the same model, to keep this fast): nothing NaN, every object (all are free bodies) still resting where it was
+    put, within the 2 mm it is dropped from: nothing starts inside anything."""
     env = Env(task)
     assert env.mj_model.npair > 0 and env.mj_model.ngeom > 10
     qpos, mocap_pos, mocap_quat = (np.asarray(a) for a in env.initial_positions(jax.random.key(3)))
@@ -71,7 +72,49 @@ def test_every_scene_builds_places_and_settles(task):
         mujoco.mj_step(m, d)
     assert np.isfinite(d.qpos).all()
     for name, pos in start.items():
-        assert np.linalg.norm(d.xpos[env.body[name]] - pos) < 0.01, name
+        assert np.linalg.norm(d.xpos[env.body[name]] - pos) < 0.004, name
+
+
+SOLID_CASES = [("libero_spatial", "pick_up_the_black_bowl_from_table_center_and_place_it_on_the_plate",
+                ("cookies_1", "plate_1", "wooden_cabinet_1")),
+               ("libero_10", "KITCHEN_SCENE6_put_the_yellow_and_white_mug_in_the_microwave_and_close_it",
+                ("porcelain_mug_1", "microwave_1"))]
+
+
+@pytest.mark.parametrize("suite,name,entities", SOLID_CASES)
+def test_nothing_passes_through(suite, name, entities):
+    """Every object meets everything, the gripper's pads and palm meet every object and fixture (pairs), and the
+    closed fingers driven down onto the top of an object or a fixture that the goal does not move stop on it
+    (MuJoCo's C engine on the same model): before, all but the moved objects were props the gripper passed through."""
+    env = Env(scenes.get_task(suite, name))
+    m = env.mj_model
+    pairs = {frozenset((m.geom(int(a)).name, m.geom(int(b)).name)) for a, b in zip(m.pair_geom1, m.pair_geom2)}
+    colliding = {m.geom(int(g)).name for g in (*m.pair_geom1, *m.pair_geom2)}
+
+    def geoms(entity):
+        return [n for n in colliding if n.startswith(f"{entity}/")]
+    for entity in (*env.scene.dynamic, *env.scene.props):
+        for g in geoms(entity):
+            assert all(frozenset((h, g)) in pairs for h in scenes.GRIPPER_GEOMS), g
+    for i, a in enumerate(env.scene.dynamic):
+        assert frozenset(("surface", geoms(a)[0])) in pairs
+        for b in (*env.scene.dynamic[i + 1:], *env.scene.props):
+            assert all(frozenset((g, h)) in pairs for g in geoms(a) for h in geoms(b)), (a, b)
+    qpos, mocap_pos, mocap_quat = (np.asarray(a) for a in env.initial_positions(jax.random.key(0)))
+    for entity in entities:
+        d = mujoco.MjData(m)
+        d.qpos[:], d.mocap_pos[:], d.mocap_quat[:] = qpos, mocap_pos, mocap_quat
+        mujoco.mj_forward(m, d)
+        x, y, z = d.xpos[env.body[entity]]
+        top = max(d.geom_xpos[m.geom(g).id][2] + m.geom_size[m.geom(g).id][2] for g in geoms(entity)
+                  if g.count("/") == 1)  # the entity's own boxes, not a moving part's
+        d.qpos[:3] = d.ctrl[:3] = (x, y, top + 0.1)
+        d.ctrl[3:6], d.ctrl[6:8] = 0.0, 0.0  # level, fingers closed
+        d.ctrl[2] = z - 0.05  # down through it, were it not solid
+        for _ in range(300):
+            mujoco.mj_step(m, d)
+        lowest = min(d.geom_xpos[m.geom(p).id][2] - m.geom_size[m.geom(p).id][2] for p in scenes.GRIPPER_GEOMS[:2])
+        assert lowest > top - 0.006, (entity, lowest, top)
 
 
 @pytest.fixture(scope="module")
@@ -100,7 +143,7 @@ def _settled(env, qpos, mocap_pos, mocap_quat, steps=0):
 def test_on_predicate_on_hand_placed_states(bowl_env):
     env = bowl_env
     qpos, mpos, mquat = env.initial_positions(jax.random.key(0))
-    plate = mpos[env.mocap["plate_1"]]
+    plate = qpos[env.qadr["plate_1"]:][:3]  # a free body too, resting 2 mm above the table at reset
     a = env.qadr["akita_black_bowl_1"]
     top = plate + jnp.array([0, 0, env.scene.height("plate_1") - SINK])
     cases = {"on the plate": (top, True), "2 cm off centre": (top + jnp.array([0.02, 0, 0]), True),
@@ -119,7 +162,7 @@ def test_on_predicate_on_hand_placed_states(bowl_env):
 def test_in_and_region_predicates():
     env = Env(scenes.get_task("libero_object", "pick_up_the_butter_and_place_it_in_the_basket"))
     qpos, mpos, mquat = env.initial_positions(jax.random.key(0))
-    basket = mpos[env.mocap["basket_1"]]
+    basket = qpos[env.qadr["basket_1"]:][:3]
     a = env.qadr["butter_1"]
     floor = scenes.OBJECTS["basket"].wall
     inside = _settled(env, qpos.at[a:a + 3].set(basket + jnp.array([0.02, -0.03, floor - SINK])), mpos, mquat)

@@ -28,7 +28,7 @@ def _write_demos(root, episodes=3, length=20, first_seed=0):
     scene = scenes.build_scene(TASK)
     m = scene.mj_model
     key = m.key("home")
-    adr = int(m.jnt_qposadr[m.joint(f"{scene.dynamic[0]}/free").id])
+    adr = int(m.jnt_qposadr[m.joint(f"{scene.moved[0]}/free").id])
     w = dataset.DatasetWriter(root, 32, render.CAMERAS, 20)
     for seed in range(first_seed, first_seed + episodes):
         qpos = np.repeat(key.qpos[None], length, 0)
@@ -42,7 +42,7 @@ def _write_demos(root, episodes=3, length=20, first_seed=0):
             "state": state, "labels": np.zeros((length, 7), np.float32), "actions": np.zeros((length, 7), np.float32),
             "qpos": qpos, "mocap_pos": np.repeat(key.mpos.reshape(1, -1, 3), length, 0),
             "mocap_quat": np.repeat(key.mquat.reshape(1, -1, 4), length, 0), "success": np.asarray(True)})
-    return root, scene.entity_category(scene.dynamic[0])
+    return root, scene.entity_category(scene.moved[0])
 
 
 @pytest.fixture(scope="module")
