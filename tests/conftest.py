@@ -2,13 +2,19 @@
 compiled programs dropped per module."""
 
 # isort: off
+import os
+
+# The suite's programs are small and most of its time is XLA compiling them: LLVM's optimisations off compile
+# them 2-3x faster (a run's own XLA_FLAGS may set another level). Subprocesses and notebook kernels inherit it.
+if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=0".strip()
+
 from stmerge_eval import runtime
 
 runtime.configure()  # XLA's flag for MJX and headless OpenGL, before jax starts and mujoco is imported
 # isort: on
 
 import gc
-import os
 import shutil
 import tempfile
 

@@ -67,26 +67,29 @@ def main(argv=None) -> None:
             rows.append(progress.done[f"{task.suite}/{task.name}"])
             continue
         env, began = Env(task), time.perf_counter()
-        success, lengths, crowded, most_near = [], [], 0, 0
+        success, lengths, crowded, most_near, most_contacts = [], [], 0, 0, 0
         seeds = list(range(args.first_seed, args.first_seed + args.episodes))
         for _, final, _ in experts.run_episodes(env, seeds, args.batch, args.noise):
             success += np.asarray(final.success).tolist()
             lengths += np.asarray(final.t)[np.asarray(final.success)].tolist()
             crowded += int(np.sum(final.crowded_steps))
             most_near = max(most_near, int(np.max(final.most_near)))
+            most_contacts = max(most_contacts, int(np.max(final.most_contacts)))
         rows.append({"suite": task.suite, "task": task.name, "language": task.language, "episodes": len(success),
                      "successes": int(sum(success)), "rate": float(np.mean(success)),
                      "ci95": wilson(int(sum(success)), len(success)),
                      "mean_steps": float(np.mean(lengths)) if lengths else None, "max_steps": env.max_steps,
-                     "crowded_steps": crowded, "most_near_pairs": most_near, "seconds": time.perf_counter() - began})
+                     "crowded_steps": crowded, "most_near_pairs": most_near,
+                     "most_contacts": most_contacts, "seconds": time.perf_counter() - began})
         progress.record(f"{task.suite}/{task.name}", rows[-1])
-    lines = ["| suite | task | success | 95% CI | mean steps (limit) | crowded steps | most pairs near |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| suite | task | success | 95% CI | mean steps (limit) | crowded steps | most pairs near | "
+             "most contacts |",
+             "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         steps = f"{r['mean_steps']:.0f}" if r["mean_steps"] is not None else "-"
         lines.append(f"| {r['suite'].removeprefix('libero_')} | {r['language']} | {r['successes']}/{r['episodes']} | "
                      f"{r['ci95'][0]:.2f}-{r['ci95'][1]:.2f} | {steps} ({r['max_steps']}) | {r['crowded_steps']} | "
-                     f"{r['most_near_pairs']} |")
+                     f"{r['most_near_pairs']} | {r['most_contacts']} |")
     summary = {}
     for suite in dict.fromkeys(r["suite"] for r in rows):
         got = [r for r in rows if r["suite"] == suite]
@@ -94,13 +97,15 @@ def main(argv=None) -> None:
         summary[suite] = {"successes": s, "episodes": n, "rate": s / n, "ci95": wilson(s, n)}
         lines.append(f"| **{suite.removeprefix('libero_')}** | all {len(got)} tasks | **{s}/{n} ({s / n:.1%})** | "
                      f"{wilson(s, n)[0]:.2f}-{wilson(s, n)[1]:.2f} | | {sum(r['crowded_steps'] for r in got)} | "
-                     f"{max(r['most_near_pairs'] for r in got)} |")
+                     f"{max(r['most_near_pairs'] for r in got)} | {max(r['most_contacts'] for r in got)} |")
     seconds = sum(r["seconds"] for r in rows)
     table = "\n".join(lines) + (f"\n\n{args.episodes} episodes per task (seeds {args.first_seed} to "
                                 f"{args.first_seed + args.episodes - 1}), {seconds:.0f} s on this machine."
-                                " Crowded steps: control steps, over all episodes, that ended with more "
-                                f"box pairs near than MJX's broad phase keeps ({scenes.BROAD_PHASE_PAIRS}), where a "
-                                "contact may have been left out.\n")
+                                " Crowded steps: control steps, over all episodes, where a contact may have been left "
+                                f"out: ending with more box pairs near than MJX's broad phase keeps "
+                                f"({scenes.BROAD_PHASE_PAIRS})" + ("" if scenes.CONTACT_POINTS is None else
+                                f", or with all {scenes.CONTACT_POINTS} contact slots active at a physics step") +
+                                ". Most contacts: the most active at once at any physics step.\n")
     result = {"rows": rows, "summary": summary, "machine": machine_info(), "args": vars(args)}
     write_results(pathlib.Path(args.out), stem, result, table, pathlib.Path(args.readme) if args.readme else None,
                   "expert_success")

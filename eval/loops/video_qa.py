@@ -129,9 +129,10 @@ def evaluate(model: VideoModel, clips: np.ndarray, truth: np.ndarray, keep: floa
         blocks = {k: np.asarray(v) for k, v in extras["blocks"].items()}
         if base_blocks is None:
             base_blocks, base_correct = blocks, correct
-        analysis = predict.lower(model.params, sample).compile().cost_analysis()
+        single = predict.lower(model.params, sample).compile()  # batch 1: XLA's FLOPs count and the timed call
+        analysis = single.cost_analysis()
         flops = (analysis[0] if isinstance(analysis, list) else analysis)["flops"]
-        fns[name] = lambda predict=predict: predict(model.params, sample)
+        fns[name] = lambda single=single: single(model.params, sample)
         tokens = row["schedule"].plan(extras["merge_state"].grid, model.encoder.depth)
         score = accuracy(correct)
         results.append(dict(

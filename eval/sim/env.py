@@ -58,9 +58,17 @@ class EnvState:
     done: jax.Array  # [B] success reached or step limit
     success: jax.Array  # [B] every goal predicate held at once at some step
     invalid_actions: jax.Array  # [B] actions not applied (non-finite or outside [-1, 1])
-    crowded_steps: jax.Array  # [B] control steps ending with more box pairs near (bounding spheres overlapping)
-    # than MJX's broad phase keeps (`scenes.BROAD_PHASE_PAIRS`): a contact may have been left out there
+    crowded_steps: jax.Array  # [B] control steps where a contact may have been left out: ending with more box pairs
+    # near (bounding spheres overlapping) than MJX's broad phase keeps (`scenes.BROAD_PHASE_PAIRS`), or, where the
+    # contact slots are capped (`scenes.CONTACT_POINTS`), with every slot active at some physics step
     most_near: jax.Array  # [B] the most box pairs near at once at the end of a control step (to size the broad phase)
+    most_contacts: jax.Array  # [B] the most contacts active at once at any physics step (to size the contact slots)
+
+
+def active_contacts(data) -> jax.Array:
+    """How many of MJX's contact slots hold an active contact (penetrating: what the solver acts on) (one env)."""
+    contact = getattr(data, "_impl", data).contact  # newer MJX keeps it behind _impl
+    return jnp.sum(contact.dist < 0).astype(jnp.int32)
 
 
 def quat_to_axis_angle(q: jax.Array) -> jax.Array:
@@ -204,7 +212,8 @@ class Env:
         false = jnp.zeros((), bool)
         zero = jnp.zeros((), jnp.int32)
         return EnvState(data=data, target=qpos[:GANTRY], grip=jnp.array(-1.0, jnp.float32), t=zero,
-                        done=false, success=false, invalid_actions=zero, crowded_steps=zero, most_near=self.near(data))
+                        done=false, success=false, invalid_actions=zero, crowded_steps=zero, most_near=self.near(data),
+                        most_contacts=active_contacts(data))
 
     def model_at(self, data):
         """The MJX model with the carriers of moving parts at their mocap poses (the model itself without any)."""
@@ -246,15 +255,25 @@ class Env:
         finger = scenes.FINGER_OPEN * (1 - grip) / 2
         data = state.data.replace(ctrl=jnp.concatenate([target, jnp.stack([finger, finger])]))
         model = self.model_at(data)  # props stay where reset put them
-        data = jax.lax.fori_loop(0, SUBSTEPS, lambda _, d: mjx.step(model, d), data)
+
+        def physics(_, carry):
+            d, most = carry
+            d = mjx.step(model, d)
+            return d, jnp.maximum(most, active_contacts(d))
+
+        data, contacts = jax.lax.fori_loop(0, SUBSTEPS, physics, (data, jnp.zeros((), jnp.int32)))
         near = self.near(data)
+        crowded = near > scenes.BROAD_PHASE_PAIRS
+        if scenes.CONTACT_POINTS is not None:
+            crowded |= contacts >= scenes.CONTACT_POINTS
         live = ~state.done
         success = state.success | (live & self.goal.holds(data))
         t = state.t + live.astype(jnp.int32)
         return EnvState(data=data, target=target, grip=grip, t=t, done=success | (t >= self.max_steps),
                         success=success, invalid_actions=state.invalid_actions + (~valid).astype(jnp.int32),
-                        crowded_steps=state.crowded_steps + (near > scenes.BROAD_PHASE_PAIRS).astype(jnp.int32),
-                        most_near=jnp.maximum(state.most_near, near))
+                        crowded_steps=state.crowded_steps + crowded.astype(jnp.int32),
+                        most_near=jnp.maximum(state.most_near, near),
+                        most_contacts=jnp.maximum(state.most_contacts, contacts))
 
     def step(self, state: EnvState, actions: jax.Array) -> EnvState:
         """(EnvState of B, actions [B, 7]) -> EnvState after one 20 Hz control step (jitted, vmapped).

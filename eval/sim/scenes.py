@@ -67,6 +67,10 @@ OBJECT_YAW_JITTER = math.pi / 8  # objects without a yaw range start turned by u
 # Chosen from the most pairs whose spheres overlap at once in the experts' episodes (docs/scenes.md): 60 on
 # development seeds 0-7, in a scene whose open drawer holds a bowl beside the cabinet's other boxes.
 BROAD_PHASE_PAIRS = 64
+# Contact slots the solver gets (MJX's max_contact_points: the deepest contacts of the narrow phase), None: every
+# contact the narrow phase can make. Not capped yet: `Env` records the most contacts active at once
+# (`most_contacts`, in the expert table), from which a cap is to be chosen on development seeds.
+CONTACT_POINTS: int | None = None
 GRIPPER_GEOMS = ("finger_l/pad", "finger_r/pad", "palm")  # what of the gripper collides
 
 
@@ -580,6 +584,7 @@ def _mjcf(scene: Scene) -> str:
                  + "".join(f'<geom type="box" size="0.025 0.025 {(z0 - 0.05) / 2:.4f}" '
                            f'pos="{sx * (hx - 0.05):g} {sy * (hy - 0.05):g} {(z0 - 0.05) / 2:.4f}" '
                            f'rgba="0.45 0.35 0.25 1" contype="0" conaffinity="0"/>' for sx in (-1, 1) for sy in (-1, 1)))
+    contact_cap = "" if CONTACT_POINTS is None else f'<numeric name="max_contact_points" data="{CONTACT_POINTS}"/>'
     home_z = z0 + 0.35  # above the tallest object (the wine bottle, 26 cm)
     home_x, robot_x = surface.robot_x + 0.46, surface.robot_x  # the gantry reaches 0.21 to 1.11 m from its base
     return f"""<mujoco model="{task.name}">
@@ -589,7 +594,7 @@ def _mjcf(scene: Scene) -> str:
   </option>
   <visual><global offwidth="1024" offheight="1024"/><quality shadowsize="0"/>
     <headlight ambient="0.45 0.45 0.45" diffuse="0.5 0.5 0.5" specular="0.05 0.05 0.05"/></visual>
-  <custom><numeric name="max_geom_pairs" data="{BROAD_PHASE_PAIRS}"/></custom>
+  <custom><numeric name="max_geom_pairs" data="{BROAD_PHASE_PAIRS}"/>{contact_cap}</custom>
   <default><geom contype="0" conaffinity="0" friction="1.2 0.01 0.001" solref="0.01 1"/>
     <pair friction="1.2 1.2 0.01 0.001 0.001" solref="0.01 1"/></default>
   <worldbody>

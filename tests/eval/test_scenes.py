@@ -241,20 +241,25 @@ def test_actions_checked_and_invalid_ones_not_applied(bowl_env):
     assert float(after.grip[1]) == float(state.grip[1]) == -1.0
     out_of_range = env.step(after, jnp.array([[0.0] * 7, [0, 0, 2.0, 0, 0, 0, 0]]))
     assert np.asarray(out_of_range.invalid_actions).tolist() == [0, 2]
+    # objects start 2 mm up (no contact); a step later each rests on something (an active contact each)
+    slots = getattr(after.data, "_impl", after.data).contact.dist.shape[-1]
+    most = [np.asarray(s.most_contacts) for s in (state, after, out_of_range)]
+    assert (most[0] == 0).all() and (most[1] >= len(env.scene.dynamic)).all() and (most[1] <= most[2]).all()
+    assert (most[2] < slots).all() and (np.asarray(out_of_range.crowded_steps) == 0).all()
 
 
 def test_gripper_follows_the_sign_at_robosuites_rate(bowl_env):
     """As robosuite's Panda gripper: the entry's sign moves the fingers' command 0.25 per step, its size
     does not count, 0 holds; a full stroke takes 8 steps."""
-    env, state = bowl_env, bowl_env.reset_seed(0, 3)
+    env, state = bowl_env, bowl_env.reset_seed(0, 2)  # the other tests' batch: the step compiles once
     commands = []
-    for grip in ([0.3, 1.0, 0.0], [0.01, 1.0, 0.0], [-0.5, 1.0, 1.0]):
+    for grip in ([0.3, 1.0], [0.01, 1.0], [-0.5, 1.0], [0.0, 0.0], [0.0, -1.0]):
         state = env.step(state, jnp.array([[0.0] * 6 + [g] for g in grip]))
         commands.append(np.asarray(state.grip).tolist())
-    assert commands == [[-0.75, -0.75, -1.0], [-0.5, -0.5, -1.0], [-0.75, -0.25, -0.75]]
+    assert commands == [[-0.75, -0.75], [-0.5, -0.5], [-0.75, -0.25], [-0.75, -0.25], [-0.75, -0.5]]
     for _ in range(8):
-        state = env.step(state, jnp.array([[0.0] * 6 + [1.0]] * 3))
-    assert np.asarray(state.grip).tolist() == [1.0, 1.0, 1.0]
+        state = env.step(state, jnp.array([[0.0] * 6 + [1.0]] * 2))
+    assert np.asarray(state.grip).tolist() == [1.0, 1.0]
     fingers = np.asarray(env.robot_state(state))[:, 6:]
     assert (np.abs(fingers) < 0.01).all()  # closed on nothing
 

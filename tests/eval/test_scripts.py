@@ -229,6 +229,7 @@ def test_expert_success_smoke(tmp_path):
     expert_success.main(["--smoke", "--out", str(tmp_path)])  # a console script: it returns nothing (exit 0)
     (row,) = json.loads((tmp_path / "expert_success_smoke.json").read_text())["rows"]
     assert row["episodes"] == 2 and row["successes"] == 2 and row["ci95"][0] > 0.1
+    assert row["most_contacts"] >= 5 and row["crowded_steps"] == 0  # its five objects each rest on something
     assert "| **spatial** | all 1 tasks | **2/2 (100.0%)** |" in (tmp_path / "expert_success_smoke.md").read_text()
     assert stats.wilson(0, 10)[0] == 0.0 and stats.wilson(10, 10)[1] == 1.0
     assert "(seeds 0 to 1)" in (tmp_path / "expert_success_smoke.md").read_text()
