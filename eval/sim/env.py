@@ -65,12 +65,6 @@ class EnvState:
     most_contacts: jax.Array  # [B] the most contacts active at once at any physics step (to size the contact slots)
 
 
-def active_contacts(data) -> jax.Array:
-    """How many of MJX's contact slots hold an active contact (penetrating: what the solver acts on) (one env)."""
-    contact = getattr(data, "_impl", data).contact  # newer MJX keeps it behind _impl
-    return jnp.sum(contact.dist < 0).astype(jnp.int32)
-
-
 def quat_to_axis_angle(q: jax.Array) -> jax.Array:
     """(w, x, y, z) [..., 4] -> axis * angle [..., 3], angle in [0, pi]."""
     q = q * jnp.where(q[..., :1] < 0, -1.0, 1.0)
@@ -213,7 +207,7 @@ class Env:
         zero = jnp.zeros((), jnp.int32)
         return EnvState(data=data, target=qpos[:GANTRY], grip=jnp.array(-1.0, jnp.float32), t=zero,
                         done=false, success=false, invalid_actions=zero, crowded_steps=zero, most_near=self.near(data),
-                        most_contacts=active_contacts(data))
+                        most_contacts=predicates.active_contacts(data))
 
     def model_at(self, data):
         """The MJX model with the carriers of moving parts at their mocap poses (the model itself without any)."""
@@ -259,7 +253,7 @@ class Env:
         def physics(_, carry):
             d, most = carry
             d = mjx.step(model, d)
-            return d, jnp.maximum(most, active_contacts(d))
+            return d, jnp.maximum(most, predicates.active_contacts(d))
 
         data, contacts = jax.lax.fori_loop(0, SUBSTEPS, physics, (data, jnp.zeros((), jnp.int32)))
         near = self.near(data)

@@ -29,10 +29,19 @@ ON_RADIUS = 0.03
 FLOOR_TOLERANCE = 0.01  # how far below a part's floor an origin may sit (soft contacts sink a little)
 
 
+def _contacts(data):
+    return getattr(data, "_impl", data).contact  # newer MJX keeps it behind _impl
+
+
+def active_contacts(data) -> jax.Array:
+    """How many of MJX's contact slots hold an active contact (what the solver acts on), one env."""
+    return jnp.sum(_contacts(data).dist < CONTACT_DIST).astype(jnp.int32)
+
+
 def touching(data, a: np.ndarray, b: np.ndarray) -> jax.Array:
     """Whether a geom in `a` and one in `b` are in contact. MJX's contact slots are fixed by the
     model, so the mask folds to a constant under jit."""
-    contact = getattr(data, "_impl", data).contact  # newer MJX keeps it behind _impl
+    contact = _contacts(data)
     g1, g2 = contact.geom1, contact.geom2
     mask = (jnp.isin(g1, a) & jnp.isin(g2, b)) | (jnp.isin(g1, b) & jnp.isin(g2, a))
     return jnp.any(mask & (contact.dist < CONTACT_DIST))
