@@ -24,6 +24,17 @@ XLA_CPU_FLAG = "--xla_cpu_use_fusion_emitters=false"
 # the caller waiting in block_until_ready forever (docs/scenes.md, "jax version"). The eval extra pins below them.
 DEADLOCKING_JAXLIB = ("0.10.0", "0.10.1", "0.10.2")
 
+# A scene's step compiles for one to two minutes, and a run meets the same programs again (each task of the
+# expert table, the demonstrations, the closed loop; the next run of any of them): jax's on-disk cache keeps them
+# (a scene's step takes about 1 MB there).
+CACHE_ENV = "JAX_COMPILATION_CACHE_DIR"
+
+
+def default_cache_dir() -> str:
+    """Where compiled programs are kept between runs: $XDG_CACHE_HOME (default ~/.cache)/stmerge-jax/xla."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "stmerge-jax", "xla")
+
 
 def jaxlib_warning(version: str | None) -> str | None:
     """The warning `configure()` gives for an installed jaxlib `version` (None: not installed), or None."""
@@ -43,8 +54,10 @@ def _jax_started() -> bool:
 
 
 def configure(gl: str = "egl") -> None:
-    """Add XLA's CPU flag for MJX to XLA_FLAGS, choose headless OpenGL (MUJOCO_GL=`gl`) for the cameras, and
-    draw plots off-screen (matplotlib's Agg) unless in a notebook, which keeps its inline backend.
+    """Add XLA's CPU flag for MJX to XLA_FLAGS, choose headless OpenGL (MUJOCO_GL=`gl`) for the cameras, keep
+    compiled programs on disk between runs (jax's compilation cache, in `default_cache_dir()`), and draw plots
+    off-screen (matplotlib's Agg) unless in a notebook, which keeps its inline backend. A JAX_COMPILATION_CACHE_DIR
+    the caller set wins; JAX_ENABLE_COMPILATION_CACHE=false turns the cache off.
 
     Warns (RuntimeWarning) when the installed jaxlib is one seen to deadlock MJX on CPU (`DEADLOCKING_JAXLIB`).
     A MUJOCO_GL the caller set wins. XLA reads its flags when jax's first backend starts, mujoco picks
@@ -65,6 +78,12 @@ def configure(gl: str = "egl") -> None:
             raise RuntimeError(f"jax's backend started before configure(): XLA_FLAGS lacks {XLA_CPU_FLAG}, which MJX "
                                "needs on CPU; call configure() before running anything with jax")
         os.environ["XLA_FLAGS"] = f"{flags} {XLA_CPU_FLAG}".strip()
+    os.environ.setdefault(CACHE_ENV, default_cache_dir())
+    if "jax" in sys.modules:  # jax read its environment on import: give it what it lacks
+        import jax
+
+        if jax.config.jax_compilation_cache_dir is None:
+            jax.config.update("jax_compilation_cache_dir", os.environ[CACHE_ENV])
     if "MUJOCO_GL" not in os.environ:
         if "mujoco" in sys.modules:
             raise RuntimeError("mujoco was imported before configure() without MUJOCO_GL: its cameras would look "

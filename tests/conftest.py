@@ -3,11 +3,21 @@ compiled programs dropped per module."""
 
 # isort: off
 import os
+import tempfile
 
 # The suite's programs are small and most of its time is XLA compiling them: LLVM's optimisations off compile
 # them 2-3x faster (a run's own XLA_FLAGS may set another level). Subprocesses and notebook kernels inherit it.
 if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=0".strip()
+
+# One on-disk compilation cache for the whole run, in place of the user's (configure() would name that): most of the
+# suite's time is XLA compiling the same smoke programs (a scene's step, a policy's call) again in other tests, in
+# the other xdist worker and in the subprocesses the tests start (they inherit the variable). Made by the first
+# process that loads this file (the xdist controller, before it starts its workers) and removed by it at the end;
+# a cache the caller named is kept.
+_OWN_CACHE = None
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    _OWN_CACHE = os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="stmerge-jax-test-cache-")
 
 from stmerge_eval import runtime
 
@@ -16,20 +26,10 @@ runtime.configure()  # XLA's flag for MJX and headless OpenGL, before jax starts
 
 import gc
 import shutil
-import tempfile
 
 import jax
 import pytest
 from hypothesis import HealthCheck, settings
-
-# One on-disk compilation cache for the whole run: most of the suite's time is XLA compiling the same smoke
-# programs (a scene's step, a policy's call) again in other tests, in the other xdist worker and in the
-# subprocesses the tests start (they inherit the variable). Made by the first process that loads this file (the
-# xdist controller, before it starts its workers) and removed by it at the end; a cache the caller named is kept.
-_OWN_CACHE = None
-if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
-    _OWN_CACHE = os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="stmerge-jax-test-cache-")
-jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
 
 settings.register_profile(
     "ci", max_examples=25, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow]

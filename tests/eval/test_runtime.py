@@ -1,6 +1,7 @@
-"""The process settings' guard against jaxlib releases that deadlock MJX on CPU."""
+"""The process settings: the guard against jaxlib releases that deadlock MJX on CPU, the compilation cache."""
 
 import importlib.metadata
+import os
 
 import pytest
 
@@ -27,3 +28,16 @@ def test_configure_warns_for_a_deadlocking_jaxlib(monkeypatch):
     monkeypatch.setattr(importlib.metadata, "version", lambda name: "0.10.2")
     with pytest.warns(RuntimeWarning, match="jaxlib 0.10.2 deadlocks"):
         runtime.configure()
+
+
+def test_configure_keeps_compiled_programs_in_the_users_cache(monkeypatch, tmp_path):
+    monkeypatch.delenv(runtime.CACHE_ENV, raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    runtime.configure()
+    assert os.environ[runtime.CACHE_ENV] == str(tmp_path / "stmerge-jax" / "xla") == runtime.default_cache_dir()
+
+
+def test_configure_keeps_a_cache_the_caller_named(monkeypatch, tmp_path):
+    monkeypatch.setenv(runtime.CACHE_ENV, str(tmp_path / "mine"))
+    runtime.configure()
+    assert os.environ[runtime.CACHE_ENV] == str(tmp_path / "mine")
