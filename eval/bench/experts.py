@@ -33,7 +33,7 @@ from stmerge_eval.report.files import Progress, write_results
 from stmerge_eval.report.stats import wilson
 from stmerge_eval.report.timing import machine_info
 from stmerge_eval.sim import experts, scenes
-from stmerge_eval.sim.env import Env
+from stmerge_eval.sim.env import Env, release_compiled
 
 
 def main(argv=None) -> None:
@@ -82,6 +82,7 @@ def main(argv=None) -> None:
                      "crowded_steps": crowded, "most_near_pairs": most_near,
                      "most_contacts": most_contacts, "seconds": time.perf_counter() - began})
         progress.record(f"{task.suite}/{task.name}", rows[-1])
+        release_compiled()
     lines = ["| suite | task | success | 95% CI | mean steps (limit) | crowded steps | most pairs near | "
              "most contacts |",
              "|---|---|---|---|---|---|---|---|"]

@@ -33,7 +33,7 @@ from stmerge_eval.presets import apply_smoke
 from stmerge_eval.report.files import write_results
 from stmerge_eval.report.timing import machine_info
 from stmerge_eval.sim import experts, render, scenes
-from stmerge_eval.sim.env import Env
+from stmerge_eval.sim.env import Env, release_compiled
 
 TASKS = (("libero_spatial", "0"), ("libero_object", "0"),
          ("libero_10", "LIVING_ROOM_SCENE2_put_both_the_alphabet_soup_and_the_tomato_sauce_in_the_basket"),
@@ -163,6 +163,7 @@ def main(argv=None) -> None:
         for res in args.resolutions:
             row["frames_per_s"][res] = {b: frame_rate(env, res, b) for b in args.batches}
         rows.append(row)
+        release_compiled()
     table = markdown(rows, args.batches, args.resolutions)
     result = {"rows": rows, "machine": machine_info(), "args": {k: v for k, v in vars(args).items()}}
     write_results(pathlib.Path(args.out), "bench_env_smoke" if args.smoke else "bench_env", result, table,

@@ -13,7 +13,7 @@ from tqdm import tqdm
 
 from stmerge_eval.data import dataset
 from stmerge_eval.sim import experts, render, scenes
-from stmerge_eval.sim.env import Env
+from stmerge_eval.sim.env import Env, release_compiled
 
 
 def demonstrations(task, seeds: list[int], batch: int, resolution: int, noise: float):
@@ -64,4 +64,5 @@ def record(tasks, episodes: int, writer: dataset.DatasetWriter, batch: int, nois
                 successes.setdefault(task.name, []).append(bool(episode["success"]))
                 bar.set_postfix(task=task.name[:30], success=f"{np.mean(successes[task.name]):.2f}")
                 bar.update()
+            release_compiled()
     return successes

@@ -12,7 +12,7 @@ import numpy as np
 from stmerge_eval.loops import closed_loop
 from stmerge_eval.policy.agent import Agent, AgentPolicy
 from stmerge_eval.sim.bddl import Task
-from stmerge_eval.sim.env import Env, openpi_observation
+from stmerge_eval.sim.env import Env, openpi_observation, release_compiled
 from stmerge_eval.sim.experts import episode_keys
 from stmerge_eval.sim.render import Renderer
 
@@ -59,6 +59,7 @@ def run_client(agent: Agent, tasks: list[Task], seeds: list[int], replan: int, m
                 out = client_episode(client, env, renderer, seed, replan, max_steps)
                 episodes.append({"task": task.name, **out})
                 print(f"{task.name} seed {seed}: success {out['success']}, {out['length']} steps")
+        release_compiled()
     (in_process,) = closed_loop.latencies_ms([(agent, agent.observation(*inputs))], repeats)
     trips = [ms for e in episodes for ms in e["round_trip_ms"][1:]]
     served = [ms for e in episodes for ms in e["server_infer_ms"][1:]]

@@ -33,7 +33,7 @@ from stmerge_eval.report.files import Progress
 from stmerge_eval.report.results import Row, TaskResult, summarise
 from stmerge_eval.report.timing import time_interleaved
 from stmerge_eval.sim.bddl import Task
-from stmerge_eval.sim.env import Env
+from stmerge_eval.sim.env import Env, release_compiled
 from stmerge_eval.sim.experts import episode_keys
 from stmerge_eval.sim.render import Renderer
 
@@ -210,6 +210,7 @@ def evaluate(entries: list[Entry], tasks: list[Task], episodes: int, replan: int
                         bar.update()
                     if res not in samples:
                         samples[res] = first_inputs(env, renderer, seeds[0])
+            release_compiled()
     calls = [(e.agent, e.agent.observation(*samples[e.agent.resolution])) for e in entries]
     rows = []
     for entry, result, ms in zip(entries, results, latencies_ms(calls, repeats)):

@@ -29,7 +29,7 @@ from tqdm import tqdm
 from stmerge_eval.loops.closed_loop import split_seeds
 from stmerge_eval.policy.agent import CAMERAS, Agent
 from stmerge_eval.sim.bddl import Task
-from stmerge_eval.sim.env import Env
+from stmerge_eval.sim.env import Env, release_compiled
 from stmerge_eval.sim.experts import episode_keys
 from stmerge_eval.sim.render import Renderer
 from stmerge_jax.merge import unit_keys
@@ -109,6 +109,7 @@ def observations(agent: Agent, tasks: list[Task], episodes: int, progress: bool 
         obs = agent.observation(frames, np.asarray(env.robot_state(state)), [task.language] * len(seeds))
         labels = np.stack([patch_labels(bodies[cam], patch, robot) for cam in scene_cams], axis=1)
         pixels = np.stack([_patches(frames[cam], patch) for cam in scene_cams], axis=1)
+        release_compiled()
         yield obs, labels, pixels
 
 

@@ -25,7 +25,7 @@ from tqdm import tqdm
 from stmerge_eval.loops.closed_loop import first_inputs, policy_noise, split_seeds
 from stmerge_eval.policy.agent import Agent
 from stmerge_eval.sim.bddl import Task
-from stmerge_eval.sim.env import ACTION_DIM, Env
+from stmerge_eval.sim.env import ACTION_DIM, Env, release_compiled
 from stmerge_eval.sim.experts import episode_keys
 from stmerge_eval.sim.render import Renderer
 from stmerge_jax.models.pi05 import PREFIX_MODES
@@ -60,6 +60,7 @@ def observations(agent: Agent, tasks: list[Task], episodes: int) -> list[tuple[o
         frames = {k: np.concatenate([f[k] for f in frames]) for k in frames[0]}
         obs = agent.observation(frames, np.concatenate(state), [task.language] * len(seeds))
         out.append((obs, policy_noise(agent, episode_keys(task.name, seeds)[1], 0)))
+        release_compiled()
     return out
 
 

@@ -358,3 +358,14 @@ def _rollout(env: Env, policy: Policy, steps: int, state: EnvState, keys: jax.Ar
     init = policy.init(state, jax.vmap(jax.random.fold_in, (0, None))(keys, steps))
     (state, _), trajectory = jax.lax.scan(body, (state, init), jnp.arange(steps))
     return state, trajectory
+
+
+
+def release_compiled() -> None:
+    """Drop the reset, step and rollout programs compiled for every task so far; loops over tasks call it after each.
+
+    A task's programs hold about 2000 memory maps on CPU, so a process that meets some 30 tasks passes the kernel's
+    limit (vm.max_map_count, 65530 by default) and LLVM fails with "Cannot allocate memory". A task met again
+    loads its programs from jax's on-disk cache."""
+    for fn in (_reset_batch, _step_batch, _rollout):
+        fn.clear_cache()

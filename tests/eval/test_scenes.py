@@ -285,3 +285,14 @@ def test_docs_list_the_catalogue():
     start, end = report.markers("scene_catalogue")
     page = (pathlib.Path(__file__).parents[2] / "docs" / "scenes.md").read_text()
     assert page.split(start)[1].split(end)[0].strip() == scenes.catalogue_markdown().strip()
+
+
+def test_release_compiled_drops_every_tasks_programs(bowl_env):
+    """Loops over tasks call it after each: a task's programs hold ~2000 memory maps, and 30 tasks pass the limit."""
+    from stmerge_eval.sim import env as env_module
+
+    bowl_env.step(bowl_env.reset_seed(0, 2), jnp.zeros((2, 7)))
+    compiled = (env_module._reset_batch, env_module._step_batch)
+    assert all(fn._cache_size() >= 1 for fn in compiled)
+    env_module.release_compiled()
+    assert all(fn._cache_size() == 0 for fn in compiled + (env_module._rollout,))
