@@ -68,9 +68,9 @@ OBJECT_YAW_JITTER = math.pi / 8  # objects without a yaw range start turned by u
 # development seeds 0-7, in a scene whose open drawer holds a bowl beside the cabinet's other boxes.
 BROAD_PHASE_PAIRS = 64
 # Contact slots the solver gets (MJX's max_contact_points: the deepest contacts of the narrow phase), None: every
-# contact the narrow phase can make. Not capped yet: `Env` records the most contacts active at once
-# (`most_contacts`, in the expert table), from which a cap is to be chosen on development seeds.
-CONTACT_POINTS: int | None = None
+# contact the narrow phase can make. Chosen on development seeds 0-7 of all 40 tasks (docs/scenes.md): at most 46
+# contacts were active at once (`most_contacts`), so 64 slots never all filled and no contact was dropped.
+CONTACT_POINTS: int | None = 64
 GRIPPER_GEOMS = ("finger_l/pad", "finger_r/pad", "palm")  # what of the gripper collides
 
 
@@ -314,10 +314,12 @@ def _shape_geoms(shape: Shape) -> list[tuple[str, tuple, tuple, bool]]:
     if shape.kind == "disc":
         side = hx / math.sqrt(2) * 1.2
         return [("box", (side, side, hz), (0, 0, hz), True), ("cylinder", (hx, hz), (0, 0, hz), False)]
-    w = shape.wall / 2
+    # the walls stand on the floor, so that only the floor touches what the container rests on (4 contacts, not 20)
+    w, up = shape.wall / 2, hz - shape.wall / 2
+    z = shape.wall + up
     return [("box", (hx, hy, w), (0, 0, w), True),
-            ("box", (w, hy, hz), (hx - w, 0, hz), True), ("box", (w, hy, hz), (-hx + w, 0, hz), True),
-            ("box", (hx - 2 * w, w, hz), (0, hy - w, hz), True), ("box", (hx - 2 * w, w, hz), (0, -hy + w, hz), True)]
+            ("box", (w, hy, up), (hx - w, 0, z), True), ("box", (w, hy, up), (-hx + w, 0, z), True),
+            ("box", (hx - 2 * w, w, up), (0, hy - w, z), True), ("box", (hx - 2 * w, w, up), (0, -hy + w, z), True)]
 
 
 def _fmt(values) -> str:
