@@ -360,7 +360,6 @@ def _rollout(env: Env, policy: Policy, steps: int, state: EnvState, keys: jax.Ar
     return state, trajectory
 
 
-
 def release_compiled() -> None:
     """Drop the reset, step and rollout programs compiled for every task so far; loops over tasks call it after each.
 
