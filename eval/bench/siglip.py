@@ -17,6 +17,7 @@ baseline's tokens. The timed encoder has random weights: latency does not depend
   stmerge-bench-siglip --readme docs/models.md   # refresh the docs table
   stmerge-bench-siglip --variant So400m/14 --resolutions 224 512 --readme docs/models.md --block bench_siglip_so400m
   stmerge-bench-siglip --variant So400m/14 --layouts stacked per-layer   # openpi's scans against per-layer weights
+  stmerge-bench-siglip --variant So400m/14 --resolutions 224 --profile   # plus XLA's per-op times of every row
 """
 
 from __future__ import annotations
@@ -41,6 +42,7 @@ from stmerge_eval.data.tabletop import tabletop
 from stmerge_eval.policy.agent import load_agent
 from stmerge_eval.presets import apply_smoke
 from stmerge_eval.report.files import write_results
+from stmerge_eval.report.profile import CATEGORIES, op_profile
 from stmerge_eval.report.timing import machine_info, time_call
 from stmerge_jax.flops import ViTSize, constant_r_schedule, vit_flops
 from stmerge_jax.models import siglip
@@ -104,9 +106,10 @@ LAYOUTS = ("stacked", "per-layer")  # layers stacked and run as scans (openpi's 
 
 
 def run(variant: str, resolutions, keeps, layers, count: int, repeats: int, agent, agent_name: str,
-        layouts=("stacked",)) -> dict:
+        layouts=("stacked",), profile: bool = False) -> dict:
     """Timing rows of `variant` (random weights) with fidelity scored through `agent`'s SigLIP, every method in each
-    parameter layout of `layouts` (a scan copies each layer's weights out of the stack on every call on CPU)."""
+    parameter layout of `layouts` (a scan copies each layer's weights out of the stack on every call on CPU); with
+    `profile`, each row also carries XLA's per-op times by category (`stmerge_eval.report.profile`)."""
     if not layouts or set(layouts) - set(LAYOUTS):
         raise ValueError(f"layouts must be some of {LAYOUTS}, got {layouts}")
     rows = []
@@ -124,8 +127,8 @@ def run(variant: str, resolutions, keeps, layers, count: int, repeats: int, agen
         runs = [(layout, name, schedule) for layout in layouts for name, schedule in schedules.items()]
         for layout, name, schedule in tqdm(runs, desc=f"{resolution}px", unit="row", leave=False):
             model = siglip.Module(variant=variant, pool_type="none", scan=layout == "stacked", schedule=schedule)
-            ms = time_call(jax.jit(lambda p, x, model=model: model.apply({"params": p}, x)[0]), trees[layout], images,
-                           repeats=repeats)
+            encode = lambda p, x, model=model: model.apply({"params": p}, x)[0]  # noqa: E731
+            ms = time_call(jax.jit(encode), trees[layout], images, repeats=repeats)
             flops = count * vit_flops(model.size, grid, schedule)["total"]
             base_ms, base_flops = base.setdefault(layout, (ms, flops))
             if layout == "stacked":
@@ -137,9 +140,10 @@ def run(variant: str, resolutions, keeps, layers, count: int, repeats: int, agen
                 "speedup": base_ms / ms, "predicted_speedup": base_flops / flops,
                 "measured_over_predicted": (base_ms / ms) / (base_flops / flops), "gflops": flops / 1e9,
                 "cosine": scores[name], "schedule": [(s.layer, s.r, s.config.stride) for s in schedule.steps],
+                "profile": op_profile(encode, trees[layout], images, calls=repeats) if profile else None,
             })
     return {"variant": variant, "views": count, "layers": list(layers), "repeats": repeats, "layouts": list(layouts),
-            "fidelity_agent": agent_name,
+            "fidelity_agent": agent_name, "profiled": profile,
             "machine": machine_info(), "rows": rows}
 
 
@@ -162,7 +166,27 @@ def markdown(result: dict) -> str:
               "merged tokens unmerged to the patch grid (-: the schedule merges in a layer that encoder lacks); the timed "
               "encoder has random weights. ToMe's own schedule: r in every layer, cut to half a layer's tokens where it has "
               "fewer than 2r, as ToMe does."]
+    if result.get("profiled"):
+        lines += ["", *profile_table(result)]
     return "\n".join(lines) + "\n"
+
+
+def profile_table(result: dict) -> list[str]:
+    """Markdown lines: each row's op time by category, and its matrix products' speed-up over its layout's baseline
+    beside the FLOPs model's (how much of the prediction the matrix work alone reaches)."""
+    lines = ["XLA's per-op times of each row (`--profile`: its ops traced over the timed calls, summed per call; ops on "
+             "parallel threads add up, so the sum can exceed the call), by category (`stmerge_eval.report.profile`):",
+             "", "| px | method | layout | op ms | " + " | ".join(CATEGORIES) + " | matmul speed-up | predicted (FLOPs) |",
+             "|---|---|---|---|" + "---|" * len(CATEGORIES) + "---|---|"]
+    base = {}
+    for r in result["rows"]:
+        p = r["profile"]
+        matmul = p["categories"]["matmul"]["ms"]
+        base_matmul = base.setdefault((r["resolution"], r["layout"]), matmul)
+        shares = " | ".join(f"{p['categories'][c]['share']:.1%}" for c in CATEGORIES)
+        lines.append(f"| {r['resolution']} | {r['method']} | {r['layout']} | {p['op_ms']:.0f} | {shares} | "
+                     f"{base_matmul / matmul:.2f}x | {r['predicted_speedup']:.2f}x |")
+    return lines
 
 
 def main(argv=None) -> None:
@@ -173,6 +197,8 @@ def main(argv=None) -> None:
     parser.add_argument("--layouts", nargs="+", choices=LAYOUTS, default=["stacked"],
                         help="parameter layouts to time, each with every method: stacked (openpi's tree, layers as "
                              "scans; the default) and per-layer")
+    parser.add_argument("--profile", action="store_true",
+                        help="also trace every row's timed calls and report XLA's per-op times by category")
     parser.add_argument("--fidelity-agent", default=FIDELITY_AGENT, type=pathlib.Path,
                         help="agent directory whose trained SigLIP scores fidelity (default agents/ft128)")
     args = parser.parse_args(argv)
@@ -189,7 +215,7 @@ def main(argv=None) -> None:
         raise SystemExit(f"--layers: the fidelity agent's SigLIP ({args.fidelity_agent}) has {depth} layers, "
                          f"so merge layers must be < {depth}; got {args.layers}")
     result = run(args.variant, args.resolutions, args.keeps, args.layers, args.views, args.repeats, agent,
-                 os.path.relpath(args.fidelity_agent, ROOT), tuple(dict.fromkeys(args.layouts)))
+                 os.path.relpath(args.fidelity_agent, ROOT), tuple(dict.fromkeys(args.layouts)), args.profile)
     stem = "bench_siglip_smoke" if args.smoke else args.block
     write_results(args.out, stem, result, markdown(result), args.readme, args.block)
 

@@ -119,8 +119,8 @@ def test_bench_siglip_smoke(tmp_path):
             assert 0.0 < rows[(res, f"{method} 50%")]["cosine"] <= 1.0 + 1e-6
 
 
-def test_bench_siglip_times_both_parameter_layouts(tmp_path):
-    bench_siglip.main(["--smoke", "--out", str(tmp_path), "--layouts", "stacked", "per-layer"])  # 112, 224 px
+def test_bench_siglip_times_and_profiles_both_parameter_layouts(tmp_path):
+    bench_siglip.main(["--smoke", "--out", str(tmp_path), "--layouts", "stacked", "per-layer", "--profile"])  # 112, 224
     result = json.loads((tmp_path / "bench_siglip_smoke.json").read_text())
     rows = {(r["resolution"], r["layout"], r["method"]): r for r in result["rows"]}
     assert len(rows) == len(result["rows"]) == 2 * 2 * 7 and result["layouts"] == ["stacked", "per-layer"]
@@ -128,7 +128,9 @@ def test_bench_siglip_times_both_parameter_layouts(tmp_path):
         assert (r["over_stacked"] is None) == (layout == "stacked")
         if layout == "per-layer":
             assert r["over_stacked"] == pytest.approx(rows[res, "stacked", method]["ms"] / r["ms"])
-    assert "per-layer (" in (tmp_path / "bench_siglip_smoke.md").read_text()
+        assert r["profile"]["categories"]["matmul"]["ms"] > 0  # XLA's per-op times of every row
+    text = (tmp_path / "bench_siglip_smoke.md").read_text()
+    assert "per-layer (" in text and "| op ms | matmul | data movement | merge bookkeeping | other |" in text
 
 
 def test_bench_siglip_rejects_bad_arguments(capsys):
