@@ -12,12 +12,15 @@ the process's peak memory, and the speed-up the FLOPs model predicts for the ful
 float32 parameters; a 224-px call takes about a minute on 2 cores, a 1024-px one much longer: run it in
 the background); `--stack cpu` a scaled-down stack whose token costs keep pi0.5's proportions. Weights
 are freshly initialised: latency does not depend on their values (fidelity of the schedules is checked
-by the evaluation, not here). The results file is rewritten after each resolution.
+by the evaluation, not here). `--dtypes float32 bfloat16` times every row in each, one after the other in
+the same process; bfloat16 runs with bfloat16 parameters, as openpi's `create_trained_policy` restores
+them for serving. The results file is rewritten after each resolution.
 
   stmerge-bench-pi05                        # scaled stack at 224, 512, 1024 px (~15 min)
   stmerge-bench-pi05 --stack full --drop-masked --warmup 0 --stem bench_pi05_full_libero --readme docs/models.md
                                             # the real size, LIBERO's 2 cameras (about an hour)
   stmerge-bench-pi05 --resolutions 224 512 --keeps 0.3
+  stmerge-bench-pi05 --stack full --resolutions 224 --dtypes float32 bfloat16 --stem bench_pi05_full_dtypes
   stmerge-bench-pi05 --smoke                # tiny, for CI
   stmerge-bench-pi05 --readme docs/models.md   # refresh the docs table
 """
@@ -116,45 +119,75 @@ def measure(policy: pi05.Pi05, params, obs, repeats: int, warmup: int, num_steps
             "measured_shares": {"vision": vision, "prefix": 1.0 - vision - action, "action_expert": action}}
 
 
+def parameters(config: pi05.Pi05Config) -> dict:
+    """Freshly initialised parameters in the config's dtype: float32, or bfloat16 as openpi serves a policy
+    (`create_trained_policy` restores them with dtype=bfloat16), cast a leaf at a time so that the float32 tree
+    is never held beside a full bfloat16 copy."""
+    params = pi05.Pi05(config).init(jax.random.key(0))  # the tree is the same at every resolution
+    if config.dtype == "float32":
+        return params
+    leaves, treedef = jax.tree.flatten(params)
+    del params
+    for i, leaf in enumerate(leaves):
+        leaves[i] = leaf.astype(config.dtype)
+        del leaf
+    return treedef.unflatten(leaves)
+
+
 def run(stack: str, resolutions, keeps, layers, repeats: int, num_steps: int, warmup: int = 1,
-        dtype: str | None = None, drop_masked: bool = False, on_resolution=None) -> dict:
-    """Every schedule of `methods` at each resolution, timed in one process; `on_resolution(result)` after each
+        dtypes=(None,), drop_masked: bool = False, on_resolution=None) -> dict:
+    """Every schedule of `methods` at each resolution in each of `dtypes` (None: the stack's), timed in one
+    process, one dtype after the other (one parameter tree in memory at a time); `on_resolution(result)` after each
     resolution with the rows so far (a long run leaves what it measured)."""
-    base_config = dataclasses.replace(STACKS[stack], dtype=dtype or STACKS[stack].dtype,
+    dtypes = list(dict.fromkeys(d or STACKS[stack].dtype for d in dtypes))
+    if not dtypes or set(dtypes) - {"float32", "bfloat16"}:
+        raise ValueError(f"dtypes must be some of float32, bfloat16; got {dtypes}")
+    base_config = dataclasses.replace(STACKS[stack], dtype=dtypes[0],
                                       masked_cameras=(MASKED_CAMERA,) if drop_masked else ())
-    params = pi05.Pi05(base_config).init(jax.random.key(0))  # the tree is the same at every resolution
-    result = {"stack": stack, "config": _describe(base_config), "dtype": base_config.dtype,
+    result = {"stack": stack, "config": _describe(base_config), "dtypes": dtypes,
               "cameras": list(base_config.prefix_cameras), "layers": list(layers), "repeats": repeats,
               "warmup": warmup, "num_steps": num_steps, "shares": {}, "paper": PAPER, "machine": machine_info(),
               "rows": []}
     start = time.perf_counter()
-    for res in tqdm(resolutions, desc="bench_pi05", unit="res"):
-        config = dataclasses.replace(base_config, resolution=(res, res))
-        full = dataclasses.replace(FULL, resolution=(res, res), masked_cameras=base_config.masked_cameras)
-        obs = observation(config)
-        schedules = methods(config.vision_size, config.grid, keeps, layers,  # ToMe's own schedule at equal policy FLOPs
-                            lambda s, c=config: dataclasses.replace(c, schedule=s).flops(num_steps)["total"])
-        result["shares"][res] = {"flops": shares(config.flops(num_steps)), "full_flops": shares(full.flops(num_steps))}
-        base = None
-        for name, schedule in tqdm(schedules.items(), desc=f"{res}px", unit="method", leave=False):
-            policy = pi05.Pi05(dataclasses.replace(config, schedule=schedule))
-            timed = measure(policy, params, obs, repeats, warmup, num_steps)
-            flops = policy.config.flops(num_steps)
-            full_flops = dataclasses.replace(full, schedule=schedule).flops(num_steps)
-            base = base or {"ms": timed["ms"], "flops": flops["total"], "full": full_flops["total"]}
-            result["rows"].append({
-                "resolution": res, "method": name, "tokens_per_camera": flops["tokens_per_camera"],
-                "prefix_tokens": flops["prefix_tokens"], **timed, "speedup": base["ms"] / timed["ms"],
-                "predicted_speedup": base["flops"] / flops["total"],
-                "measured_over_predicted": (base["ms"] / timed["ms"]) / (base["flops"] / flops["total"]),
-                "gflops": flops["total"] / 1e9, "flops_shares": shares(flops),
-                "full_predicted_speedup": base["full"] / full_flops["total"], "full_tflops": full_flops["total"] / 1e12,
-                "schedule": [(s.layer, s.r, s.config.stride) for s in schedule.steps],
-            })
-        result["seconds"] = time.perf_counter() - start
-        if on_resolution is not None:
-            on_resolution(result)
+    for dtype in dtypes:
+        config = dataclasses.replace(base_config, dtype=dtype)
+        params = parameters(config)
+        for res in tqdm(resolutions, desc=f"bench_pi05 {dtype}", unit="res"):
+            _resolution(result, dataclasses.replace(config, resolution=(res, res)), params, keeps, layers, repeats,
+                        warmup, num_steps)
+            result["seconds"] = time.perf_counter() - start
+            if on_resolution is not None:
+                on_resolution(result)
+        del params
     return result
+
+
+def _resolution(result: dict, config: pi05.Pi05Config, params, keeps, layers, repeats, warmup, num_steps) -> None:
+    """Add the rows of every schedule at the config's resolution and dtype to `result`."""
+    res = config.resolution[0]
+    full = dataclasses.replace(FULL, resolution=(res, res), masked_cameras=config.masked_cameras)
+    obs = observation(config)
+    schedules = methods(config.vision_size, config.grid, keeps, layers,  # ToMe's own schedule at equal policy FLOPs
+                        lambda s, c=config: dataclasses.replace(c, schedule=s).flops(num_steps)["total"])
+    result["shares"][res] = {"flops": shares(config.flops(num_steps)), "full_flops": shares(full.flops(num_steps))}
+    first = {(r["resolution"], r["method"]): r["ms"] for r in result["rows"] if r["dtype"] == result["dtypes"][0]}
+    base = None
+    for name, schedule in tqdm(schedules.items(), desc=f"{res}px", unit="method", leave=False):
+        policy = pi05.Pi05(dataclasses.replace(config, schedule=schedule))
+        timed = measure(policy, params, obs, repeats, warmup, num_steps)
+        flops = policy.config.flops(num_steps)
+        full_flops = dataclasses.replace(full, schedule=schedule).flops(num_steps)
+        base = base or {"ms": timed["ms"], "flops": flops["total"], "full": full_flops["total"]}
+        result["rows"].append({
+            "resolution": res, "method": name, "dtype": config.dtype, "tokens_per_camera": flops["tokens_per_camera"],
+            "prefix_tokens": flops["prefix_tokens"], **timed, "speedup": base["ms"] / timed["ms"],
+            "over_first_dtype": first[res, name] / timed["ms"] if (res, name) in first else None,
+            "predicted_speedup": base["flops"] / flops["total"],
+            "measured_over_predicted": (base["ms"] / timed["ms"]) / (base["flops"] / flops["total"]),
+            "gflops": flops["total"] / 1e9, "flops_shares": shares(flops),
+            "full_predicted_speedup": base["full"] / full_flops["total"], "full_tflops": full_flops["total"] / 1e12,
+            "schedule": [(s.layer, s.r, s.config.stride) for s in schedule.steps],
+        })
 
 
 def _describe(config: pi05.Pi05Config) -> str:
@@ -170,11 +203,16 @@ def markdown(result: dict) -> str:
     lines = ["| px | method | tokens/camera | prefix tokens | ms | speed-up | predicted (FLOPs) | measured/predicted "
              "| vision / prefix / action expert, measured | peak RSS GB | full pi0.5 predicted | paper (measured) |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    dtypes = result.get("dtypes") or [result["dtype"]]  # results files from before --dtypes name one
     for r in result["rows"]:
         paper = PAPER.get(r["resolution"])
         paper = f"{paper[0]}x at keep {paper[1]:.0%}" if paper and r["method"] == "baseline" else ""
         split = " / ".join(f"{r['measured_shares'][k]:.0%}" for k in SHARES)
-        lines.append(f"| {r['resolution']} | {r['method']} | {r['tokens_per_camera']} | {r['prefix_tokens']} | "
+        method = r["method"]
+        if len(dtypes) > 1:
+            method += f", {r['dtype']}" + (f" ({r['over_first_dtype']:.2f}x the {dtypes[0]} row)"
+                                           if r.get("over_first_dtype") else "")
+        lines.append(f"| {r['resolution']} | {method} | {r['tokens_per_camera']} | {r['prefix_tokens']} | "
                      f"{r['ms']:.0f} | {r['speedup']:.2f}x | {r['predicted_speedup']:.2f}x | "
                      f"{r['measured_over_predicted']:.2f} | {split} | {r['peak_rss_gb']:.1f} | "
                      f"{r['full_predicted_speedup']:.2f}x | {paper} |")
@@ -185,10 +223,12 @@ def markdown(result: dict) -> str:
         lines.append(f"| {res} | " + " | ".join(cells) + " |")
     m = result["machine"]
     lines += ["", f"Stack `{result['stack']}`: {result['config']}. `sample_actions` with {result['num_steps']} flow "
-              f"steps, batch 1, {result['dtype']}, cameras {', '.join(result['cameras'])}; merges in SigLIP layers "
+              f"steps, batch 1, {' and '.join(dtypes)}, cameras {', '.join(result['cameras'])}; merges in SigLIP layers "
               f"{result['layers']}; compiled ahead of time, then {result['warmup']} untimed and {result['repeats']} "
               "timed calls (the median); measured shares: `embed_prefix` (SigLIP) and one action-expert step x "
               "the flow steps, timed alone, the prefix pass the rest; peak RSS: the process's while the row ran; "
+              + ("bfloat16 rows with bfloat16 parameters (as openpi serves a policy), timed after the float32 ones in "
+                 "the same process; " if len(dtypes) > 1 else "") +
               f"random weights (latency does not depend on their values). jax {m['jax']} on {m['backend']} "
               f"({m['cpu']}), {m['date']}; {result.get('seconds', 0) / 60:.0f} min. Full pi0.5: So400m/14 + "
               "gemma_2b + gemma_300m, prompt 200 tokens; the paper's speed-ups were measured on a GPU."]
@@ -199,7 +239,9 @@ def main(argv=None) -> None:
     parser = schedule_parser("stmerge-bench-pi05", __doc__, keeps=[0.3, 0.1])
     parser.add_argument("--stack", default="cpu", choices=sorted(STACKS), help="stack to time (default cpu)")
     parser.add_argument("--num-steps", type=positive_int, default=10, help="flow-matching Euler steps (pi0.5: 10)")
-    parser.add_argument("--dtype", choices=("float32", "bfloat16"), help="activations' dtype (default: the stack's)")
+    parser.add_argument("--dtypes", nargs="+", choices=("float32", "bfloat16"),
+                        help="dtypes to time every row in, one after the other (default: the stack's); bfloat16 "
+                             "with bfloat16 parameters, as openpi serves a policy")
     parser.add_argument("--drop-masked", action="store_true",
                         help=f"2 cameras: {MASKED_CAMERA} masked and left out of the prefix (LIBERO's case)")
     parser.add_argument("--warmup", type=nonnegative_int, default=1, help="untimed calls after compiling, per row")
@@ -217,7 +259,7 @@ def main(argv=None) -> None:
         write_results(args.out, stem, result, markdown(result), args.readme, block)
 
     save(run(args.stack, args.resolutions, args.keeps, args.layers, args.repeats, args.num_steps, args.warmup,
-             args.dtype, args.drop_masked, on_resolution=save))
+             args.dtypes or (None,), args.drop_masked, on_resolution=save))
 
 
 if __name__ == "__main__":

@@ -1,7 +1,10 @@
 """The eval entry points run end to end at their smoke sizes (what CI runs of the long jobs)."""
 
+import dataclasses
 import json
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -183,6 +186,21 @@ def test_bench_pi05_two_cameras():
     assert base["method"] == "baseline" and base["prefix_tokens"] == 2 * 64 + 8 and base["ms"] > 0
 
 
+def test_bench_pi05_times_each_dtype_with_its_parameters():
+    """bfloat16 rows run bfloat16 parameters (as openpi serves them), each row set against its float32 row."""
+    result = bench_pi05.run("smoke", [112], [0.5], [0], repeats=1, num_steps=1, warmup=0,
+                            dtypes=["float32", "bfloat16"])
+    rows = {(r["dtype"], r["method"]): r for r in result["rows"]}
+    assert result["dtypes"] == ["float32", "bfloat16"] and len(rows) == 2 * 4
+    for (dtype, method), r in rows.items():
+        assert (r["over_first_dtype"] is None) == (dtype == "float32")
+        if dtype == "bfloat16":
+            assert r["over_first_dtype"] == pytest.approx(rows["float32", method]["ms"] / r["ms"])
+    assert "st-merge 50%, bfloat16 (" in bench_pi05.markdown(result)
+    config = dataclasses.replace(bench_pi05.STACKS["smoke"], dtype="bfloat16")
+    assert {leaf.dtype for leaf in jax.tree.leaves(bench_pi05.parameters(config))} == {jnp.dtype("bfloat16")}
+
+
 def test_bench_pi05_rejects_bad_arguments(capsys):
     with pytest.raises(SystemExit, match="--layers must be SigLIP layers"):
         bench_pi05.main(["--layers", "40"])
@@ -192,7 +210,7 @@ def test_bench_pi05_rejects_bad_arguments(capsys):
     with pytest.raises(SystemExit):
         bench_pi05.main(["--num-steps", "ten"])
     with pytest.raises(SystemExit):
-        bench_pi05.main(["--dtype", "float16"])
+        bench_pi05.main(["--dtypes", "float16"])
     with pytest.raises(SystemExit):
         bench_pi05.main(["--warmup", "-1"])
     assert "argument --num-steps: must be an integer >= 1, got 'ten'" in capsys.readouterr().err
