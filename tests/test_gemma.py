@@ -72,6 +72,36 @@ def test_kv_cache_equals_one_joint_pass():
     np.testing.assert_allclose(cached, joint, rtol=1e-5, atol=1e-5)
 
 
+def test_per_layer_parameters_compute_what_the_stack_computes():
+    """`scan=False` with the stacked tree converted to `layers_<i>`: the same outputs and KV cache, both call
+    patterns; the conversion round-trips and a tree of neither layout is refused."""
+    stacked = gemma.Module((LM, EXPERT), adarms=(False, True), vocab_size=100)
+    unrolled = stacked.clone(scan=False)
+    params = stacked.init(jax.random.key(0), method="init_all")["params"]
+    params = jax.tree.map(lambda p: p + 0.02 * jax.random.normal(jax.random.key(1), p.shape), params)
+    per_layer = gemma.convert_layout(params, scan=False)
+    assert "layers" not in per_layer and {"layers_0", "layers_1"} <= set(per_layer)
+    assert jax.tree.structure(per_layer) == jax.tree.structure(unrolled.init(jax.random.key(0), method="init_all")[
+        "params"])
+    again = gemma.convert_layout(per_layer, scan=True)
+    assert jax.tree.all(jax.tree.map(lambda a, b: bool(jnp.array_equal(a, b)), again, params))
+    keys = jax.random.split(jax.random.key(2), 3)
+    prefix, suffix = jax.random.normal(keys[0], (2, 5, 64)), jax.random.normal(keys[1], (2, 3, 32))
+    cond = jax.random.normal(keys[2], (2, 32))
+    positions = jnp.broadcast_to(jnp.arange(8), (2, 8))
+    causal = jnp.broadcast_to(jnp.tril(jnp.ones((8, 8), bool)), (2, 8, 8))
+    _, cache = _run(stacked, params, [prefix, None], positions[:, :5], causal[:, :5, :5])
+    _, cache_unrolled = _run(unrolled, per_layer, [prefix, None], positions[:, :5], causal[:, :5, :5])
+    for a, b in zip(cache, cache_unrolled):
+        np.testing.assert_allclose(b, a, rtol=1e-6, atol=1e-6)
+    (_, out), _ = _run(stacked, params, [None, suffix], positions[:, 5:], causal[:, 5:], [None, cond], kv_cache=cache)
+    (_, out_unrolled), _ = _run(unrolled, per_layer, [None, suffix], positions[:, 5:], causal[:, 5:], [None, cond],
+                                kv_cache=cache_unrolled)
+    np.testing.assert_allclose(out_unrolled, out, rtol=1e-6, atol=1e-6)
+    with pytest.raises(ValueError, match="'layers' or 'layers_<i>'"):
+        gemma.convert_layout({"embedder": {}}, scan=False)
+
+
 @pytest.mark.parametrize("chunk", [1, 3, 4, 10])
 def test_query_chunks_give_the_same_attention(chunk):
     keys = jax.random.split(jax.random.key(0), 3)

@@ -106,6 +106,29 @@ def test_query_chunks_keep_the_actions(fixture):
                                atol=1e-5, rtol=0)
 
 
+def test_per_layer_parameters_act_as_openpis_stacked_tree(fixture, merging):
+    """`layout="per-layer"` with openpi's tree converted: the same actions unmerged and merged, and
+    the same gradients of the merged loss."""
+    data, config, params, obs = fixture
+    per_layer = pi05.convert_layout(params, "per-layer")
+    assert "encoderblock_0" in per_layer["PaliGemma"]["img"]["Transformer"] and "layers_0" in per_layer[
+        "PaliGemma"]["llm"]
+    assert jax.tree.structure(pi05.convert_layout(per_layer, "stacked")) == jax.tree.structure(params)
+    for policy in (pi05.Pi05(config), merging):  # the merged one last: its gradients are checked below
+        unrolled = pi05.Pi05(dataclasses.replace(policy.config, layout="per-layer"))
+        assert jax.tree.structure(jax.eval_shape(unrolled.init, jax.random.key(0))) == jax.tree.structure(per_layer)
+        np.testing.assert_allclose(
+            unrolled.sample_actions(per_layer, jax.random.key(0), obs, noise=data["sample/noise"]),
+            policy.sample_actions(params, jax.random.key(0), obs, noise=data["sample/noise"]), atol=2e-5, rtol=0)
+    grads = [jax.grad(lambda p, pol=pol: pol.compute_loss(p, jax.random.key(3), obs, data["sample/actions"],
+                                                          train=True).mean())(tree)
+             for pol, tree in ((merging, params), (unrolled, per_layer))]
+    for a, b in zip(jax.tree.leaves(pi05.convert_layout(grads[1], "stacked")), jax.tree.leaves(grads[0])):
+        np.testing.assert_allclose(a, b, atol=1e-5, rtol=0)  # training's gradients too
+    with pytest.raises(ValueError, match="layout must be one of"):
+        pi05.convert_layout(params, "unrolled")
+
+
 def test_dropping_a_masked_camera_is_exact(fixture):
     data, config, params, obs = fixture
     masks = {**obs.image_masks, WRIST: np.zeros(2, bool)}
@@ -419,6 +442,8 @@ def test_bad_configs():
                         action_expert_variant=gemma.GemmaConfig(33, 2, 128, 4, 1, 16))
     with pytest.raises(ValueError, match="dtype must be"):
         pi05.Pi05Config(dtype="float16")
+    with pytest.raises(ValueError, match="layout must be one of"):
+        pi05.Pi05Config(layout="scan")
     with pytest.raises(ValueError, match="needs a patch size"):
         pi05.Pi05Config(vision="So400m")
 

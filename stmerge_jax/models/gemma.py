@@ -10,8 +10,11 @@ time) replace each RMSNorm's `scale` with a zero-initialised `Dense_0` that yiel
 shift and a gate on the residual branch.
 
 Layers are stacked on a leading depth axis under `layers` (openpi's `nn.scan`) and are
-rematerialised in the backward pass. The key/value cache is the per-layer (K, V) of the
-tokens seen so far, (depth, B, S, num_kv_heads, head_dim) each, RoPE already applied.
+rematerialised in the backward pass; with `scan=False` each has its own parameters under
+`layers_<i>` (`convert_layout` maps one tree to the other): on CPU a scan copies each layer's
+weights out of the stack on every call, which dominates where few tokens are computed (the action
+expert's flow steps). The key/value cache is the per-layer (K, V) of the tokens seen so far,
+(depth, B, S, num_kv_heads, head_dim) each, RoPE already applied, in either layout.
 """
 
 from __future__ import annotations
@@ -278,6 +281,7 @@ class Module(nn.Module):
       embed_dtype: dtype of the activations ("float32" or "bfloat16").
       vocab_size: rows of the embedding table (PaliGemma's 257152).
       query_chunk: queries per attention block (`attend`); None: one block, as openpi.
+      scan: layers stacked under `layers` and run as one scan (openpi's tree), or each under `layers_<i>`.
     """
 
     configs: tuple[GemmaConfig, ...]
@@ -285,6 +289,7 @@ class Module(nn.Module):
     embed_dtype: str = "float32"
     vocab_size: int = PALIGEMMA_VOCAB_SIZE
     query_chunk: int | None = None
+    scan: bool = True
 
     def setup(self):
         first = self.configs[0]
@@ -296,9 +301,12 @@ class Module(nn.Module):
             raise ValueError(f"adarms needs one flag per expert, got {self.adarms} for {len(self.configs)} experts")
         self.embedder = Embedder(self.vocab_size, first.width)
         block = nn.remat(Block, prevent_cse=False, policy=jax.checkpoint_policies.nothing_saveable)
-        self.layers = nn.scan(block, variable_axes={"params": 0}, split_rngs={"params": True},
-                              in_axes=(0, nn.broadcast, nn.broadcast, nn.broadcast, nn.broadcast), length=first.depth)(
-                                  self.configs, self.query_chunk)
+        if self.scan:
+            self.layers = nn.scan(block, variable_axes={"params": 0}, split_rngs={"params": True},
+                                  in_axes=(0, nn.broadcast, nn.broadcast, nn.broadcast, nn.broadcast),
+                                  length=first.depth)(self.configs, self.query_chunk)
+        else:
+            self.layers = [block(self.configs, self.query_chunk) for _ in range(first.depth)]  # named layers_<i>
         self.final_norms = [RMSNorm(name=_name("final_norm", i)) for i in range(len(self.configs))]
 
     def embed(self, tokens: jax.Array) -> jax.Array:
@@ -327,7 +335,16 @@ class Module(nn.Module):
             if flag != (cond is not None) and xs[i] is not None:
                 raise ValueError(f"expert {i} {'needs' if flag else 'takes no'} adarms_cond")
         xs = [None if x is None else jnp.asarray(x, self.embed_dtype) for x in xs]
-        xs, kv_cache = self.layers(xs, kv_cache, positions, jnp.asarray(mask)[:, None], list(adarms_cond), key_bias)
+        mask = jnp.asarray(mask)[:, None]
+        if self.scan:
+            xs, kv_cache = self.layers(xs, kv_cache, positions, mask, list(adarms_cond), key_bias)
+        else:
+            kv = []
+            for i, layer in enumerate(self.layers):
+                cache = None if kv_cache is None else (kv_cache[0][i], kv_cache[1][i])
+                xs, layer_kv = layer(xs, cache, positions, mask, list(adarms_cond), key_bias)
+                kv.append(layer_kv)
+            kv_cache = tuple(jnp.stack(t) for t in zip(*kv))
         return [None if x is None else norm(x, c)[0] for norm, x, c in zip(self.final_norms, xs, adarms_cond)], kv_cache
 
     def init_all(self):
@@ -336,3 +353,19 @@ class Module(nn.Module):
         n = len(self.configs)
         self([jnp.zeros((1, 1, c.width), self.embed_dtype) for c in self.configs], jnp.zeros((1, n), jnp.int32),
              jnp.ones((1, n, n), bool), [jnp.zeros((1, c.width)) if a else None for a, c in zip(self.adarms, self.configs)])
+
+
+def convert_layout(params: dict, scan: bool) -> dict:
+    """Convert a decoder parameter tree between the scan (stacked `layers`) and per-layer (`layers_<i>`) layouts."""
+    if not isinstance(params, dict) or "layers" not in params and "layers_0" not in params:
+        raise ValueError("params must be a decoder parameter tree with 'layers' or 'layers_<i>' entries (the 'llm' "
+                         f"params), got keys {sorted(params) if isinstance(params, dict) else type(params).__name__}")
+    tree = dict(params)
+    if scan and "layers" not in tree:
+        names = sorted((k for k in tree if k.startswith("layers_")), key=lambda k: int(k.split("_")[1]))
+        tree["layers"] = jax.tree.map(lambda *xs: jnp.stack(xs), *[tree.pop(k) for k in names])
+    elif not scan and "layers" in tree:
+        stacked = tree.pop("layers")
+        for i in range(jax.tree.leaves(stacked)[0].shape[0]):
+            tree[f"layers_{i}"] = jax.tree.map(lambda x, i=i: x[i], stacked)
+    return tree

@@ -43,6 +43,7 @@ from stmerge_jax.schedule import MergeSchedule
 IMAGE_KEYS = ("base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb")
 CHECKPOINT_RESOLUTION = (224, 224)  # openpi's; the position embedding keeps its grid at every resolution
 PREFIX_MODES = ("merged", "unmerged", "averaged", "pooled")  # `Pi05Config.prefix`
+LAYOUTS = ("stacked", "per-layer")  # `Pi05Config.layout`
 
 
 @flax.struct.dataclass
@@ -117,6 +118,10 @@ class Pi05Config:
         each token at its anchor patch's / its centroid's raster index in the camera's full grid, which keeps
         every camera's span, the prompt and the actions where the unmerged model has them; "sorted": the
         tokens numbered in the raster order of their centroids. Only with the "merged" and "averaged" prefixes.
+      layout: how SigLIP's and the decoder's layers hold their parameters. "stacked": openpi's tree (layers on a
+        leading depth axis, run as scans). "per-layer": each layer its own (`convert_layout` maps a stacked tree,
+        e.g. an openpi checkpoint, to it), which on CPU saves the copy of every layer's weights out of the stack
+        on every call (`stmerge-bench-pi05 --layouts`).
     """
 
     vision: str | ViTSize = "So400m/14"
@@ -135,6 +140,7 @@ class Pi05Config:
     prefix: str = "merged"
     size_bias: bool = False
     lm_positions: str = "sequential"
+    layout: str = "stacked"
 
     def __post_init__(self):
         for name in ("action_dim", "action_horizon", "max_token_len", "vocab_size", "query_chunk"):
@@ -145,6 +151,8 @@ class Pi05Config:
                 raise ValueError(f"{name} must be an int >= 1, got {value!r}")
         if self.dtype not in ("float32", "bfloat16"):
             raise ValueError(f"dtype must be 'float32' or 'bfloat16', got {self.dtype!r}")
+        if self.layout not in LAYOUTS:
+            raise ValueError(f"layout must be one of {LAYOUTS}, got {self.layout!r}")
         object.__setattr__(self, "cameras", tuple(self.cameras))
         object.__setattr__(self, "masked_cameras", tuple(self.masked_cameras))
         object.__setattr__(self, "resolution", tuple(self.resolution))
@@ -265,6 +273,19 @@ class Pi05Config:
         return out
 
 
+def convert_layout(params: dict, layout: str) -> dict:
+    """A policy's parameter tree in `layout` (`Pi05Config.layout`): SigLIP's and the decoder's layers stacked (openpi's
+    tree) or per layer; the other entries unchanged."""
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
+    if not isinstance(params, dict) or not isinstance(params.get("PaliGemma"), dict):
+        raise ValueError("params must be a pi0.5 parameter tree with a 'PaliGemma' entry")
+    scan = layout == "stacked"
+    paligemma = {**params["PaliGemma"], "img": siglip.convert_layout(params["PaliGemma"]["img"], scan),
+                 "llm": gemma.convert_layout(params["PaliGemma"]["llm"], scan)}
+    return {**params, "PaliGemma": paligemma}
+
+
 def make_attn_mask(input_mask: jax.Array, ar_mask: jax.Array) -> jax.Array:
     """big_vision's prefix-LM mask: token i sees valid token j iff cumsum(ar)[j] <= cumsum(ar)[i].
 
@@ -313,7 +334,7 @@ class Pi05:
     def img(self) -> nn.Module:
         c, v = self.config, self.config.vision_size
         return siglip.Module(num_classes=v.num_classes, patch_size=v.patch, width=v.width, depth=v.depth,
-                             mlp_dim=v.mlp_dim, num_heads=v.num_heads, pool_type="none", scan=True,
+                             mlp_dim=v.mlp_dim, num_heads=v.num_heads, pool_type="none", scan=c.layout == "stacked",
                              dtype_mm=c.dtype, schedule=c.schedule,
                              posemb_grid=tuple(r // p for r, p in zip(CHECKPOINT_RESOLUTION, v.patch)))
 
@@ -321,7 +342,7 @@ class Pi05:
     def llm(self) -> nn.Module:
         c = self.config
         return gemma.Module(configs=(c.lm, c.expert), adarms=(False, True), embed_dtype=c.dtype,
-                            vocab_size=c.vocab_size, query_chunk=c.query_chunk)
+                            vocab_size=c.vocab_size, query_chunk=c.query_chunk, scan=c.layout == "stacked")
 
     def init(self, rng: jax.Array) -> dict:
         """Freshly initialised parameters with openpi's tree, names and initialisers."""
