@@ -12,15 +12,17 @@ the process's peak memory, and the speed-up the FLOPs model predicts for the ful
 float32 parameters; a 224-px call takes about a minute on 2 cores, a 1024-px one much longer: run it in
 the background); `--stack cpu` a scaled-down stack whose token costs keep pi0.5's proportions. Weights
 are freshly initialised: latency does not depend on their values (fidelity of the schedules is checked
-by the evaluation, not here). `--dtypes float32 bfloat16` times every row in each, one after the other in
-the same process; bfloat16 runs with bfloat16 parameters, as openpi's `create_trained_policy` restores
-them for serving. The results file is rewritten after each resolution.
+by the evaluation, not here). `--dtypes float32 bfloat16` and `--layouts stacked per-layer` time every
+row in each, one after the other in the same process; bfloat16 runs with bfloat16 parameters, as
+openpi's `create_trained_policy` restores them for serving; per-layer gives SigLIP's and the decoder's
+layers their own parameters (`Pi05Config.layout`). The results file is rewritten after each resolution.
 
   stmerge-bench-pi05                        # scaled stack at 224, 512, 1024 px (~15 min)
   stmerge-bench-pi05 --stack full --drop-masked --warmup 0 --stem bench_pi05_full_libero --readme docs/models.md
                                             # the real size, LIBERO's 2 cameras (about an hour)
   stmerge-bench-pi05 --resolutions 224 512 --keeps 0.3
   stmerge-bench-pi05 --stack full --resolutions 224 --dtypes float32 bfloat16 --stem bench_pi05_full_dtypes
+  stmerge-bench-pi05 --stack full --resolutions 224 --layouts stacked per-layer --stem bench_pi05_full_layouts
   stmerge-bench-pi05 --smoke                # tiny, for CI
   stmerge-bench-pi05 --readme docs/models.md   # refresh the docs table
 """
@@ -120,9 +122,9 @@ def measure(policy: pi05.Pi05, params, obs, repeats: int, warmup: int, num_steps
 
 
 def parameters(config: pi05.Pi05Config) -> dict:
-    """Freshly initialised parameters in the config's dtype: float32, or bfloat16 as openpi serves a policy
-    (`create_trained_policy` restores them with dtype=bfloat16), cast a leaf at a time so that the float32 tree
-    is never held beside a full bfloat16 copy."""
+    """Freshly initialised parameters in the config's layout and dtype: float32, or bfloat16 as openpi serves a
+    policy (`create_trained_policy` restores them with dtype=bfloat16), cast a leaf at a time so that the float32
+    tree is never held beside a full bfloat16 copy."""
     params = pi05.Pi05(config).init(jax.random.key(0))  # the tree is the same at every resolution
     if config.dtype == "float32":
         return params
@@ -135,30 +137,35 @@ def parameters(config: pi05.Pi05Config) -> dict:
 
 
 def run(stack: str, resolutions, keeps, layers, repeats: int, num_steps: int, warmup: int = 1,
-        dtypes=(None,), drop_masked: bool = False, on_resolution=None) -> dict:
-    """Every schedule of `methods` at each resolution in each of `dtypes` (None: the stack's), timed in one
-    process, one dtype after the other (one parameter tree in memory at a time); `on_resolution(result)` after each
-    resolution with the rows so far (a long run leaves what it measured)."""
+        dtypes=(None,), layouts=("stacked",), drop_masked: bool = False, on_resolution=None) -> dict:
+    """Every schedule of `methods` at each resolution, in each dtype of `dtypes` (None: the stack's) and parameter
+    layout of `layouts` (`Pi05Config.layout`), timed in one process, one (dtype, layout) after the other with its own
+    freshly initialised parameters (one tree in memory at a time); `on_resolution(result)` after each resolution
+    with the rows so far (a long run leaves what it measured)."""
     dtypes = list(dict.fromkeys(d or STACKS[stack].dtype for d in dtypes))
+    layouts = list(dict.fromkeys(layouts))
     if not dtypes or set(dtypes) - {"float32", "bfloat16"}:
         raise ValueError(f"dtypes must be some of float32, bfloat16; got {dtypes}")
-    base_config = dataclasses.replace(STACKS[stack], dtype=dtypes[0],
+    if not layouts or set(layouts) - set(pi05.LAYOUTS):
+        raise ValueError(f"layouts must be some of {pi05.LAYOUTS}; got {layouts}")
+    base_config = dataclasses.replace(STACKS[stack], dtype=dtypes[0], layout=layouts[0],
                                       masked_cameras=(MASKED_CAMERA,) if drop_masked else ())
-    result = {"stack": stack, "config": _describe(base_config), "dtypes": dtypes,
+    result = {"stack": stack, "config": _describe(base_config), "dtypes": dtypes, "layouts": layouts,
               "cameras": list(base_config.prefix_cameras), "layers": list(layers), "repeats": repeats,
               "warmup": warmup, "num_steps": num_steps, "shares": {}, "paper": PAPER, "machine": machine_info(),
               "rows": []}
     start = time.perf_counter()
     for dtype in dtypes:
-        config = dataclasses.replace(base_config, dtype=dtype)
-        params = parameters(config)
-        for res in tqdm(resolutions, desc=f"bench_pi05 {dtype}", unit="res"):
-            _resolution(result, dataclasses.replace(config, resolution=(res, res)), params, keeps, layers, repeats,
-                        warmup, num_steps)
-            result["seconds"] = time.perf_counter() - start
-            if on_resolution is not None:
-                on_resolution(result)
-        del params
+        for layout in layouts:
+            config = dataclasses.replace(base_config, dtype=dtype, layout=layout)
+            params = parameters(config)
+            for res in tqdm(resolutions, desc=f"bench_pi05 {dtype} {layout}", unit="res"):
+                _resolution(result, dataclasses.replace(config, resolution=(res, res)), params, keeps, layers,
+                            repeats, warmup, num_steps)
+                result["seconds"] = time.perf_counter() - start
+                if on_resolution is not None:
+                    on_resolution(result)
+            del params
     return result
 
 
@@ -170,7 +177,8 @@ def _resolution(result: dict, config: pi05.Pi05Config, params, keeps, layers, re
     schedules = methods(config.vision_size, config.grid, keeps, layers,  # ToMe's own schedule at equal policy FLOPs
                         lambda s, c=config: dataclasses.replace(c, schedule=s).flops(num_steps)["total"])
     result["shares"][res] = {"flops": shares(config.flops(num_steps)), "full_flops": shares(full.flops(num_steps))}
-    first = {(r["resolution"], r["method"]): r["ms"] for r in result["rows"] if r["dtype"] == result["dtypes"][0]}
+    first = {(r["resolution"], r["method"]): r["ms"] for r in result["rows"]
+             if (r["dtype"], r["layout"]) == (result["dtypes"][0], result["layouts"][0])}
     base = None
     for name, schedule in tqdm(schedules.items(), desc=f"{res}px", unit="method", leave=False):
         policy = pi05.Pi05(dataclasses.replace(config, schedule=schedule))
@@ -179,9 +187,10 @@ def _resolution(result: dict, config: pi05.Pi05Config, params, keeps, layers, re
         full_flops = dataclasses.replace(full, schedule=schedule).flops(num_steps)
         base = base or {"ms": timed["ms"], "flops": flops["total"], "full": full_flops["total"]}
         result["rows"].append({
-            "resolution": res, "method": name, "dtype": config.dtype, "tokens_per_camera": flops["tokens_per_camera"],
-            "prefix_tokens": flops["prefix_tokens"], **timed, "speedup": base["ms"] / timed["ms"],
-            "over_first_dtype": first[res, name] / timed["ms"] if (res, name) in first else None,
+            "resolution": res, "method": name, "dtype": config.dtype, "layout": config.layout,
+            "tokens_per_camera": flops["tokens_per_camera"], "prefix_tokens": flops["prefix_tokens"], **timed,
+            "speedup": base["ms"] / timed["ms"],
+            "over_first": first[res, name] / timed["ms"] if (res, name) in first else None,
             "predicted_speedup": base["flops"] / flops["total"],
             "measured_over_predicted": (base["ms"] / timed["ms"]) / (base["flops"] / flops["total"]),
             "gflops": flops["total"] / 1e9, "flops_shares": shares(flops),
@@ -203,15 +212,20 @@ def markdown(result: dict) -> str:
     lines = ["| px | method | tokens/camera | prefix tokens | ms | speed-up | predicted (FLOPs) | measured/predicted "
              "| vision / prefix / action expert, measured | peak RSS GB | full pi0.5 predicted | paper (measured) |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    dtypes = result.get("dtypes") or [result["dtype"]]  # results files from before --dtypes name one
+    # results files from before --dtypes / --layouts name one dtype and no layout
+    dtypes, layouts = result.get("dtypes") or [result["dtype"]], result.get("layouts", ["stacked"])
+
+    def variant(dtype, layout):  # the parts of a row's variant that vary in this run
+        return " ".join(part for part, several in ((dtype, len(dtypes) > 1), (layout, len(layouts) > 1)) if several)
+
     for r in result["rows"]:
         paper = PAPER.get(r["resolution"])
         paper = f"{paper[0]}x at keep {paper[1]:.0%}" if paper and r["method"] == "baseline" else ""
         split = " / ".join(f"{r['measured_shares'][k]:.0%}" for k in SHARES)
-        method = r["method"]
-        if len(dtypes) > 1:
-            method += f", {r['dtype']}" + (f" ({r['over_first_dtype']:.2f}x the {dtypes[0]} row)"
-                                           if r.get("over_first_dtype") else "")
+        method, over = r["method"], r.get("over_first", r.get("over_first_dtype"))
+        if len(dtypes) > 1 or len(layouts) > 1:
+            method += f", {variant(r.get('dtype'), r.get('layout', 'stacked'))}" + (
+                f" ({over:.2f}x the {variant(dtypes[0], layouts[0])} row)" if over else "")
         lines.append(f"| {r['resolution']} | {method} | {r['tokens_per_camera']} | {r['prefix_tokens']} | "
                      f"{r['ms']:.0f} | {r['speedup']:.2f}x | {r['predicted_speedup']:.2f}x | "
                      f"{r['measured_over_predicted']:.2f} | {split} | {r['peak_rss_gb']:.1f} | "
@@ -227,8 +241,11 @@ def markdown(result: dict) -> str:
               f"{result['layers']}; compiled ahead of time, then {result['warmup']} untimed and {result['repeats']} "
               "timed calls (the median); measured shares: `embed_prefix` (SigLIP) and one action-expert step x "
               "the flow steps, timed alone, the prefix pass the rest; peak RSS: the process's while the row ran; "
-              + ("bfloat16 rows with bfloat16 parameters (as openpi serves a policy), timed after the float32 ones in "
-                 "the same process; " if len(dtypes) > 1 else "") +
+              + ("bfloat16 rows with bfloat16 parameters (as openpi serves a policy); " if "bfloat16" in dtypes else "")
+              + ("per-layer rows with each layer's own parameters (`Pi05Config.layout`), stacked ones with openpi's "
+                 "stacked tree; " if "per-layer" in layouts else "")
+              + ("each variant timed after the one before in the same process, with its own random weights; "
+                 if len(dtypes) * len(layouts) > 1 else "") +
               f"random weights (latency does not depend on their values). jax {m['jax']} on {m['backend']} "
               f"({m['cpu']}), {m['date']}; {result.get('seconds', 0) / 60:.0f} min. Full pi0.5: So400m/14 + "
               "gemma_2b + gemma_300m, prompt 200 tokens; the paper's speed-ups were measured on a GPU."]
@@ -242,6 +259,9 @@ def main(argv=None) -> None:
     parser.add_argument("--dtypes", nargs="+", choices=("float32", "bfloat16"),
                         help="dtypes to time every row in, one after the other (default: the stack's); bfloat16 "
                              "with bfloat16 parameters, as openpi serves a policy")
+    parser.add_argument("--layouts", nargs="+", choices=pi05.LAYOUTS, default=["stacked"],
+                        help="parameter layouts to time every row in (default stacked, openpi's tree); per-layer: each "
+                             "layer its own parameters, which on CPU saves copying them out of the stack every call")
     parser.add_argument("--drop-masked", action="store_true",
                         help=f"2 cameras: {MASKED_CAMERA} masked and left out of the prefix (LIBERO's case)")
     parser.add_argument("--warmup", type=nonnegative_int, default=1, help="untimed calls after compiling, per row")
@@ -259,7 +279,7 @@ def main(argv=None) -> None:
         write_results(args.out, stem, result, markdown(result), args.readme, block)
 
     save(run(args.stack, args.resolutions, args.keeps, args.layers, args.repeats, args.num_steps, args.warmup,
-             args.dtypes or (None,), args.drop_masked, on_resolution=save))
+             args.dtypes or (None,), args.layouts, args.drop_masked, on_resolution=save))
 
 
 if __name__ == "__main__":

@@ -186,19 +186,23 @@ def test_bench_pi05_two_cameras():
     assert base["method"] == "baseline" and base["prefix_tokens"] == 2 * 64 + 8 and base["ms"] > 0
 
 
-def test_bench_pi05_times_each_dtype_with_its_parameters():
-    """bfloat16 rows run bfloat16 parameters (as openpi serves them), each row set against its float32 row."""
-    result = bench_pi05.run("smoke", [112], [0.5], [0], repeats=1, num_steps=1, warmup=0,
-                            dtypes=["float32", "bfloat16"])
-    rows = {(r["dtype"], r["method"]): r for r in result["rows"]}
-    assert result["dtypes"] == ["float32", "bfloat16"] and len(rows) == 2 * 4
-    for (dtype, method), r in rows.items():
-        assert (r["over_first_dtype"] is None) == (dtype == "float32")
-        if dtype == "bfloat16":
-            assert r["over_first_dtype"] == pytest.approx(rows["float32", method]["ms"] / r["ms"])
-    assert "st-merge 50%, bfloat16 (" in bench_pi05.markdown(result)
-    config = dataclasses.replace(bench_pi05.STACKS["smoke"], dtype="bfloat16")
-    assert {leaf.dtype for leaf in jax.tree.leaves(bench_pi05.parameters(config))} == {jnp.dtype("bfloat16")}
+def test_bench_pi05_times_each_dtype_and_layout_with_its_parameters():
+    """bfloat16 rows run bfloat16 parameters (as openpi serves them), per-layer rows per-layer ones; each row is set
+    against the first variant's (float32, stacked)."""
+    result = bench_pi05.run("smoke", [112], [], [0], repeats=1, num_steps=1, warmup=0,  # the baseline row alone
+                            dtypes=["float32", "bfloat16"], layouts=["stacked", "per-layer"])
+    rows = {(r["dtype"], r["layout"], r["method"]): r for r in result["rows"]}
+    assert result["dtypes"] == ["float32", "bfloat16"] and result["layouts"] == ["stacked", "per-layer"]
+    assert len(rows) == len(result["rows"]) == 4
+    for (dtype, layout, method), r in rows.items():
+        assert (r["over_first"] is None) == ((dtype, layout) == ("float32", "stacked"))
+        if r["over_first"] is not None:
+            assert r["over_first"] == pytest.approx(rows["float32", "stacked", method]["ms"] / r["ms"])
+    assert "baseline, bfloat16 per-layer (" in bench_pi05.markdown(result)
+    config = dataclasses.replace(bench_pi05.STACKS["smoke"], dtype="bfloat16", layout="per-layer")
+    params = bench_pi05.parameters(config)
+    assert {leaf.dtype for leaf in jax.tree.leaves(params)} == {jnp.dtype("bfloat16")}
+    assert "layers_0" in params["PaliGemma"]["llm"]
 
 
 def test_bench_pi05_rejects_bad_arguments(capsys):
