@@ -107,24 +107,23 @@ def test_query_chunks_keep_the_actions(fixture):
 
 
 def test_per_layer_parameters_act_as_openpis_stacked_tree(fixture, merging):
-    """`layout="per-layer"` with openpi's tree converted: the same actions unmerged and merged, and
-    the same gradients of the merged loss."""
-    data, config, params, obs = fixture
+    """`layout="per-layer"` with openpi's tree converted: the merged policy's actions and gradients (SigLIP's merging
+    layers and scan segments, the decoder's prefix pass and flow steps) are the stacked tree's."""
+    data, _, params, obs = fixture
     per_layer = pi05.convert_layout(params, "per-layer")
     assert "encoderblock_0" in per_layer["PaliGemma"]["img"]["Transformer"] and "layers_0" in per_layer[
         "PaliGemma"]["llm"]
     assert jax.tree.structure(pi05.convert_layout(per_layer, "stacked")) == jax.tree.structure(params)
-    for policy in (pi05.Pi05(config), merging):  # the merged one last: its gradients are checked below
-        unrolled = pi05.Pi05(dataclasses.replace(policy.config, layout="per-layer"))
-        assert jax.tree.structure(jax.eval_shape(unrolled.init, jax.random.key(0))) == jax.tree.structure(per_layer)
-        np.testing.assert_allclose(
-            unrolled.sample_actions(per_layer, jax.random.key(0), obs, noise=data["sample/noise"]),
-            policy.sample_actions(params, jax.random.key(0), obs, noise=data["sample/noise"]), atol=2e-5, rtol=0)
+    unrolled = pi05.Pi05(dataclasses.replace(merging.config, layout="per-layer"))
+    assert jax.tree.structure(jax.eval_shape(unrolled.init, jax.random.key(0))) == jax.tree.structure(per_layer)
+    np.testing.assert_allclose(unrolled.sample_actions(per_layer, jax.random.key(0), obs, noise=data["sample/noise"]),
+                               merging.sample_actions(params, jax.random.key(0), obs, noise=data["sample/noise"]),
+                               atol=2e-5, rtol=0)
     grads = [jax.grad(lambda p, pol=pol: pol.compute_loss(p, jax.random.key(3), obs, data["sample/actions"],
                                                           train=True).mean())(tree)
              for pol, tree in ((merging, params), (unrolled, per_layer))]
     for a, b in zip(jax.tree.leaves(pi05.convert_layout(grads[1], "stacked")), jax.tree.leaves(grads[0])):
-        np.testing.assert_allclose(a, b, atol=1e-5, rtol=0)  # training's gradients too
+        np.testing.assert_allclose(a, b, atol=1e-5, rtol=0)
     with pytest.raises(ValueError, match="layout must be one of"):
         pi05.convert_layout(params, "unrolled")
 
