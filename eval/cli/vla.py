@@ -212,6 +212,11 @@ def curve_command(args: argparse.Namespace) -> int:
     found = train_lib.snapshots(args.run_dir)
     if not found:
         raise SystemExit(f"--run: {args.run_dir} has no snapshots (train it with --snapshot-every)")
+    if args.every:
+        found = {step: path for step, path in found.items() if step % args.every == 0}
+        if not found:
+            raise SystemExit(f"--every {args.every}: no snapshot of {args.run_dir} is at a multiple of it "
+                             f"(its steps: {sorted(train_lib.snapshots(args.run_dir))})")
     tasks = [t for t in scenes.covered_tasks() if t.suite in args.suites][:args.tasks]
     settings = {"suites": args.suites, "tasks": [t.name for t in tasks], "episodes": args.episodes,
                 "max_steps": args.max_steps, "replan": args.replan, "split": "validation"}
@@ -400,6 +405,8 @@ def parser() -> argparse.ArgumentParser:
                     help="run directory trained with --snapshot-every")
     task_arguments(lc, episodes=5, what="episodes per task")
     lc.add_argument("--max-steps", type=positive_int, help="end episodes after this many steps")
+    lc.add_argument("--every", type=positive_int, help="only the snapshots at multiples of this many steps "
+                    "(default: every one)")
     lc.add_argument("--replan", type=positive_int, default=REPLAN_STEPS)
     lc.add_argument("--out", default="results")
     lc.add_argument("--stem", default="curve")

@@ -232,6 +232,10 @@ def test_snapshots_make_a_learning_curve(data, tmp_path):
     stamps = [c.stat().st_mtime_ns for c in cached]
     assert vla.main(args) == 0 and [c.stat().st_mtime_ns for c in cached] == stamps  # kept, not evaluated again
     assert json.loads((tmp_path / "res" / "c.json").read_text())["points"] == result["points"]
+    assert vla.main([*args, "--every", "12"]) == 0  # only the snapshots at multiples of 12, from their caches
+    assert [p["step"] for p in json.loads((tmp_path / "res" / "c.json").read_text())["points"]] == [12]
+    with pytest.raises(SystemExit, match="no snapshot of .* is at a multiple of it"):
+        vla.main([*args, "--every", "5"])
     with pytest.raises(SystemExit, match="has no snapshots"):
         vla.main(["curve", "--run", str(tmp_path / "res")])
     with pytest.raises(ValueError, match="must be a multiple of checkpoint_every"):
