@@ -1,6 +1,7 @@
 """Benchmark: end-to-end pi0.5 `sample_actions` latency with ToMe and ST-Merge, 224 to 1024 px.
 
-In one process and one run, per resolution: the policy (three cameras as pi0.5, or two with the
+In one process and one run, per resolution (its rows timed in rounds that call each in turn, so a
+drifting load falls on all alike): the policy (three cameras as pi0.5, or two with the
 masked one left out as in LIBERO; 10 flow steps; batch 1) without merging, and with ToMe and ST-Merge
 schedules that keep a share of each camera's tokens after SigLIP's first layers (`--keeps`,
 `--layers`), and ToMe with its own constant-r schedule at ST-Merge's FLOPs. For each: milliseconds
@@ -36,6 +37,7 @@ runtime.configure()  # an entry point: XLA's flag and headless OpenGL before jax
 # isort: on
 
 import dataclasses
+import statistics
 import time
 
 import jax
@@ -48,7 +50,7 @@ from stmerge_eval.bench.options import check_schedule_arguments, schedule_parser
 from stmerge_eval.bench.siglip import methods, views
 from stmerge_eval.presets import apply_smoke
 from stmerge_eval.report.files import write_results
-from stmerge_eval.report.timing import PeakRSS, machine_info, time_call
+from stmerge_eval.report.timing import PeakRSS, machine_info
 from stmerge_jax.flops import ViTSize
 from stmerge_jax.models import gemma, pi05
 
@@ -98,27 +100,65 @@ def compiled(fn, *args):
     return out, time.perf_counter() - start
 
 
-def measure(policy: pi05.Pi05, params, obs, repeats: int, warmup: int, num_steps: int) -> dict:
-    """One row: `sample_actions` (batch 1) compiled ahead of time, then `warmup` untimed and `repeats` timed calls
-    (the median); the process's peak resident memory during them and XLA's planned bytes for the call; and the
-    latency of its stages: SigLIP with the prompt's embedding (`embed_prefix`), and one action-expert step on the
-    cached prefix (`velocity`, x num_steps), the prefix pass being the rest."""
+@dataclasses.dataclass
+class Calls:
+    """One schedule's calls, compiled ahead of time: `sample_actions` (batch 1), SigLIP with the prompt's embedding
+    (`embed_prefix`) and one action-expert step on the cached prefix (`velocity`)."""
+
+    policy: pi05.Pi05
+    sample: object
+    encode: object
+    step: object
+    compile_s: float
+    xla_temp_gb: float | None
+
+
+def prepare(policy: pi05.Pi05, params, obs, num_steps: int) -> Calls:
     rng = jax.random.key(0)
     sample, compile_s = compiled(lambda p, o: policy.sample_actions(p, rng, o, num_steps=num_steps), params, obs)
     memory = sample.memory_analysis()
-    with PeakRSS() as rss:
-        ms = time_call(sample, params, obs, repeats=repeats, warmup=warmup)
     encode, _ = compiled(lambda p, o: policy.embed_prefix(p, o)[0], params, obs)
-    encode_ms = time_call(encode, params, obs, repeats=repeats, warmup=warmup)
-    # a cache of the prefill's shapes, not its values (latency does not depend on them): no extra prefix pass
-    cache = jax.tree.map(lambda s: jnp.ones(s.shape, s.dtype), jax.eval_shape(policy.prefill, params, obs))
-    x_t = jnp.zeros((1, policy.config.action_horizon, policy.config.action_dim), jnp.float32)
-    step, _ = compiled(policy.velocity, params, cache, x_t, jnp.ones((1,), jnp.float32))
-    step_ms = time_call(step, params, cache, x_t, jnp.ones((1,), jnp.float32), repeats=repeats, warmup=warmup)
-    vision, action = encode_ms / ms, num_steps * step_ms / ms
-    return {"ms": ms, "compile_s": compile_s, "peak_rss_gb": rss.peak / 2**30,
-            "xla_temp_gb": memory.temp_size_in_bytes / 2**30 if memory is not None else None,
-            "measured_shares": {"vision": vision, "prefix": 1.0 - vision - action, "action_expert": action}}
+    cache = jax.eval_shape(policy.prefill, params, obs)
+    x_t = jax.ShapeDtypeStruct((1, policy.config.action_horizon, policy.config.action_dim), jnp.float32)
+    step, _ = compiled(policy.velocity, params, cache, x_t, jax.ShapeDtypeStruct((1,), jnp.float32))
+    return Calls(policy, sample, encode, step, compile_s,
+                 memory.temp_size_in_bytes / 2**30 if memory is not None else None)
+
+
+def _ms(fn, *args) -> float:
+    start = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    return (time.perf_counter() - start) * 1e3
+
+
+def measure(rows: list[Calls], params, obs, repeats: int, warmup: int, num_steps: int) -> list[dict]:
+    """Every row's three calls in `warmup` untimed and `repeats` timed rounds, each round calling every row in turn
+    (so the machine's drifting load falls on all rows alike): per row the median ms of `sample_actions`, the
+    process's peak resident memory during its calls, XLA's planned temporary bytes, and the stages' shares of the
+    call (SigLIP through `embed_prefix`; one action-expert step x num_steps; the prefix pass the rest)."""
+    times = [{"sample": [], "encode": [], "step": []} for _ in rows]
+    peaks = [0] * len(rows)
+    for round_ in range(warmup + repeats):
+        for i, row in enumerate(rows):
+            with PeakRSS() as rss:
+                sample_ms = _ms(row.sample, params, obs)
+            peaks[i] = max(peaks[i], rss.peak)
+            encode_ms = _ms(row.encode, params, obs)
+            # a cache of the prefill's shapes, not its values (latency does not depend on them): no extra prefix pass
+            cache = jax.tree.map(lambda s: jnp.ones(s.shape, s.dtype), jax.eval_shape(row.policy.prefill, params, obs))
+            x_t = jnp.zeros((1, row.policy.config.action_horizon, row.policy.config.action_dim), jnp.float32)
+            step_ms = _ms(row.step, params, cache, x_t, jnp.ones((1,), jnp.float32))
+            del cache  # one row's cache at a time: at 1024 px each is hundreds of MB
+            if round_ >= warmup:
+                for key, ms in (("sample", sample_ms), ("encode", encode_ms), ("step", step_ms)):
+                    times[i][key].append(ms)
+    out = []
+    for row, t, peak in zip(rows, times, peaks):
+        ms, encode_ms, step_ms = (statistics.median(t[k]) for k in ("sample", "encode", "step"))
+        vision, action = encode_ms / ms, num_steps * step_ms / ms
+        out.append({"ms": ms, "compile_s": row.compile_s, "peak_rss_gb": peak / 2**30, "xla_temp_gb": row.xla_temp_gb,
+                    "measured_shares": {"vision": vision, "prefix": 1.0 - vision - action, "action_expert": action}})
+    return out
 
 
 def parameters(config: pi05.Pi05Config) -> dict:
@@ -179,11 +219,12 @@ def _resolution(result: dict, config: pi05.Pi05Config, params, keeps, layers, re
     result["shares"][res] = {"flops": shares(config.flops(num_steps)), "full_flops": shares(full.flops(num_steps))}
     first = {(r["resolution"], r["method"]): r["ms"] for r in result["rows"]
              if (r["dtype"], r["layout"]) == (result["dtypes"][0], result["layouts"][0])}
+    calls = [prepare(pi05.Pi05(dataclasses.replace(config, schedule=schedule)), params, obs, num_steps)
+             for schedule in tqdm(schedules.values(), desc=f"{res}px compile", unit="method", leave=False)]
     base = None
-    for name, schedule in tqdm(schedules.items(), desc=f"{res}px", unit="method", leave=False):
-        policy = pi05.Pi05(dataclasses.replace(config, schedule=schedule))
-        timed = measure(policy, params, obs, repeats, warmup, num_steps)
-        flops = policy.config.flops(num_steps)
+    for name, schedule, row, timed in zip(schedules, schedules.values(), calls,
+                                          measure(calls, params, obs, repeats, warmup, num_steps)):
+        flops = row.policy.config.flops(num_steps)
         full_flops = dataclasses.replace(full, schedule=schedule).flops(num_steps)
         base = base or {"ms": timed["ms"], "flops": flops["total"], "full": full_flops["total"]}
         result["rows"].append({
@@ -239,7 +280,7 @@ def markdown(result: dict) -> str:
     lines += ["", f"Stack `{result['stack']}`: {result['config']}. `sample_actions` with {result['num_steps']} flow "
               f"steps, batch 1, {' and '.join(dtypes)}, cameras {', '.join(result['cameras'])}; merges in SigLIP layers "
               f"{result['layers']}; compiled ahead of time, then {result['warmup']} untimed and {result['repeats']} "
-              "timed calls (the median); measured shares: `embed_prefix` (SigLIP) and one action-expert step x "
+              "timed rounds, each calling every row of a resolution in turn (the median); measured shares: `embed_prefix` (SigLIP) and one action-expert step x "
               "the flow steps, timed alone, the prefix pass the rest; peak RSS: the process's while the row ran; "
               + ("bfloat16 rows with bfloat16 parameters (as openpi serves a policy); " if "bfloat16" in dtypes else "")
               + ("per-layer rows with each layer's own parameters (`Pi05Config.layout`), stacked ones with openpi's "
