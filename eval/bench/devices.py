@@ -43,7 +43,7 @@ from stmerge_eval.policy.agent import model_config
 from stmerge_eval.policy.train import TrainConfig, Trainer
 from stmerge_eval.presets import MODELS, PROMPT_TOKENS, apply_smoke
 from stmerge_eval.report.files import write_results
-from stmerge_eval.report.timing import machine_info, time_call
+from stmerge_eval.report.timing import describe_machine, machine_info, time_call
 from stmerge_jax.models import pi05
 
 VOCAB = 512  # the shipped SentencePiece prompt tokenizer's
@@ -158,7 +158,7 @@ def markdown(result: dict) -> str:
                      f"{r['policy_actions_per_s']:.0f} | {r['policy_actions_speedup']:.2f}x |")
     lines += ["", f"The `{a['model']}` agent's model at {a['resolution']} px, batch {a['batch']} (training, "
               f"{a['noise_samples']} noise pairs per example, and policy calls), {a['steps']} timed steps after a "
-              f"compile step; jax {m['jax']} on {m['backend']} ({m['cpu']}, {m['cores']} cores), {m['date']}.", ""]
+              f"compile step; jax {m['jax']} on {m['backend']} ({describe_machine(m)}), {m['date']}.", ""]
     for block in result["modelled"]:
         lines += [f"Expected data-parallel training speed-up, `{block['model']}` stack at {block['resolution']} px "
                   f"({block['parameters'] / 1e6:.1f}M parameters, {block['training_gflops_per_example']:.3g} GFLOPs "
@@ -215,7 +215,7 @@ def main(argv=None) -> None:
     measured = measure(args.devices, args.model, args.resolution, args.batch, args.steps, args.noise_samples)
     modelled = [model_scaling(model, res, args.model_batch, args.noise_samples, args.model_devices, args.device_tflops, args.link_gbs)
                 for model, res in ((args.model, args.resolution), ("paper", 224))]
-    result = {"measured": measured, "modelled": modelled, "machine": {**machine_info(), "cores": os.cpu_count()},
+    result = {"measured": measured, "modelled": modelled, "machine": machine_info(),
               "measured_settings": {"model": args.model, "resolution": args.resolution, "batch": args.batch,
                                     "steps": args.steps, "noise_samples": args.noise_samples},
               "modelled_settings": {"batch": args.model_batch, "device_tflops": args.device_tflops, "link_gbs": args.link_gbs}}

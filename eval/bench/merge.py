@@ -30,7 +30,7 @@ from tqdm import tqdm
 
 import stmerge_jax as sm
 from stmerge_eval.report.files import write_results
-from stmerge_eval.report.timing import machine_info, time_call
+from stmerge_eval.report.timing import describe_machine, machine_info, time_call
 from stmerge_jax.models.siglip import Encoder1DBlock
 
 
@@ -93,7 +93,7 @@ def markdown(result: dict) -> str:
     lines.append("")
     lines.append(
         f"Layer: width {s['width']}, mlp {s['mlp']}, {s['heads']} heads, float32, batch 1; each step removes "
-        f"about N/2 tokens; median of {s['repeats']} calls; jax {m['jax']} on {m['backend']} ({m['cpu']}), {m['date']}."
+        f"about N/2 tokens; median of {s['repeats']} calls; jax {m['jax']} on {m['backend']} ({describe_machine(m)}), {m['date']}."
     )
     return "\n".join(lines) + "\n"
 

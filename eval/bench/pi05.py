@@ -50,7 +50,7 @@ from stmerge_eval.bench.options import check_schedule_arguments, schedule_parser
 from stmerge_eval.bench.siglip import methods, views
 from stmerge_eval.presets import apply_smoke
 from stmerge_eval.report.files import write_results
-from stmerge_eval.report.timing import PeakRSS, machine_info
+from stmerge_eval.report.timing import PeakRSS, describe_machine, machine_info
 from stmerge_jax.flops import ViTSize
 from stmerge_jax.models import gemma, pi05
 
@@ -288,7 +288,7 @@ def markdown(result: dict) -> str:
               + ("each variant timed after the one before in the same process, with its own random weights; "
                  if len(dtypes) * len(layouts) > 1 else "") +
               f"random weights (latency does not depend on their values). jax {m['jax']} on {m['backend']} "
-              f"({m['cpu']}), {m['date']}; {result.get('seconds', 0) / 60:.0f} min. Full pi0.5: So400m/14 + "
+              f"({describe_machine(m)}), {m['date']}; {result.get('seconds', 0) / 60:.0f} min. Full pi0.5: So400m/14 + "
               "gemma_2b + gemma_300m, prompt 200 tokens; the paper's speed-ups were measured on a GPU."]
     return "\n".join(lines) + "\n"
 

@@ -35,7 +35,7 @@ from openpi_patch.serve import PolicyServer, packb
 from stmerge_eval.arguments import positive_int
 from stmerge_eval.presets import apply_smoke
 from stmerge_eval.report.files import write_results
-from stmerge_eval.report.timing import machine_info
+from stmerge_eval.report.timing import describe_machine, machine_info
 from stmerge_jax import checkpoints
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]  # the repository (an editable install)
@@ -123,7 +123,7 @@ def markdown(result: dict) -> str:
               f"per camera, no merging) served on localhost with fixed noise; openpi-client's `WebsocketClientPolicy`, "
               f"one connection and thread per client in another process, {result['per_client']} requests each over "
               f"{result['distinct_requests']} distinct requests, every answer checked against the request's own. "
-              f"jax {m['jax']} on {m['backend']} ({m['cpu']}), {m['date']}."]
+              f"jax {m['jax']} on {m['backend']} ({describe_machine(m)}), {m['date']}."]
     return "\n".join(lines) + "\n"
 
 

@@ -43,7 +43,7 @@ from stmerge_eval.policy.agent import load_agent
 from stmerge_eval.presets import apply_smoke
 from stmerge_eval.report.files import write_results
 from stmerge_eval.report.profile import CATEGORIES, op_profile
-from stmerge_eval.report.timing import machine_info, time_call
+from stmerge_eval.report.timing import describe_machine, machine_info, time_call
 from stmerge_jax.flops import ViTSize, constant_r_schedule, vit_flops
 from stmerge_jax.models import siglip
 from stmerge_jax.schedule import METHODS, MergeSchedule, method_schedule, tome_config
@@ -161,7 +161,7 @@ def markdown(result: dict) -> str:
     lines += ["", f"{result['variant']}, {result['views']} views per batch, float32, parameters "
               f"{' and '.join(result.get('layouts', ['stacked']))}, merges in layers "
               f"{result['layers']}; median of {result['repeats']} calls after one compile call; jax {m['jax']} on "
-              f"{m['backend']} ({m['cpu']}), {m['date']}. Cosine: the trained SigLIP of "
+              f"{m['backend']} ({describe_machine(m)}), {m['date']}. Cosine: the trained SigLIP of "
               f"`{result['fidelity_agent']}` (position embedding resampled) on tabletop images at the same patch grid, "
               "merged tokens unmerged to the patch grid (-: the schedule merges in a layer that encoder lacks); the timed "
               "encoder has random weights. ToMe's own schedule: r in every layer, cut to half a layer's tokens where it has "

@@ -7,6 +7,7 @@ import re
 
 from stmerge_eval.presets import MERGE_LAYERS
 from stmerge_eval.report.results import ClosedLoopResults, Summary, TunerRow, VideoResults
+from stmerge_eval.report.timing import describe_machine
 from stmerge_jax.models import pi05
 
 
@@ -67,7 +68,7 @@ def tables(result: ClosedLoopResults) -> str:
               f"batch-1 calls ({result.num_steps} flow steps) after compiling, the policies called in turn; "
               "FLOPs: the analytic model, relative to the baseline at the same resolution; merges in SigLIP layers "
               f"{list(MERGE_LAYERS)}. "
-              f"Evaluation took {result.seconds / 60:.0f} min; jax {m['jax']} on {m['backend']} ({m['cpu']}), "
+              f"Evaluation took {result.seconds / 60:.0f} min; jax {m['jax']} on {m['backend']} ({describe_machine(m)}), "
               f"{m['date']}."]
     return "\n".join(lines) + "\n"
 
@@ -141,5 +142,5 @@ def video_table(result: VideoResults) -> str:
             "questions; fidelity: mean cosine similarity of the encoder's last layer to the baseline's (unmerged "
             "onto the grid); what each row does: its `what` in the results file. Evaluation took "
             f"{result.seconds / 60:.0f} min; jax {machine['jax']} on "
-            f"{machine['backend']} ({machine['cpu']}), {machine['date']}.\n")
+            f"{machine['backend']} ({describe_machine(machine)}), {machine['date']}.\n")
     return "\n".join(lines) + "\n" + note

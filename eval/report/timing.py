@@ -71,6 +71,23 @@ class PeakRSS:
         self.peak = max(self.peak, self.resident())
 
 
+def cpu_model() -> str | None:
+    """The CPU's model name as the kernel reports it (None where /proc/cpuinfo has none): machines lent on
+    different days differ, so a results file names the one it ran on."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), None)
+    except OSError:
+        return None
+
+
+def describe_machine(machine: dict) -> str:
+    """A results file's machine in words: "x86_64, AMD EPYC, 2 cores" (files from before the model and the cores
+    were recorded give the architecture alone)."""
+    parts = [machine["cpu"], machine.get("cpu_model"), machine.get("cores") and f"{machine['cores']} cores"]
+    return ", ".join(str(p) for p in parts if p)
+
+
 def machine_info() -> dict:
     """What the numbers were measured on."""
     return {
@@ -78,6 +95,8 @@ def machine_info() -> dict:
         "backend": jax.default_backend(),
         "devices": [str(d) for d in jax.devices()],
         "cpu": platform.processor() or platform.machine(),
+        "cpu_model": cpu_model(),
+        "cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
         "python": platform.python_version(),
         "date": time.strftime("%Y-%m-%d"),
     }

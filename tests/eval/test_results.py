@@ -8,6 +8,7 @@ import pytest
 
 from stmerge_eval.report import results, tables
 from stmerge_eval.report.files import markers
+from stmerge_eval.report.timing import describe_machine, machine_info
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 RESULTS = ROOT / "docs" / "results"
@@ -54,3 +55,10 @@ def test_malformed_files_are_refused_by_name(tmp_path):
         results.VideoResults.read(tmp_path / "list.json")
     with pytest.raises(ValueError, match="need 0 <= successes <= episodes"):
         results.Summary.of(3, 2)
+
+
+def test_results_name_the_machine_they_ran_on():
+    info = machine_info()
+    assert info["cores"] >= 1 and describe_machine(info).startswith(info["cpu"])
+    assert describe_machine({"cpu": "x86_64"}) == "x86_64"  # a file from before the model and cores were kept
+    assert describe_machine({"cpu": "x86_64", "cpu_model": "AMD EPYC", "cores": 2}) == "x86_64, AMD EPYC, 2 cores"
