@@ -4,10 +4,10 @@
 sums the trace's op events (each names its HLO instruction) per category. An op's category comes from the
 instructions it runs, read from the compiled module's text (a fusion: those of the computation it calls):
 
-- "matmul": a dot or a convolution (the work the FLOPs model counts);
+- "matmul": a dot or a convolution, or a custom call to a matrix library (the work the FLOPs model counts);
 - "data movement": only slices, copies, transposes, concatenations, pads, broadcasts and updates in place
   (e.g. a layer's weights cut out of a stacked tree, outputs written into a scan's stack);
-- "merge bookkeeping": a gather, scatter, sort or custom call (a merge's top-r, its token gathers);
+- "merge bookkeeping": a gather, scatter, sort or other custom call (a merge's top-r, its token gathers);
 - "other": everything else (softmax, normalisation, elementwise).
 
 Loops and calls are not counted themselves: the ops inside them are traced on their own. Ops run on several
@@ -27,7 +27,7 @@ import jax
 
 CATEGORIES = ("matmul", "data movement", "merge bookkeeping", "other")
 _MATMUL = {"dot", "convolution"}
-_MERGE = {"gather", "scatter", "sort", "custom-call"}
+_MERGE = {"gather", "scatter", "sort"}
 _MOVEMENT = {"slice", "dynamic-slice", "copy", "transpose", "concatenate", "pad", "broadcast", "reshape",
              "dynamic-update-slice", "reverse", "iota"}
 _PLUMBING = {"parameter", "constant", "bitcast", "tuple", "get-tuple-element"}
@@ -37,7 +37,8 @@ _INSTRUCTION = re.compile(r"^\s+(?:ROOT )?%?([\w.\-]+) = (.*)$")
 
 
 def _opcode(rhs: str) -> str:
-    """The opcode of an instruction's right-hand side `<type> <opcode>(...)`; the type may be a tuple."""
+    """The opcode of an instruction's right-hand side `<type> <opcode>(...)`; the type may be a tuple. A custom call
+    is named with its target, `custom-call:<target>`, since libraries' matrix products are custom calls too."""
     depth, i = 0, 0
     if rhs.startswith("("):
         for i, ch in enumerate(rhs):
@@ -45,7 +46,9 @@ def _opcode(rhs: str) -> str:
             if depth == 0:
                 break
     rest = rhs[i + 1:].lstrip() if rhs.startswith("(") else rhs.split(" ", 1)[1]
-    return rest.split("(", 1)[0].strip()
+    opcode = rest.split("(", 1)[0].strip()
+    target = re.search(r'custom_call_target="([^"]*)"', rest) if opcode == "custom-call" else None
+    return f"custom-call:{target[1]}" if target else opcode
 
 
 def hlo_opcodes(hlo_text: str) -> dict[str, set[str]]:
@@ -71,11 +74,12 @@ def hlo_opcodes(hlo_text: str) -> dict[str, set[str]]:
 
 def category(opcodes: set[str]) -> str | None:
     """The category of an op running `opcodes` (module docstring); None for loops and calls."""
+    calls = {op.split(":", 1)[1].lower() for op in opcodes if op.startswith("custom-call")}
     if opcodes & _CONTAINERS:
         return None
-    if opcodes & _MATMUL:
+    if opcodes & _MATMUL or any("matmul" in t or "conv" in t or "gemm" in t for t in calls):
         return "matmul"
-    if opcodes & _MERGE:
+    if opcodes & _MERGE or calls:
         return "merge bookkeeping"
     if opcodes - _PLUMBING <= _MOVEMENT:
         return "data movement"

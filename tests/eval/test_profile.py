@@ -26,6 +26,7 @@ ENTRY %main.9 (w.1: f32[4,8,8]) -> (f32[2,8], f32[8,8]) {
   %dot.5 = f32[2,8]{1,0} dot(%constant.4, %slice_bitcast_fusion), lhs_contracting_dims={1}, rhs_contracting_dims={0}
   %exponential_fusion = f32[2,8]{1,0} fusion(%dot.5), kind=kLoop, calls=%fused_softmax
   %sort.6 = (f32[2,8]{1,0}, s32[2,8]{1,0}) sort(%exponential_fusion, %iota.7), dimensions={1}, to_apply=%compare
+  %custom-call.7 = (f32[2,4]{1,0}, s32[2,4]{1,0}) custom-call(%exponential_fusion), custom_call_target="TopK"
   ROOT %tuple.8 = (f32[2,8]{1,0}, f32[8,8]{1,0}) tuple(%exponential_fusion, %slice_bitcast_fusion)
 }
 """
@@ -36,12 +37,14 @@ def test_instructions_and_fusions_are_read_from_the_module_text():
     assert kinds["slice_bitcast_fusion"] == {"parameter", "slice", "bitcast"}
     assert kinds["exponential_fusion"] == {"parameter", "exponential"}
     assert kinds["dot.5"] == {"dot"} and kinds["sort.6"] == {"sort"}  # a tuple-typed instruction's opcode too
+    assert kinds["custom-call.7"] == {"custom-call:TopK"}
     assert [category(kinds[n]) for n in ("slice_bitcast_fusion", "dot.5", "exponential_fusion", "sort.6")] == [
         "data movement", "matmul", "other", "merge bookkeeping"]
 
 
 @pytest.mark.parametrize("opcodes, expected", [
     ({"while"}, None), ({"dot", "add"}, "matmul"), ({"convolution"}, "matmul"), ({"gather", "add"}, "merge bookkeeping"),
+    ({"custom-call:TopK"}, "merge bookkeeping"), ({"custom-call:__onednn$matmul"}, "matmul"),
     ({"parameter", "dynamic-slice", "bitcast"}, "data movement"), ({"add", "slice"}, "other")])
 def test_categories(opcodes, expected):
     assert category(opcodes) == expected
