@@ -126,6 +126,8 @@ def test_per_layer_parameters_act_as_openpis_stacked_tree(fixture, merging):
         np.testing.assert_allclose(a, b, atol=1e-5, rtol=0)
     with pytest.raises(ValueError, match="layout must be one of"):
         pi05.convert_layout(params, "unrolled")
+    with pytest.raises(ValueError, match="with a 'PaliGemma' entry"):
+        pi05.convert_layout(params["PaliGemma"], "per-layer")
 
 
 def test_dropping_a_masked_camera_is_exact(fixture):

@@ -216,6 +216,12 @@ def test_bench_pi05_rejects_bad_arguments(capsys):
     with pytest.raises(SystemExit):
         bench_pi05.main(["--dtypes", "float16"])
     with pytest.raises(SystemExit):
+        bench_pi05.main(["--layouts", "scan"])
+    with pytest.raises(ValueError, match="layouts must be some of"):  # the function, before any compute
+        bench_pi05.run("smoke", [112], [], [0], repeats=1, num_steps=1, layouts=["scan"])
+    with pytest.raises(ValueError, match="dtypes must be some of"):
+        bench_pi05.run("smoke", [112], [], [0], repeats=1, num_steps=1, dtypes=["float16"])
+    with pytest.raises(SystemExit):
         bench_pi05.main(["--warmup", "-1"])
     assert "argument --num-steps: must be an integer >= 1, got 'ten'" in capsys.readouterr().err
 
