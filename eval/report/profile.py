@@ -74,7 +74,7 @@ def hlo_opcodes(hlo_text: str) -> dict[str, set[str]]:
 
 def category(opcodes: set[str]) -> str | None:
     """The category of an op running `opcodes` (module docstring); None for loops and calls."""
-    calls = {op.split(":", 1)[1].lower() for op in opcodes if op.startswith("custom-call")}
+    calls = {op.partition(":")[2].lower() for op in opcodes if op.startswith("custom-call")}
     if opcodes & _CONTAINERS:
         return None
     if opcodes & _MATMUL or any("matmul" in t or "conv" in t or "gemm" in t for t in calls):

@@ -45,6 +45,7 @@ def test_instructions_and_fusions_are_read_from_the_module_text():
 @pytest.mark.parametrize("opcodes, expected", [
     ({"while"}, None), ({"dot", "add"}, "matmul"), ({"convolution"}, "matmul"), ({"gather", "add"}, "merge bookkeeping"),
     ({"custom-call:TopK"}, "merge bookkeeping"), ({"custom-call:__onednn$matmul"}, "matmul"),
+    ({"custom-call"}, "merge bookkeeping"),
     ({"parameter", "dynamic-slice", "bitcast"}, "data movement"), ({"add", "slice"}, "other")])
 def test_categories(opcodes, expected):
     assert category(opcodes) == expected
