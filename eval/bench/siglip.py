@@ -45,7 +45,7 @@ from stmerge_eval.report.files import write_results
 from stmerge_eval.report.profile import CATEGORIES, op_profile
 from stmerge_eval.report.timing import describe_machine, machine_info, time_call
 from stmerge_jax.flops import ViTSize, constant_r_schedule, vit_flops
-from stmerge_jax.models import siglip
+from stmerge_jax.models import pi05, siglip
 from stmerge_jax.schedule import METHODS, MergeSchedule, method_schedule, tome_config
 from stmerge_jax.tuner import fidelity as fidelity_score
 
@@ -102,7 +102,7 @@ def fidelity(agent, grid, schedules: dict, count: int) -> dict[str, float | None
             for name, schedule in schedules.items()}
 
 
-LAYOUTS = ("stacked", "per-layer")  # layers stacked and run as scans (openpi's tree), or each with its own parameters
+LAYOUTS = pi05.LAYOUTS  # layers stacked and run as scans (openpi's tree), or each with its own parameters
 
 
 def run(variant: str, resolutions, keeps, layers, count: int, repeats: int, agent, agent_name: str,
@@ -127,8 +127,9 @@ def run(variant: str, resolutions, keeps, layers, count: int, repeats: int, agen
         runs = [(layout, name, schedule) for layout in layouts for name, schedule in schedules.items()]
         for layout, name, schedule in tqdm(runs, desc=f"{resolution}px", unit="row", leave=False):
             model = siglip.Module(variant=variant, pool_type="none", scan=layout == "stacked", schedule=schedule)
-            encode = lambda p, x, model=model: model.apply({"params": p}, x)[0]  # noqa: E731
-            ms = time_call(jax.jit(encode), trees[layout], images, repeats=repeats)
+            encode = jax.jit(lambda p, x, model=model: model.apply({"params": p}, x)[0]).lower(
+                trees[layout], images).compile()  # compiled once: timed, then profiled
+            ms = time_call(encode, trees[layout], images, repeats=repeats)
             flops = count * vit_flops(model.size, grid, schedule)["total"]
             base_ms, base_flops = base.setdefault(layout, (ms, flops))
             if layout == "stacked":

@@ -1,7 +1,7 @@
 """XLA's per-op times of a jitted call, grouped by what each op does.
 
-`op_profile` compiles the call, runs it once untraced, then `calls` times under `jax.profiler.trace`, and
-sums the trace's op events (each names its HLO instruction) per category. An op's category comes from the
+`op_profile` takes a compiled call (`jax.jit(fn).lower(*args).compile()`, the one a benchmark times), runs it
+once untraced, then `calls` times under `jax.profiler.trace`, and sums the trace's op events (each names its HLO instruction) per category. An op's category comes from the
 instructions it runs, read from the compiled module's text (a fusion: those of the computation it calls):
 
 - "matmul": a dot or a convolution, or a custom call to a matrix library (the work the FLOPs model counts);
@@ -94,12 +94,13 @@ def _trace_events(directory: pathlib.Path) -> list[dict]:
         return json.load(f)["traceEvents"]
 
 
-def op_profile(fn, *args, calls: int = 2, top: int = 10) -> dict:
-    """Per-category op milliseconds per call of `jax.jit(fn)(*args)` (module docstring), their shares, the call's
+def op_profile(compiled: jax.stages.Compiled, *args, calls: int = 2, top: int = 10) -> dict:
+    """Per-category op milliseconds per call of `compiled(*args)` (module docstring), their shares, the call's
     wall time per call (traced) and the `top` costliest ops with their category."""
+    if not isinstance(compiled, jax.stages.Compiled):
+        raise TypeError(f"compiled must be jax.jit(fn).lower(*args).compile(), got {type(compiled).__name__}")
     if calls < 1 or top < 0:
         raise ValueError(f"calls must be >= 1 and top >= 0, got {calls} and {top}")
-    compiled = jax.jit(fn).lower(*args).compile()
     text = compiled.as_text()
     module = re.search(r"^HloModule ([\w.\-]+)", text, re.M)
     kinds = hlo_opcodes(text)

@@ -57,17 +57,20 @@ def test_a_traced_call_puts_its_time_in_the_categories():
         return jax.lax.top_k(y, 4)[0].sum() + y.sum()
 
     w, x = jnp.ones((3, 256, 256)), jnp.ones((64, 256))
-    result = op_profile(f, w, x, calls=2, top=3)
+    result = op_profile(jax.jit(f).lower(w, x).compile(), w, x, calls=2, top=20)
     categories = result["categories"]
     assert set(categories) == set(CATEGORIES) and all(c["ms"] > 0 for c in categories.values())
-    assert {t["op"].split(".")[0]: t["category"] for t in op_profile(f, w, x, top=20)["top"]}["slice_bitcast_fusion"] == (
+    assert {t["op"].split(".")[0]: t["category"] for t in result["top"]}["slice_bitcast_fusion"] == (
         "data movement")  # the weights cut out of the stack
     assert sum(c["ms"] for c in categories.values()) == pytest.approx(result["op_ms"])
     assert sum(c["share"] for c in categories.values()) == pytest.approx(1.0)
-    assert len(result["top"]) == 3 and result["top"][0]["ms"] >= result["top"][-1]["ms"]
+    assert len(result["top"]) <= 20 and result["top"][0]["ms"] >= result["top"][-1]["ms"]
+    assert len(op_profile(jax.jit(f).lower(w, x).compile(), w, x, calls=1, top=3)["top"]) == 3
     assert result["traced_wall_ms"] > 0
 
 
 def test_bad_counts_are_refused():
     with pytest.raises(ValueError, match="calls must be >= 1"):
-        op_profile(lambda x: x, jnp.ones(2), calls=0)
+        op_profile(jax.jit(lambda x: x).lower(jnp.ones(2)).compile(), jnp.ones(2), calls=0)
+    with pytest.raises(TypeError, match="compiled must be"):
+        op_profile(lambda x: x, jnp.ones(2))
