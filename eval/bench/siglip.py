@@ -3,7 +3,8 @@
 In one process and one run, per resolution: the encoder on a batch of three camera
 views (as pi0.5 feeds it) without merging, and with ToMe and ST-Merge schedules that
 keep 50%, 30% and 10% of the tokens (removed in the first layers, as the paper merges
-in shallow layers). For each: latency per batch, speed-up over the baseline, the
+in shallow layers), every row compiled first and then timed in rounds that call each in turn
+(a drifting load falls on all alike). For each: latency per batch, speed-up over the baseline, the
 speed-up the FLOPs model predicts, and measured / predicted. Fidelity is measured
 apart, with a trained encoder: the SigLIP of the shipped 128-px agent (`agents/ft128`,
 8-px patches, its position embedding resampled) on structured tabletop images drawn at
@@ -43,7 +44,7 @@ from stmerge_eval.policy.agent import load_agent
 from stmerge_eval.presets import apply_smoke
 from stmerge_eval.report.files import write_results
 from stmerge_eval.report.profile import CATEGORIES, op_profile
-from stmerge_eval.report.timing import describe_machine, machine_info, time_call
+from stmerge_eval.report.timing import describe_machine, machine_info, time_interleaved
 from stmerge_jax.flops import ViTSize, constant_r_schedule, vit_flops
 from stmerge_jax.models import pi05, siglip
 from stmerge_jax.schedule import METHODS, MergeSchedule, method_schedule, tome_config
@@ -123,13 +124,17 @@ def run(variant: str, resolutions, keeps, layers, count: int, repeats: int, agen
         if "per-layer" in layouts:
             trees["per-layer"] = siglip.convert_layout(stacked, scan=False)
         scores = fidelity(agent, grid, schedules, count)
-        base, stacked_ms = {}, {}  # per layout its baseline (ms, FLOPs); per method its stacked row's ms
         runs = [(layout, name, schedule) for layout in layouts for name, schedule in schedules.items()]
-        for layout, name, schedule in tqdm(runs, desc=f"{resolution}px", unit="row", leave=False):
+        calls = []  # each row compiled once, before any is timed: timed, then profiled
+        for layout, name, schedule in tqdm(runs, desc=f"{resolution}px compile", unit="row", leave=False):
             model = siglip.Module(variant=variant, pool_type="none", scan=layout == "stacked", schedule=schedule)
-            encode = jax.jit(lambda p, x, model=model: model.apply({"params": p}, x)[0]).lower(
-                trees[layout], images).compile()  # compiled once: timed, then profiled
-            ms = time_call(encode, trees[layout], images, repeats=repeats)
+            calls.append((model, jax.jit(lambda p, x, model=model: model.apply({"params": p}, x)[0]).lower(
+                trees[layout], images).compile()))
+        # timed in rounds that call every row in turn, so the machine's drifting load falls on all rows alike
+        times = time_interleaved([lambda e=encode, p=trees[layout]: e(p, images)
+                                  for (layout, _, _), (_, encode) in zip(runs, calls)], repeats)
+        base, stacked_ms = {}, {}  # per layout its baseline (ms, FLOPs); per method its stacked row's ms
+        for (layout, name, schedule), (model, encode), ms in zip(runs, calls, times):
             flops = count * vit_flops(model.size, grid, schedule)["total"]
             base_ms, base_flops = base.setdefault(layout, (ms, flops))
             if layout == "stacked":
@@ -143,8 +148,9 @@ def run(variant: str, resolutions, keeps, layers, count: int, repeats: int, agen
                 "cosine": scores[name], "schedule": [(s.layer, s.r, s.config.stride) for s in schedule.steps],
                 "profile": op_profile(encode, trees[layout], images, calls=repeats) if profile else None,
             })
+        del calls
     return {"variant": variant, "views": count, "layers": list(layers), "repeats": repeats, "layouts": list(layouts),
-            "fidelity_agent": agent_name, "profiled": profile,
+            "fidelity_agent": agent_name, "profiled": profile, "interleaved": True,
             "machine": machine_info(), "rows": rows}
 
 
@@ -161,7 +167,10 @@ def markdown(result: dict) -> str:
     m = result["machine"]
     lines += ["", f"{result['variant']}, {result['views']} views per batch, float32, parameters "
               f"{' and '.join(result.get('layouts', ['stacked']))}, merges in layers "
-              f"{result['layers']}; median of {result['repeats']} calls after one compile call; jax {m['jax']} on "
+              f"{result['layers']}; "
+              + (f"compiled ahead of time, one untimed call each, then the median of {result['repeats']} rounds that call "
+                 "every row of a resolution in turn;" if result.get("interleaved") else
+                 f"median of {result['repeats']} calls after one compile call;") + f" jax {m['jax']} on "
               f"{m['backend']} ({describe_machine(m)}), {m['date']}. Cosine: the trained SigLIP of "
               f"`{result['fidelity_agent']}` (position embedding resampled) on tabletop images at the same patch grid, "
               "merged tokens unmerged to the patch grid (-: the schedule merges in a layer that encoder lacks); the timed "

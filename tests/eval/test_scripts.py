@@ -120,6 +120,7 @@ def test_bench_siglip_smoke(tmp_path):
             assert rows[(res, f"{method} 75%")]["tokens_per_view"] == round(0.75 * per_view)
             assert rows[(res, f"{method} 50%")]["predicted_speedup"] > 1.0
             assert 0.0 < rows[(res, f"{method} 50%")]["cosine"] <= 1.0 + 1e-6
+    assert result["interleaved"] and "rounds that call every row" in (tmp_path / "bench_siglip_smoke.md").read_text()
 
 
 def test_bench_siglip_times_and_profiles_both_parameter_layouts(tmp_path):
