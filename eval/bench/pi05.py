@@ -192,7 +192,7 @@ def run(stack: str, resolutions, keeps, layers, repeats: int, num_steps: int, wa
                                       masked_cameras=(MASKED_CAMERA,) if drop_masked else ())
     result = {"stack": stack, "config": _describe(base_config), "dtypes": dtypes, "layouts": layouts,
               "cameras": list(base_config.prefix_cameras), "layers": list(layers), "repeats": repeats,
-              "warmup": warmup, "num_steps": num_steps, "shares": {}, "paper": PAPER, "machine": machine_info(),
+              "warmup": warmup, "num_steps": num_steps, "interleaved": True, "shares": {}, "paper": PAPER, "machine": machine_info(),
               "rows": []}
     start = time.perf_counter()
     for dtype in dtypes:
@@ -249,17 +249,29 @@ def _describe(config: pi05.Pi05Config) -> str:
             f"horizon {config.action_horizon}")
 
 
+def encoder_speedups(result: dict) -> list[tuple[float, float]]:
+    """Per row, SigLIP's own speed-up over its variant's baseline at the same resolution: measured (`embed_prefix`
+    timed alone) and predicted (the FLOPs model's vision FLOPs), read from the rows' fields."""
+    base, out = {}, []
+    for r in result["rows"]:
+        ms, flops = r["ms"] * r["measured_shares"]["vision"], r["gflops"] * r["flops_shares"]["vision"]
+        base_ms, base_flops = base.setdefault((r["resolution"], r.get("dtype"), r.get("layout")), (ms, flops))
+        out.append((base_ms / ms, base_flops / flops))
+    return out
+
+
 def markdown(result: dict) -> str:
     lines = ["| px | method | tokens/camera | prefix tokens | ms | speed-up | predicted (FLOPs) | measured/predicted "
-             "| vision / prefix / action expert, measured | peak RSS GB | full pi0.5 predicted | paper (measured) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| SigLIP alone: speed-up, predicted, ratio | vision / prefix / action expert, measured | peak RSS GB "
+             "| full pi0.5 predicted | paper (measured) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     # results files from before --dtypes / --layouts name one dtype and no layout
     dtypes, layouts = result.get("dtypes") or [result["dtype"]], result.get("layouts", ["stacked"])
 
     def variant(dtype, layout):  # the parts of a row's variant that vary in this run
         return " ".join(part for part, several in ((dtype, len(dtypes) > 1), (layout, len(layouts) > 1)) if several)
 
-    for r in result["rows"]:
+    for r, (encoder, encoder_predicted) in zip(result["rows"], encoder_speedups(result)):
         paper = PAPER.get(r["resolution"])
         paper = f"{paper[0]}x at keep {paper[1]:.0%}" if paper and r["method"] == "baseline" else ""
         split = " / ".join(f"{r['measured_shares'][k]:.0%}" for k in SHARES)
@@ -269,7 +281,8 @@ def markdown(result: dict) -> str:
                 f" ({over:.2f}x the {variant(dtypes[0], layouts[0])} row)" if over else "")
         lines.append(f"| {r['resolution']} | {method} | {r['tokens_per_camera']} | {r['prefix_tokens']} | "
                      f"{r['ms']:.0f} | {r['speedup']:.2f}x | {r['predicted_speedup']:.2f}x | "
-                     f"{r['measured_over_predicted']:.2f} | {split} | {r['peak_rss_gb']:.1f} | "
+                     f"{r['measured_over_predicted']:.2f} | {encoder:.2f}x, {encoder_predicted:.2f}x, "
+                     f"{encoder / encoder_predicted:.2f} | {split} | {r['peak_rss_gb']:.1f} | "
                      f"{r['full_predicted_speedup']:.2f}x | {paper} |")
     lines += ["", "Baseline cost shares by the FLOPs model, vision / prefix LM / action expert:", "",
               "| px | this stack | full pi0.5 |", "|---|---|---|"]
@@ -279,9 +292,12 @@ def markdown(result: dict) -> str:
     m = result["machine"]
     lines += ["", f"Stack `{result['stack']}`: {result['config']}. `sample_actions` with {result['num_steps']} flow "
               f"steps, batch 1, {' and '.join(dtypes)}, cameras {', '.join(result['cameras'])}; merges in SigLIP layers "
-              f"{result['layers']}; compiled ahead of time, then {result['warmup']} untimed and {result['repeats']} "
-              "timed rounds, each calling every row of a resolution in turn (the median); measured shares: `embed_prefix` (SigLIP) and one action-expert step x "
-              "the flow steps, timed alone, the prefix pass the rest; peak RSS: the process's while the row ran; "
+              f"{result['layers']}; compiled ahead of time, then {result['warmup']} untimed and {result['repeats']} timed "
+              + ("rounds, each calling every row of a resolution in turn (the median); " if result.get("interleaved")
+                 else "calls of each row, one row after the other (the median); ")
+              + "measured shares: `embed_prefix` (SigLIP) and one action-expert step x the flow steps, timed alone, "
+              "the prefix pass the rest; SigLIP alone: `embed_prefix` against its variant's baseline at that resolution, "
+              "beside the FLOPs model's vision FLOPs; peak RSS: the process's while the row ran; "
               + ("bfloat16 rows with bfloat16 parameters (as openpi serves a policy); " if "bfloat16" in dtypes else "")
               + ("per-layer rows with each layer's own parameters (`Pi05Config.layout`), stacked ones with openpi's "
                  "stacked tree; " if "per-layer" in layouts else "")

@@ -371,7 +371,7 @@ def parser() -> argparse.ArgumentParser:
                         "table once, with what validation chose); default validation")
     e.add_argument("--batch", type=positive_int, help="episodes simulated at once (default: all of a task's)")
     e.add_argument("--max-steps", type=positive_int,
-                   help="end episodes after this many steps (default: the suite's limit, 220 / 280 / 300)")
+                   help="end episodes after this many steps (default: the suite's limit, 220 / 280 / 300 / 520)")
     e.add_argument("--replan", type=positive_int, default=REPLAN_STEPS, help="actions executed per call")
     e.add_argument("--repeats", type=positive_int, default=20, help="timed batch-1 calls per policy")
     e.add_argument("--demo-seeds", type=positive_int, default=50,

@@ -176,7 +176,18 @@ def test_bench_pi05_smoke(tmp_path):
         for kind in ("flops", "full_flops"):
             assert sum(shares[kind].values()) == pytest.approx(1.0)
     table = (tmp_path / "bench_pi05_smoke.md").read_text()
-    assert "full pi0.5 predicted" in table and "paper (measured)" in table
+    assert "full pi0.5 predicted" in table and "paper (measured)" in table and "SigLIP alone" in table
+    assert result["interleaved"] and "rounds, each calling every row" in table
+
+
+def test_bench_pi05_encoder_speedup_is_siglips_own_against_its_variants_baseline():
+    def row(res, ms, vision, gflops, flops_vision, layout="stacked"):
+        return {"resolution": res, "layout": layout, "ms": ms, "measured_shares": {"vision": vision},
+                "gflops": gflops, "flops_shares": {"vision": flops_vision}}
+
+    result = {"rows": [row(224, 100, 0.2, 10, 0.5), row(224, 50, 0.1, 4, 0.25),  # SigLIP 20 -> 5 ms, 5 -> 1 GFLOPs
+                       row(224, 80, 0.25, 10, 0.5, "per-layer"), row(512, 10, 0.5, 2, 0.5)]}  # each its own base
+    assert bench_pi05.encoder_speedups(result) == [(1.0, 1.0), (4.0, 5.0), (1.0, 1.0), (1.0, 1.0)]
 
 
 def test_bench_pi05_two_cameras():
