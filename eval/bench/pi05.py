@@ -12,7 +12,7 @@ the process's peak memory, and the speed-up the FLOPs model predicts for the ful
 `--stack full` times openpi's pi0.5 at its real size (So400m/14 + gemma_2b + gemma_300m, 13.4 GB of
 float32 parameters; a 224-px call takes about a minute on 2 cores, a 1024-px one much longer: run it in
 the background); `--stack cpu` a scaled-down stack whose token costs keep pi0.5's proportions. Weights
-are freshly initialised: latency does not depend on their values (fidelity of the schedules is checked
+are random: latency does not depend on their values (fidelity of the schedules is checked
 by the evaluation, not here). `--dtypes float32 bfloat16` and `--layouts stacked per-layer` time every
 row in each, one after the other in the same process; bfloat16 runs with bfloat16 parameters, as
 openpi's `create_trained_policy` restores them for serving; per-layer gives SigLIP's and the decoder's
@@ -47,7 +47,7 @@ from tqdm import tqdm
 
 from stmerge_eval.arguments import nonnegative_int, positive_int
 from stmerge_eval.bench.options import check_schedule_arguments, schedule_parser
-from stmerge_eval.bench.siglip import methods, views
+from stmerge_eval.bench.siglip import methods, random_tree, views
 from stmerge_eval.presets import apply_smoke
 from stmerge_eval.report.files import write_results
 from stmerge_eval.report.timing import PeakRSS, describe_machine, machine_info
@@ -162,25 +162,18 @@ def measure(rows: list[Calls], params, obs, repeats: int, warmup: int, num_steps
 
 
 def parameters(config: pi05.Pi05Config) -> dict:
-    """Freshly initialised parameters in the config's layout and dtype: float32, or bfloat16 as openpi serves a
-    policy (`create_trained_policy` restores them with dtype=bfloat16), cast a leaf at a time so that the float32
-    tree is never held beside a full bfloat16 copy."""
-    params = pi05.Pi05(config).init(jax.random.key(0))  # the tree is the same at every resolution
-    if config.dtype == "float32":
-        return params
-    leaves, treedef = jax.tree.flatten(params)
-    del params
-    for i, leaf in enumerate(leaves):
-        leaves[i] = leaf.astype(config.dtype)
-        del leaf
-    return treedef.unflatten(leaves)
+    """Random parameters of openpi's tree in the config's layout and dtype: float32, or bfloat16 as openpi serves a
+    policy (`create_trained_policy` restores them with dtype=bfloat16). Drawn a leaf at a time from the tree's
+    shapes, so that memory peaks at the tree itself: `init` computes the whole tree in one program, whose
+    temporaries come on top (the full-size per-layer variant was killed for memory at 24.4 GB that way)."""
+    return random_tree(jax.eval_shape(pi05.Pi05(config).init, jax.random.key(0)), dtype=config.dtype)
 
 
 def run(stack: str, resolutions, keeps, layers, repeats: int, num_steps: int, warmup: int = 1,
         dtypes=(None,), layouts=("stacked",), drop_masked: bool = False, on_resolution=None) -> dict:
     """Every schedule of `methods` at each resolution, in each dtype of `dtypes` (None: the stack's) and parameter
     layout of `layouts` (`Pi05Config.layout`), timed in one process, one (dtype, layout) after the other with its own
-    freshly initialised parameters (one tree in memory at a time); `on_resolution(result)` after each resolution
+    random parameters (one tree in memory at a time); `on_resolution(result)` after each resolution
     with the rows so far (a long run leaves what it measured)."""
     dtypes = list(dict.fromkeys(d or STACKS[stack].dtype for d in dtypes))
     layouts = list(dict.fromkeys(layouts))

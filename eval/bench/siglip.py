@@ -74,12 +74,20 @@ def views(resolution: int, count: int) -> np.ndarray:
     return np.stack([tabletop(resolution, seed=v) * 2 - 1 for v in range(count)])[None].astype(np.float32)
 
 
+def random_tree(shapes, seed: int = 0, dtype=None):
+    """Random values (normal, scale 0.02) for a tree of shapes (`jax.eval_shape` of an `init`: nothing computed),
+    drawn a leaf at a time so that memory peaks at the tree itself; in `dtype`, else each leaf's own. A timed model
+    needs no trained or properly initialised weights: latency does not depend on their values."""
+    leaves, treedef = jax.tree.flatten(shapes)
+    keys = jax.random.split(jax.random.key(seed), len(leaves))
+    draw = jax.jit(lambda key, shape, dtype: 0.02 * jax.random.normal(key, shape, dtype), static_argnums=(1, 2))
+    return treedef.unflatten([draw(k, leaf.shape, jnp.dtype(dtype or leaf.dtype)) for k, leaf in zip(keys, leaves)])
+
+
 def random_params(model, shape, seed=0):
     """Parameters of the right tree without running `init` (a forward pass at full size)."""
-    tree = jax.eval_shape(model.init, jax.random.key(seed), jax.ShapeDtypeStruct(shape, jnp.float32))["params"]
-    leaves, treedef = jax.tree.flatten(tree)
-    keys = jax.random.split(jax.random.key(seed), len(leaves))
-    return treedef.unflatten([0.02 * jax.random.normal(k, leaf.shape, leaf.dtype) for k, leaf in zip(keys, leaves)])
+    return random_tree(jax.eval_shape(model.init, jax.random.key(seed),
+                                      jax.ShapeDtypeStruct(shape, jnp.float32))["params"], seed)
 
 
 def fidelity(agent, grid, schedules: dict, count: int) -> dict[str, float | None]:

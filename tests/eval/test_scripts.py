@@ -214,6 +214,8 @@ def test_bench_pi05_times_each_dtype_and_layout_with_its_parameters():
     config = dataclasses.replace(bench_pi05.STACKS["smoke"], dtype="bfloat16", layout="per-layer")
     params = bench_pi05.parameters(config)
     assert {leaf.dtype for leaf in jax.tree.leaves(params)} == {jnp.dtype("bfloat16")}
+    shapes = jax.eval_shape(bench_pi05.pi05.Pi05(config).init, jax.random.key(0))  # openpi's tree, leaf for leaf
+    assert jax.tree.map(lambda p: p.shape, params) == jax.tree.map(lambda s: s.shape, shapes)
     assert "layers_0" in params["PaliGemma"]["llm"]
 
 
