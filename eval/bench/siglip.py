@@ -156,7 +156,6 @@ def run(variant: str, resolutions, keeps, layers, count: int, repeats: int, agen
                 "cosine": scores[name], "schedule": [(s.layer, s.r, s.config.stride) for s in schedule.steps],
                 "profile": op_profile(encode, trees[layout], images, calls=repeats) if profile else None,
             })
-        del calls
     return {"variant": variant, "views": count, "layers": list(layers), "repeats": repeats, "layouts": list(layouts),
             "fidelity_agent": agent_name, "profiled": profile, "interleaved": True,
             "machine": machine_info(), "rows": rows}
