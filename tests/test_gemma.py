@@ -102,6 +102,24 @@ def test_per_layer_parameters_compute_what_the_stack_computes():
         gemma.convert_layout({"embedder": {}}, scan=False)
 
 
+@pytest.mark.parametrize("kv_heads", [1, 4])  # MQA (q_einsum + kv_einsum) and MHA (qkv_einsum)
+def test_projections_batched_over_heads_compute_what_the_direct_ones_do(kv_heads, monkeypatch):
+    """The flow step's form (few tokens: products batched over heads) is the prefix's, up to float rounding."""
+    configs = tuple(gemma.GemmaConfig(c.width, 1, c.mlp_dim, c.num_heads, kv_heads, c.head_dim) for c in (LM, EXPERT))
+    module = gemma.Module(configs, adarms=(False, False), vocab_size=100)
+    params = module.init(jax.random.key(0), method="init_all")["params"]
+    xs = [jax.random.normal(jax.random.key(1), (2, 5, 64)), jax.random.normal(jax.random.key(2), (2, 3, 32))]
+    positions = jnp.broadcast_to(jnp.arange(8), (2, 8))
+    visible = jnp.ones((2, 8, 8), bool)
+    rule = gemma._batched
+    assert rule(jnp.zeros((1, 10, 8)), 256) and not rule(jnp.zeros((1, 968, 8)), 256)  # flow step vs prefix
+    outputs = {}
+    for batched in (False, True):
+        monkeypatch.setattr(gemma, "_batched", lambda x, head_dim, batched=batched: batched)
+        outputs[batched] = _run(module, params, xs, positions, visible)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5), outputs[True], outputs[False])
+
+
 @pytest.mark.parametrize("chunk", [1, 3, 4, 10])
 def test_query_chunks_give_the_same_attention(chunk):
     keys = jax.random.split(jax.random.key(0), 3)

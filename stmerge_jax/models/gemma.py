@@ -118,15 +118,35 @@ class Embedder(nn.Module):
         return table[tokens] * jnp.sqrt(float(self.width)).astype(table.dtype)
 
 
-class _Einsum(nn.Module):
-    """A weight `w` of a given shape applied by an einsum equation (Gemma's projections)."""
+class _Weight(nn.Module):
+    """A projection's weight `w` in the activations' dtype (Gemma's `*_einsum` modules hold one each)."""
 
     shape: tuple[int, ...]
     init: nn.initializers.Initializer
 
     @nn.compact
-    def __call__(self, equation, x):
-        return jnp.einsum(equation, x, self.param("w", self.init, self.shape).astype(x.dtype))
+    def __call__(self, dtype):
+        return self.param("w", self.init, self.shape).astype(dtype)
+
+
+def _batched(x: jax.Array, head_dim: int) -> bool:
+    """Whether x's (B, L, D) tokens take their head-major projections as products batched over the heads.
+
+    A product over (heads, head_dim) at once makes XLA on CPU copy the weight into one matrix first, on every
+    call: in the ten flow steps that is as many copies of the action expert's weights. Batched over heads it
+    copies x instead (broadcast over the heads), which moves less when x has fewer tokens than head_dim (full size,
+    two layers: a flow step's op time 122 -> 57 ms, its data movement 61 -> 2 ms).
+    """
+    return x.shape[1] < head_dim
+
+
+def _batched_product(x: jax.Array, w: jax.Array) -> jax.Array:
+    """x (B, L, D) by w (*heads, D, H) as one product batched over the heads (flattened, so that XLA keeps w's
+    layout even where a head axis has size 1). Returns (*heads, B, L, H)."""
+    heads, (d, h) = w.shape[:-2], w.shape[-2:]
+    flat = w.reshape(-1, d, h)
+    out = jnp.einsum("jbld,jdh->jblh", jnp.broadcast_to(x, (flat.shape[0], *x.shape)), flat)
+    return out.reshape(*heads, *out.shape[1:])
 
 
 def _attend_block(q, k, v, mask, key_bias=None):
@@ -186,16 +206,18 @@ class Attention(nn.Module):
         for i, (x, c) in enumerate(zip(xs, self.configs)):
             if x is None:
                 continue
+            batched = _batched(x, c.head_dim)
             if c.num_kv_heads == c.num_heads:
-                qkv = _Einsum((3, c.num_heads, c.width, c.head_dim), lecun(in_axis=-2, out_axis=-1, batch_axis=(0, 1)),
-                              name=_name("qkv_einsum", i))("bld,sndh->sblnh", x)
-                q, k, v = qkv
+                w = _Weight((3, c.num_heads, c.width, c.head_dim), lecun(in_axis=-2, out_axis=-1, batch_axis=(0, 1)),
+                            name=_name("qkv_einsum", i))(x.dtype)
+                q, k, v = jnp.moveaxis(_batched_product(x, w), 1, 3) if batched else jnp.einsum("bld,sndh->sblnh", x, w)
             else:
-                q = _Einsum((c.num_heads, c.width, c.head_dim), lecun(in_axis=-2, out_axis=-1, batch_axis=(0,)),
-                            name=_name("q_einsum", i))("bld,ndh->blnh", x)
-                k, v = _Einsum((2, c.num_kv_heads, c.width, c.head_dim),
-                               lecun(in_axis=-2, out_axis=-1, batch_axis=(0, 1)),
-                               name=_name("kv_einsum", i))("bld,skdh->sblkh", x)
+                w = _Weight((c.num_heads, c.width, c.head_dim), lecun(in_axis=-2, out_axis=-1, batch_axis=(0,)),
+                            name=_name("q_einsum", i))(x.dtype)
+                q = jnp.moveaxis(_batched_product(x, w), 0, 2) if batched else jnp.einsum("bld,ndh->blnh", x, w)
+                w = _Weight((2, c.num_kv_heads, c.width, c.head_dim), lecun(in_axis=-2, out_axis=-1, batch_axis=(0, 1)),
+                            name=_name("kv_einsum", i))(x.dtype)
+                k, v = jnp.moveaxis(_batched_product(x, w), 1, 3) if batched else jnp.einsum("bld,skdh->sblkh", x, w)
             qs.append(q), ks.append(k), vs.append(v)
         q, k, v = (jnp.concatenate(t, axis=1) for t in (qs, ks, vs))
         head_dim, kv_heads = self.configs[0].head_dim, self.configs[0].num_kv_heads
@@ -218,9 +240,11 @@ class Attention(nn.Module):
             if x is None:
                 out.append(None)
                 continue
-            proj = _Einsum((c.num_heads, c.head_dim, c.width), lecun(in_axis=(-3, -2), out_axis=-1),
-                           name=_name("attn_vec_einsum", i))
-            out.append(proj("blnh,nhd->bld", encoded[:, start:start + x.shape[1]]))
+            w = _Weight((c.num_heads, c.head_dim, c.width), lecun(in_axis=(-3, -2), out_axis=-1),
+                        name=_name("attn_vec_einsum", i))(x.dtype)
+            mine = encoded[:, start:start + x.shape[1]]
+            out.append(jnp.einsum("blnh,nhd->nbld", mine, w).sum(0) if _batched(x, c.head_dim)
+                       else jnp.einsum("blnh,nhd->bld", mine, w))
             start += x.shape[1]
         return out, (k, v)
 
