@@ -74,7 +74,8 @@ def test_kv_cache_equals_one_joint_pass():
 
 def test_per_layer_parameters_compute_what_the_stack_computes():
     """`scan=False` with the stacked tree converted to `layers_<i>`: the same outputs and KV cache, both call
-    patterns; the conversion round-trips and a tree of neither layout is refused."""
+    patterns, also from the action expert's entries alone; the conversion round-trips and a tree of neither
+    layout is refused."""
     stacked = gemma.Module((LM, EXPERT), adarms=(False, True), vocab_size=100)
     unrolled = stacked.clone(scan=False)
     params = stacked.init(jax.random.key(0), method="init_all")["params"]
@@ -98,6 +99,16 @@ def test_per_layer_parameters_compute_what_the_stack_computes():
     (_, out_unrolled), _ = _run(unrolled, per_layer, [None, suffix], positions[:, 5:], causal[:, 5:], [None, cond],
                                 kv_cache=cache_unrolled)
     np.testing.assert_allclose(out_unrolled, out, rtol=1e-6, atol=1e-6)
+    expert = gemma.expert_params(per_layer, 1)  # what the flow steps read: the action expert's entries alone
+    assert "embedder" not in expert and "final_norm" not in expert and "final_norm_1" in expert
+    assert set(expert["layers_0"]) == {"attn", "pre_attention_norm_1", "mlp_1", "pre_ffw_norm_1"}
+    assert set(expert["layers_0"]["attn"]) == {"q_einsum_1", "kv_einsum_1", "attn_vec_einsum_1"}
+    (_, out_expert), _ = _run(unrolled, expert, [None, suffix], positions[:, 5:], causal[:, 5:], [None, cond],
+                              kv_cache=cache_unrolled)
+    np.testing.assert_array_equal(out_expert, out_unrolled)
+    assert set(gemma.expert_params(per_layer, 0)["layers_1"]["attn"]) == {"q_einsum", "kv_einsum", "attn_vec_einsum"}
+    with pytest.raises(ValueError, match="per-layer decoder tree"):
+        gemma.expert_params(params, 1)
     with pytest.raises(ValueError, match="'layers' or 'layers_<i>'"):
         gemma.convert_layout({"embedder": {}}, scan=False)
 

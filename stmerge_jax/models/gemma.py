@@ -20,6 +20,7 @@ expert's flow steps). The key/value cache is the per-layer (K, V) of the tokens 
 from __future__ import annotations
 
 import dataclasses
+import re
 from collections.abc import Sequence
 
 import flax.linen as nn
@@ -380,6 +381,26 @@ class Module(nn.Module):
         n = len(self.configs)
         self([jnp.zeros((1, 1, c.width), self.embed_dtype) for c in self.configs], jnp.zeros((1, n), jnp.int32),
              jnp.ones((1, n, n), bool), [jnp.zeros((1, c.width)) if a else None for a, c in zip(self.adarms, self.configs)])
+
+
+def expert_params(params: dict, expert: int) -> dict:
+    """The entries of a per-layer decoder tree (`convert_layout(..., scan=False)`) that a call running `expert` alone
+    reads: its projections, norms and MLP in every layer and its final norm (expert 0 also its embedder)."""
+    if not isinstance(params, dict) or "layers_0" not in params:
+        raise ValueError("params must be a per-layer decoder tree ('layers_<i>' entries), got keys "
+                         f"{sorted(params) if isinstance(params, dict) else type(params).__name__}")
+
+    def mine(name: str) -> bool:  # `_name`'s suffixes
+        return name.endswith(f"_{expert}") if expert else not re.search(r"_\d+$", name)
+
+    tree = {}
+    for key, value in params.items():
+        if re.fullmatch(r"layers_\d+", key):
+            tree[key] = {k: ({n: w for n, w in v.items() if mine(n)} if k == "attn" else v)
+                         for k, v in value.items() if k == "attn" or mine(k)}
+        elif mine(key):
+            tree[key] = value
+    return tree
 
 
 def convert_layout(params: dict, scan: bool) -> dict:

@@ -605,10 +605,18 @@ class Pi05:
     def _sample_actions(self, params, rng, obs, noise, num_steps):
         cache = self._prefill(params, obs, jax.random.fold_in(rng, 1), False)  # rng itself draws openpi's noise
         dt = -1.0 / num_steps
+        # The flow steps read the action expert per layer: a scan over stacked layers copies each layer's weights
+        # out of the stack on every step, so they are cut out once here, and only the action expert's.
+        flow, flow_params = self, params
+        if self.config.layout == "stacked":
+            flow = dataclasses.replace(self, config=dataclasses.replace(self.config, layout="per-layer"))
+            llm = gemma.expert_params(gemma.convert_layout(params["PaliGemma"]["llm"], scan=False), 1)
+            flow_params = {k: v for k, v in params.items() if k != "PaliGemma"} | {"PaliGemma": {"llm": llm}}
 
         def step(_, carry):
             x_t, time = carry
-            return x_t + dt * self._velocity(params, cache, x_t, jnp.broadcast_to(time, x_t.shape[:1])), time + dt
+            velocity = flow._velocity(flow_params, cache, x_t, jnp.broadcast_to(time, x_t.shape[:1]))
+            return x_t + dt * velocity, time + dt
 
         return jax.lax.fori_loop(0, num_steps, step, (noise, jnp.float32(1.0)))[0]
 
