@@ -29,6 +29,8 @@ from stmerge_eval import runtime
 runtime.configure()  # an entry point: XLA's flag and headless OpenGL before jax starts or mujoco is imported
 # isort: on
 
+import functools
+import math
 import os
 import pathlib
 
@@ -74,14 +76,41 @@ def views(resolution: int, count: int) -> np.ndarray:
     return np.stack([tabletop(resolution, seed=v) * 2 - 1 for v in range(count)])[None].astype(np.float32)
 
 
+_BLOCK_BYTES = 1 << 28  # a large leaf is drawn in blocks of rows of at most this size, into its own buffer
+
+
 def random_tree(shapes, seed: int = 0, dtype=None):
     """Random values (normal, scale 0.02) for a tree of shapes (`jax.eval_shape` of an `init`: nothing computed),
-    drawn a leaf at a time so that memory peaks at the tree itself; in `dtype`, else each leaf's own. A timed model
-    needs no trained or properly initialised weights: latency does not depend on their values."""
+    in `dtype`, else each leaf's own. Drawn a leaf at a time, each large one in blocks of rows written into its
+    buffer in place, so that memory peaks at the tree and one block: drawn whole and all at once (dispatch does not
+    wait), the full-size stacked tree's 4.8 GB leaves took the process past 23 GB. A timed model needs no trained or
+    properly initialised weights: latency does not depend on their values."""
     leaves, treedef = jax.tree.flatten(shapes)
     keys = jax.random.split(jax.random.key(seed), len(leaves))
-    draw = jax.jit(lambda key, shape, dtype: 0.02 * jax.random.normal(key, shape, dtype), static_argnums=(1, 2))
-    return treedef.unflatten([draw(k, leaf.shape, jnp.dtype(dtype or leaf.dtype)) for k, leaf in zip(keys, leaves)])
+    return treedef.unflatten([_random_leaf(k, leaf.shape, jnp.dtype(dtype or leaf.dtype))
+                              for k, leaf in zip(keys, leaves)])
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2))
+def _normal(key, shape, dtype):
+    return 0.02 * jax.random.normal(key, shape, dtype)
+
+
+@functools.partial(jax.jit, donate_argnums=0)
+def _put_rows(buffer, rows, start):
+    return jax.lax.dynamic_update_slice_in_dim(buffer, rows, start, 0)
+
+
+def _random_leaf(key, shape: tuple[int, ...], dtype) -> jax.Array:
+    row_bytes = math.prod(shape[1:]) * dtype.itemsize
+    if not shape or shape[0] * row_bytes <= _BLOCK_BYTES:
+        return jax.block_until_ready(_normal(key, shape, dtype))
+    per = max(1, _BLOCK_BYTES // row_bytes)
+    leaf = jnp.zeros(shape, dtype)
+    for i, start in enumerate(range(0, shape[0], per)):
+        rows = _normal(jax.random.fold_in(key, i), (min(per, shape[0] - start), *shape[1:]), dtype)
+        leaf = jax.block_until_ready(_put_rows(leaf, rows, start))
+    return leaf
 
 
 def random_params(model, shape, seed=0):
