@@ -107,8 +107,10 @@ def test_per_layer_parameters_compute_what_the_stack_computes():
                               kv_cache=cache_unrolled)
     np.testing.assert_array_equal(out_expert, out_unrolled)
     assert set(gemma.expert_params(per_layer, 0)["layers_1"]["attn"]) == {"q_einsum", "kv_einsum", "attn_vec_einsum"}
-    with pytest.raises(ValueError, match="per-layer decoder tree"):
-        gemma.expert_params(params, 1)
+    assert jax.tree.structure(gemma.convert_layout(gemma.expert_params(params, 1), scan=False)) == \
+        jax.tree.structure(expert)  # cut from the stack first: the same entries
+    with pytest.raises(ValueError, match="'layers' or 'layers_<i>'"):
+        gemma.expert_params({"embedder": {}}, 1)
     with pytest.raises(ValueError, match="'layers' or 'layers_<i>'"):
         gemma.convert_layout({"embedder": {}}, scan=False)
 

@@ -124,6 +124,15 @@ def test_per_layer_parameters_act_as_openpis_stacked_tree(fixture, merging):
              for pol, tree in ((merging, params), (unrolled, per_layer))]
     for a, b in zip(jax.tree.leaves(pi05.convert_layout(grads[1], "stacked")), jax.tree.leaves(grads[0])):
         np.testing.assert_allclose(a, b, atol=1e-5, rtol=0)
+    # the flow steps' own view of a stacked tree: the action expert per layer, nothing else of the decoder
+    flow_params = merging.flow_params(params)
+    assert merging.flow.config.layout == "per-layer" and unrolled.flow is unrolled and unrolled.flow_params(
+        per_layer) is per_layer
+    assert set(flow_params["PaliGemma"]) == {"llm"} and "embedder" not in flow_params["PaliGemma"]["llm"]
+    cache = merging.prefill(params, obs)
+    x_t, time = data["sample/noise"], jnp.full((obs.state.shape[0],), 0.3)
+    np.testing.assert_allclose(merging.flow.velocity(flow_params, cache, x_t, time),
+                               merging.velocity(params, cache, x_t, time), atol=1e-5, rtol=0)
     with pytest.raises(ValueError, match="layout must be one of"):
         pi05.convert_layout(params, "unrolled")
     with pytest.raises(ValueError, match="with a 'PaliGemma' entry"):

@@ -120,7 +120,9 @@ def prepare(policy: pi05.Pi05, params, obs, num_steps: int) -> Calls:
     encode, _ = compiled(lambda p, o: policy.embed_prefix(p, o)[0], params, obs)
     cache = jax.eval_shape(policy.prefill, params, obs)
     x_t = jax.ShapeDtypeStruct((1, policy.config.action_horizon, policy.config.action_dim), jnp.float32)
-    step, _ = compiled(policy.velocity, params, cache, x_t, jax.ShapeDtypeStruct((1,), jnp.float32))
+    # the step as `sample_actions` runs it (`flow`: a stacked tree's action expert cut out per layer, once a call)
+    step, _ = compiled(policy.flow.velocity, jax.eval_shape(policy.flow_params, params), cache, x_t,
+                       jax.ShapeDtypeStruct((1,), jnp.float32))
     return Calls(policy, sample, encode, step, compile_s,
                  memory.temp_size_in_bytes / 2**30 if memory is not None else None)
 
@@ -135,7 +137,8 @@ def measure(rows: list[Calls], params, obs, repeats: int, warmup: int, num_steps
     """Every row's three calls in `warmup` untimed and `repeats` timed rounds, each round calling every row in turn
     (so the machine's drifting load falls on all rows alike): per row the median ms of `sample_actions`, the
     process's peak resident memory during its calls, XLA's planned temporary bytes, and the stages' shares of the
-    call (SigLIP through `embed_prefix`; one action-expert step x num_steps; the prefix pass the rest)."""
+    call (SigLIP through `embed_prefix`; one action-expert step as `sample_actions` runs it x num_steps; the prefix
+    pass the rest)."""
     times = [{"sample": [], "encode": [], "step": []} for _ in rows]
     peaks = [0] * len(rows)
     for round_ in range(warmup + repeats):
@@ -147,8 +150,9 @@ def measure(rows: list[Calls], params, obs, repeats: int, warmup: int, num_steps
             # a cache of the prefill's shapes, not its values (latency does not depend on them): no extra prefix pass
             cache = jax.tree.map(lambda s: jnp.ones(s.shape, s.dtype), jax.eval_shape(row.policy.prefill, params, obs))
             x_t = jnp.zeros((1, row.policy.config.action_horizon, row.policy.config.action_dim), jnp.float32)
-            step_ms = _ms(row.step, params, cache, x_t, jnp.ones((1,), jnp.float32))
-            del cache  # one row's cache at a time: at 1024 px each is hundreds of MB
+            flow_params = row.policy.flow_params(params)
+            step_ms = _ms(row.step, flow_params, cache, x_t, jnp.ones((1,), jnp.float32))
+            del cache, flow_params  # one row's at a time: at 1024 px a cache is hundreds of MB
             if round_ >= warmup:
                 for key, ms in (("sample", sample_ms), ("encode", encode_ms), ("step", step_ms)):
                     times[i][key].append(ms)
@@ -288,7 +292,8 @@ def markdown(result: dict) -> str:
               f"{result['layers']}; compiled ahead of time, then {result['warmup']} untimed and {result['repeats']} timed "
               + ("rounds, each calling every row of a resolution in turn (the median); " if result.get("interleaved")
                  else "calls of each row, one row after the other (the median); ")
-              + "measured shares: `embed_prefix` (SigLIP) and one action-expert step x the flow steps, timed alone, "
+              + "measured shares: `embed_prefix` (SigLIP) and one action-expert step (as `sample_actions` runs it) x "
+              "the flow steps, timed alone, "
               "the prefix pass the rest; SigLIP alone: `embed_prefix` against its variant's baseline at that resolution, "
               "beside the FLOPs model's vision FLOPs; peak RSS: the process's while the row ran; "
               + ("bfloat16 rows with bfloat16 parameters (as openpi serves a policy); " if "bfloat16" in dtypes else "")

@@ -208,7 +208,8 @@ def tables_command(args: argparse.Namespace) -> int:
 # -- learning curve ----------------------------------------------------------------------------------------------
 def curve_command(args: argparse.Namespace) -> int:
     """Each snapshot of a run on the same validation episodes, unmerged; a snapshot's result is kept beside it
-    (`curve_<settings>.json`), so a rerun while training goes on evaluates only the new snapshots."""
+    (`curve_<settings>.json`), so a rerun while training goes on evaluates only the new snapshots, and a snapshot's
+    finished tasks beside it too until it is done, so a killed evaluation resumes task by task."""
     found = train_lib.snapshots(args.run_dir)
     if not found:
         raise SystemExit(f"--run: {args.run_dir} has no snapshots (train it with --snapshot-every)")
@@ -227,10 +228,12 @@ def curve_command(args: argparse.Namespace) -> int:
         cache = path / tag
         if not cache.is_file():
             agent = agent_lib.load_agent(path)
+            progress = cache.with_suffix(".progress.json")  # a snapshot's evaluation killed midway resumes from it
             (row,) = closed_loop.evaluate([closed_loop.Entry(f"step {step}", agent, "no merging")], tasks,
                                           args.episodes, args.replan, repeats=1, max_steps=args.max_steps,
-                                          progress=False, split="validation")
+                                          split="validation", resume=progress)
             atomic_write(cache, json.dumps(dataclasses.asdict(row), indent=1).encode())
+            progress.unlink()
         row = json.loads(cache.read_text())
         logged = [s for s in losses if s <= step]
         points.append({"step": step, **row["suites"]["all"], "suites": row["suites"],

@@ -384,10 +384,10 @@ class Module(nn.Module):
 
 
 def expert_params(params: dict, expert: int) -> dict:
-    """The entries of a per-layer decoder tree (`convert_layout(..., scan=False)`) that a call running `expert` alone
-    reads: its projections, norms and MLP in every layer and its final norm (expert 0 also its embedder)."""
-    if not isinstance(params, dict) or "layers_0" not in params:
-        raise ValueError("params must be a per-layer decoder tree ('layers_<i>' entries), got keys "
+    """The entries of a decoder tree (either layout) that a call running `expert` alone reads: its projections,
+    norms and MLP in every layer and its final norm (expert 0 also its embedder)."""
+    if not isinstance(params, dict) or "layers" not in params and "layers_0" not in params:
+        raise ValueError("params must be a decoder parameter tree with 'layers' or 'layers_<i>' entries, got keys "
                          f"{sorted(params) if isinstance(params, dict) else type(params).__name__}")
 
     def mine(name: str) -> bool:  # `_name`'s suffixes
@@ -395,7 +395,7 @@ def expert_params(params: dict, expert: int) -> dict:
 
     tree = {}
     for key, value in params.items():
-        if re.fullmatch(r"layers_\d+", key):
+        if re.fullmatch(r"layers(_\d+)?", key):
             tree[key] = {k: ({n: w for n, w in v.items() if mine(n)} if k == "attn" else v)
                          for k, v in value.items() if k == "attn" or mine(k)}
         elif mine(key):

@@ -605,13 +605,7 @@ class Pi05:
     def _sample_actions(self, params, rng, obs, noise, num_steps):
         cache = self._prefill(params, obs, jax.random.fold_in(rng, 1), False)  # rng itself draws openpi's noise
         dt = -1.0 / num_steps
-        # The flow steps read the action expert per layer: a scan over stacked layers copies each layer's weights
-        # out of the stack on every step, so they are cut out once here, and only the action expert's.
-        flow, flow_params = self, params
-        if self.config.layout == "stacked":
-            flow = dataclasses.replace(self, config=dataclasses.replace(self.config, layout="per-layer"))
-            llm = gemma.expert_params(gemma.convert_layout(params["PaliGemma"]["llm"], scan=False), 1)
-            flow_params = {k: v for k, v in params.items() if k != "PaliGemma"} | {"PaliGemma": {"llm": llm}}
+        flow, flow_params = self.flow, self.flow_params(params)
 
         def step(_, carry):
             x_t, time = carry
@@ -619,6 +613,22 @@ class Pi05:
             return x_t + dt * velocity, time + dt
 
         return jax.lax.fori_loop(0, num_steps, step, (noise, jnp.float32(1.0)))[0]
+
+    @property
+    def flow(self) -> Pi05:
+        """The policy that `sample_actions` runs its flow steps (`velocity`) with, on `flow_params(params)`."""
+        if self.config.layout != "stacked":
+            return self
+        return dataclasses.replace(self, config=dataclasses.replace(self.config, layout="per-layer"))
+
+    def flow_params(self, params) -> dict:
+        """The parameters of the flow steps (`flow`). A stacked tree's action expert is cut out of the stack once, a
+        layer at a time (1.7 GB at full size in float32), since a scan over stacked layers copies every layer's
+        weights out of the stack on every step; a per-layer tree is used as it is. Same values either way."""
+        if self.config.layout != "stacked":
+            return params
+        llm = gemma.convert_layout(gemma.expert_params(params["PaliGemma"]["llm"], 1), scan=False)
+        return {k: v for k, v in params.items() if k != "PaliGemma"} | {"PaliGemma": {"llm": llm}}
 
     def prefill(self, params, obs, rng=None):
         """The prefix's (KV cache, input mask, key bias or None, the actions' first position (B,)), computed once

@@ -228,7 +228,7 @@ def test_snapshots_make_a_learning_curve(data, tmp_path):
         assert p["episodes"] == 2 and 0 <= p["ci95"][0] <= p["rate"] <= p["ci95"][1] and p["loss"] > 0
     assert (tmp_path / "res" / "c.png").stat().st_size > 5000
     cached = sorted(run.glob("snapshots/*/curve_*.json"))
-    assert len(cached) == 2
+    assert len(cached) == 2 and not list(run.glob("snapshots/*/*.progress.json"))  # finished: no progress left
     stamps = [c.stat().st_mtime_ns for c in cached]
     assert vla.main(args) == 0 and [c.stat().st_mtime_ns for c in cached] == stamps  # kept, not evaluated again
     assert json.loads((tmp_path / "res" / "c.json").read_text())["points"] == result["points"]
