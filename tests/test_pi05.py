@@ -133,6 +133,8 @@ def test_per_layer_parameters_act_as_openpis_stacked_tree(fixture, merging):
     x_t, time = data["sample/noise"], jnp.full((obs.state.shape[0],), 0.3)
     np.testing.assert_allclose(merging.flow.velocity(flow_params, cache, x_t, time),
                                merging.velocity(params, cache, x_t, time), atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match="'PaliGemma' entry holding 'llm'"):
+        merging.flow_params(params["PaliGemma"])
     with pytest.raises(ValueError, match="layout must be one of"):
         pi05.convert_layout(params, "unrolled")
     with pytest.raises(ValueError, match="with a 'PaliGemma' entry"):
