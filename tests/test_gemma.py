@@ -111,6 +111,8 @@ def test_per_layer_parameters_compute_what_the_stack_computes():
         jax.tree.structure(expert)  # cut from the stack first: the same entries
     with pytest.raises(ValueError, match="'layers' or 'layers_<i>'"):
         gemma.expert_params({"embedder": {}}, 1)
+    with pytest.raises(ValueError, match="expert must be an int >= 0"):
+        gemma.expert_params(per_layer, -1)
     with pytest.raises(ValueError, match="'layers' or 'layers_<i>'"):
         gemma.convert_layout({"embedder": {}}, scan=False)
 

@@ -389,6 +389,8 @@ def expert_params(params: dict, expert: int) -> dict:
     if not isinstance(params, dict) or "layers" not in params and "layers_0" not in params:
         raise ValueError("params must be a decoder parameter tree with 'layers' or 'layers_<i>' entries, got keys "
                          f"{sorted(params) if isinstance(params, dict) else type(params).__name__}")
+    if isinstance(expert, bool) or not isinstance(expert, int) or expert < 0:
+        raise ValueError(f"expert must be an int >= 0 (an index into the decoder's configs), got {expert!r}")
 
     def mine(name: str) -> bool:  # `_name`'s suffixes
         return name.endswith(f"_{expert}") if expert else not re.search(r"_\d+$", name)
