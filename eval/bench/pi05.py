@@ -141,21 +141,25 @@ def measure(rows: list[Calls], params, obs, repeats: int, warmup: int, num_steps
     pass the rest)."""
     times = [{"sample": [], "encode": [], "step": []} for _ in rows]
     peaks = [0] * len(rows)
-    for round_ in range(warmup + repeats):
-        for i, row in enumerate(rows):
-            with PeakRSS() as rss:
-                sample_ms = _ms(row.sample, params, obs)
-            peaks[i] = max(peaks[i], rss.peak)
-            encode_ms = _ms(row.encode, params, obs)
-            # a cache of the prefill's shapes, not its values (latency does not depend on them): no extra prefix pass
-            cache = jax.tree.map(lambda s: jnp.ones(s.shape, s.dtype), jax.eval_shape(row.policy.prefill, params, obs))
-            x_t = jnp.zeros((1, row.policy.config.action_horizon, row.policy.config.action_dim), jnp.float32)
-            flow_params = row.policy.flow_params(params)
-            step_ms = _ms(row.step, flow_params, cache, x_t, jnp.ones((1,), jnp.float32))
-            del cache, flow_params  # one row's at a time: at 1024 px a cache is hundreds of MB
-            if round_ >= warmup:
-                for key, ms in (("sample", sample_ms), ("encode", encode_ms), ("step", step_ms)):
-                    times[i][key].append(ms)
+    with tqdm(total=(warmup + repeats) * len(rows), desc="timing", unit="call", leave=False) as bar:
+        for round_ in range(warmup + repeats):
+            for i, row in enumerate(rows):
+                bar.set_postfix(round=f"{round_ + 1}/{warmup + repeats}", warmup=round_ < warmup)
+                with PeakRSS() as rss:
+                    sample_ms = _ms(row.sample, params, obs)
+                peaks[i] = max(peaks[i], rss.peak)
+                encode_ms = _ms(row.encode, params, obs)
+                # a cache of the prefill's shapes, not its values (latency does not depend on them): no prefix pass
+                shapes = jax.eval_shape(row.policy.prefill, params, obs)
+                cache = jax.tree.map(lambda s: jnp.ones(s.shape, s.dtype), shapes)
+                x_t = jnp.zeros((1, row.policy.config.action_horizon, row.policy.config.action_dim), jnp.float32)
+                flow_params = row.policy.flow_params(params)
+                step_ms = _ms(row.step, flow_params, cache, x_t, jnp.ones((1,), jnp.float32))
+                del cache, flow_params  # one row's at a time: at 1024 px a cache is hundreds of MB
+                if round_ >= warmup:
+                    for key, ms in (("sample", sample_ms), ("encode", encode_ms), ("step", step_ms)):
+                        times[i][key].append(ms)
+                bar.update()
     out = []
     for row, t, peak in zip(rows, times, peaks):
         ms, encode_ms, step_ms = (statistics.median(t[k]) for k in ("sample", "encode", "step"))
