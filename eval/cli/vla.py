@@ -207,27 +207,31 @@ def tables_command(args: argparse.Namespace) -> int:
 
 # -- learning curve ----------------------------------------------------------------------------------------------
 def curve_command(args: argparse.Namespace) -> int:
-    """Each snapshot of a run on the same validation episodes, unmerged; a snapshot's result is kept beside it
-    (`curve_<settings>.json`), so a rerun while training goes on evaluates only the new snapshots, and a snapshot's
-    finished tasks beside it too until it is done, so a killed evaluation resumes task by task."""
-    found = train_lib.snapshots(args.run_dir)
-    if not found:
-        raise SystemExit(f"--run: {args.run_dir} has no snapshots (train it with --snapshot-every)")
-    if args.every:
-        found = {step: path for step, path in found.items() if step % args.every == 0}
-        if not found:
-            raise SystemExit(f"--every {args.every}: no snapshot of {args.run_dir} is at a multiple of it "
-                             f"(its steps: {sorted(train_lib.snapshots(args.run_dir))})")
+    """Each snapshot of a run on the same validation episodes, unmerged. A snapshot's result is kept in the run's
+    `curve/<settings>/<step>.json`, so a rerun while training goes on evaluates only the new snapshots, and a point
+    stays when its snapshot's weights are gone (deleted, or a run carried to another machine without them); a
+    snapshot's finished tasks are kept there too until it is done, so a killed evaluation resumes task by task."""
     tasks = [t for t in scenes.covered_tasks() if t.suite in args.suites][:args.tasks]
     settings = {"suites": args.suites, "tasks": [t.name for t in tasks], "episodes": args.episodes,
                 "max_steps": args.max_steps, "replan": args.replan, "split": "validation"}
-    tag = "curve_" + hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:12] + ".json"
+    tag = "curve_" + hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:12]
+    results = args.run_dir / "curve" / tag
+    found = train_lib.snapshots(args.run_dir)
+    measured = {int(p.stem) for p in results.glob("[0-9]" * 7 + ".json")}
+    steps = sorted(set(found) | measured)
+    if not steps:
+        raise SystemExit(f"--run: {args.run_dir} has no snapshots (train it with --snapshot-every)")
+    if args.every:
+        steps = [step for step in steps if step % args.every == 0]
+        if not steps:
+            raise SystemExit(f"--every {args.every}: no snapshot of {args.run_dir} is at a multiple of it "
+                             f"(its steps: {sorted(set(found) | measured)})")
     losses = {r["step"]: r["loss"] for r in train_lib.read_metrics(args.run_dir)}
     points = []
-    for step, path in tqdm(found.items(), desc="curve", unit="snapshot"):
-        cache = path / tag
+    for step in tqdm(steps, desc="curve", unit="snapshot"):
+        cache = results / f"{step:07d}.json"
         if not cache.is_file():
-            agent = agent_lib.load_agent(path)
+            agent = agent_lib.load_agent(found[step])
             progress = cache.with_suffix(".progress.json")  # a snapshot's evaluation killed midway resumes from it
             (row,) = closed_loop.evaluate([closed_loop.Entry(f"step {step}", agent, "no merging")], tasks,
                                           args.episodes, args.replan, repeats=1, max_steps=args.max_steps,

@@ -4,6 +4,7 @@ import dataclasses
 import json
 import pathlib
 import re
+import shutil
 
 import jax
 import numpy as np
@@ -227,11 +228,13 @@ def test_snapshots_make_a_learning_curve(data, tmp_path):
     for p in result["points"]:
         assert p["episodes"] == 2 and 0 <= p["ci95"][0] <= p["rate"] <= p["ci95"][1] and p["loss"] > 0
     assert (tmp_path / "res" / "c.png").stat().st_size > 5000
-    cached = sorted(run.glob("snapshots/*/curve_*.json"))
-    assert len(cached) == 2 and not list(run.glob("snapshots/*/*.progress.json"))  # finished: no progress left
+    cached = sorted(run.glob("curve/curve_*/*.json"))
+    assert [c.name for c in cached] == ["0000006.json", "0000012.json"]  # finished: no progress file left
     stamps = [c.stat().st_mtime_ns for c in cached]
     assert vla.main(args) == 0 and [c.stat().st_mtime_ns for c in cached] == stamps  # kept, not evaluated again
     assert json.loads((tmp_path / "res" / "c.json").read_text())["points"] == result["points"]
+    shutil.rmtree(train.snapshots(run)[6])  # a point outlives its snapshot's weights (a run carried without them)
+    assert vla.main(args) == 0 and json.loads((tmp_path / "res" / "c.json").read_text())["points"] == result["points"]
     assert vla.main([*args, "--every", "12"]) == 0  # only the snapshots at multiples of 12, from their caches
     assert [p["step"] for p in json.loads((tmp_path / "res" / "c.json").read_text())["points"]] == [12]
     with pytest.raises(SystemExit, match="no snapshot of .* is at a multiple of it"):
