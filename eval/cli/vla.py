@@ -52,7 +52,7 @@ from stmerge_eval.presets import (
 from stmerge_eval.report import plots
 from stmerge_eval.report.files import replace_block
 from stmerge_eval.report.results import ClosedLoopResults, combine
-from stmerge_eval.report.tables import client_table, describe_schedule, tables, task_table
+from stmerge_eval.report.tables import client_table, curve_table, describe_schedule, tables, task_table
 from stmerge_eval.report.timing import machine_info
 from stmerge_eval.sim import scenes
 from stmerge_jax.flops import constant_r_schedule
@@ -247,10 +247,10 @@ def curve_command(args: argparse.Namespace) -> int:
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write(out / f"{args.stem}.json", json.dumps(result, indent=1).encode())
+    table = curve_table(result)
+    atomic_write(out / f"{args.stem}.md", table.encode())
     plots.learning_curve(points, args.plot or out / f"{args.stem}.png", title=f"learning curve of {args.run_dir.name}")
-    for p in points:
-        print(f"step {p['step']:6d}: success {p['rate']:.1%} ({p['ci95'][0]:.0%}-{p['ci95'][1]:.0%}) of "
-              f"{p['episodes']}, training loss {p['loss']}")
+    print(table)
     return 0
 
 

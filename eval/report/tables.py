@@ -73,6 +73,21 @@ def tables(result: ClosedLoopResults) -> str:
     return "\n".join(lines) + "\n"
 
 
+def curve_table(result: dict) -> str:
+    """A learning curve's markdown table (`stmerge-vla curve`'s result): per snapshot the success of each suite and
+    over all of them (95% CI), as LIBERO papers report a policy, and the training loss at that step."""
+    suites = [s for s in result["suites"] if any(s in p["suites"] for p in result["points"])]  # those with tasks
+    lines = ["| step | " + " | ".join(suites) + " | average (95% CI) | training loss |",
+             "|---|" + "---|" * len(suites) + "---|---|"]
+    for p in result["points"]:
+        cells = [f"{p['suites'][s]['rate']:.1%}" if s in p["suites"] else "-" for s in suites]
+        lo, hi = p["ci95"]
+        loss = "-" if p["loss"] is None else f"{p['loss']:.4f}"
+        lines.append(f"| {p['step']} | " + " | ".join(cells) + f" | {p['rate']:.1%} ({lo:.0%}-{hi:.0%}) | {loss} |")
+    return "\n".join(lines) + (f"\n\nUnmerged, {result['episodes']} episodes per task ({len(result['tasks'])} tasks), "
+                               f"{result['split']} seeds from {result['first_seed']}; average: over all episodes.\n")
+
+
 def tuner_table(rows: list[TunerRow]) -> str:
     """The tuner's closed-loop comparison (notebook 3's results file): each schedule's merges, cost, calibration
     scores, success and latency, the speed-up over its "baseline" row."""

@@ -228,6 +228,10 @@ def test_snapshots_make_a_learning_curve(data, tmp_path):
     for p in result["points"]:
         assert p["episodes"] == 2 and 0 <= p["ci95"][0] <= p["rate"] <= p["ci95"][1] and p["loss"] > 0
     assert (tmp_path / "res" / "c.png").stat().st_size > 5000
+    table = (tmp_path / "res" / "c.md").read_text().splitlines()
+    suite = result["suites"][0]
+    assert table[0] == f"| step | {suite} | average (95% CI) | training loss |" and len(table) == 2 + 2 + 2
+    assert table[3].startswith(f"| 12 | {result['points'][1]['suites'][suite]['rate']:.1%} | ")
     cached = sorted(run.glob("curve/curve_*/*.json"))
     assert [c.name for c in cached] == ["0000006.json", "0000012.json"]  # finished: no progress file left
     stamps = [c.stat().st_mtime_ns for c in cached]
