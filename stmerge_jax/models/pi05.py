@@ -625,8 +625,8 @@ class Pi05:
         """The parameters of the flow steps (`flow`). A stacked tree's action expert is cut out of the stack once, a
         layer at a time (1.7 GB at full size in float32), since a scan over stacked layers copies every layer's
         weights out of the stack on every step; a per-layer tree is used as it is. Same values either way."""
-        if not isinstance(params, dict) or not isinstance(params.get("PaliGemma"), dict) or "llm" not in params[
-                "PaliGemma"]:
+        paligemma = params.get("PaliGemma") if isinstance(params, dict) else None
+        if not isinstance(paligemma, dict) or "llm" not in paligemma:
             raise ValueError("params must be a pi0.5 parameter tree with a 'PaliGemma' entry holding 'llm'")
         if self.config.layout != "stacked":
             return params
