@@ -5,7 +5,7 @@
     stmerge-bench-experts --smoke                   # one task, two episodes, for CI
 
 A killed run started again with the same arguments and code resumes after its last finished task
-(`<out>/expert_success.progress.json`).
+(`<out>/<stem>.progress.json`).
 
 Episodes are the ones `stmerge_eval.data.demos` would record for the same seeds (same keys, same noise); the
 demonstrations use seeds from 0, so the docs' table is measured from seed 5000, on episodes no one trained on.
@@ -45,14 +45,18 @@ def main(argv=None) -> None:
     p.add_argument("--suites", nargs="+", default=list(scenes.COVERED_SUITES), choices=scenes.COVERED_SUITES)
     p.add_argument("--noise", type=float, default=0.1)
     p.add_argument("--out", default="results")
+    p.add_argument("--stem", default="expert_success", help="results file names (e.g. a run of one suite)")
     p.add_argument("--readme", default=None, help="markdown page whose expert_success block to refresh (docs/scenes.md)")
     p.add_argument("--smoke", action="store_true", help="one task, two episodes")
     args = p.parse_args(argv)
+    if args.readme and set(args.suites) != set(scenes.COVERED_SUITES):
+        p.error(f"--readme refreshes the table of every suite; got --suites {' '.join(args.suites)}: "
+                "write a run of some suites to its own --stem")
     tasks = [t for t in scenes.covered_tasks() if t.suite in args.suites]
     if args.smoke:
         apply_smoke(args, "bench experts")
         tasks = tasks[:args.tasks]
-    stem = "expert_success_smoke" if args.smoke else "expert_success"
+    stem = f"{args.stem}_smoke" if args.smoke else args.stem
     progress_path = pathlib.Path(args.out) / f"{stem}.progress.json"  # a killed run, started again, resumes
     progress_path.parent.mkdir(parents=True, exist_ok=True)
     try:

@@ -76,6 +76,7 @@ HANDLE_GRIP = 0.5  # the fingers' command coming down on a handle: 2.75 cm apart
 PUSHER_REACH = 0.02  # how far around the point the closed fingers come down at must be free to push from there, m
 PUSH_CLEARANCE = 0.005  # how high above the surface something there may stand (nothing: a free spot), m
 DETOUR, DETOURS = (0.08, 0.12, 0.16), 16  # a push that cannot start straight goes first toward one of these rings
+DETOUR_REACHED = 0.02  # how near its detour point a pushed object is when the point is given up, m
 TOP_MARGIN = 0.03  # how far below the gantry's highest reach the carry stays
 WAIT = round(2 / GRIP_RATE)  # control steps to let the fingers close or open: a full stroke
 
@@ -119,6 +120,7 @@ class ExpertCarry:
     offset: jax.Array  # [B, 2] grasp point offset in the object's frame
     top: jax.Array  # [B] carry height of the grip point, fixed once the object leaves its support
     skill: jax.Array  # [B] which step of the expert's plan is under way
+    detour: jax.Array  # [B, 2] the point a push heads for while its straight way is blocked; NaN: none chosen
 
 
 class Expert(Policy):
@@ -259,7 +261,7 @@ class Expert(Policy):
                            speed=jax.random.uniform(k1, (), minval=0.45, maxval=0.8),
                            lift=jax.random.uniform(k2, (), minval=0.08, maxval=0.14),
                            offset=jax.random.uniform(k3, (2,), minval=-0.004, maxval=0.004),
-                           top=jnp.zeros(()), skill=jnp.zeros((), jnp.int32))
+                           top=jnp.zeros(()), skill=jnp.zeros((), jnp.int32), detour=jnp.full((2,), jnp.nan))
 
     def __call__(self, carry: ExpertCarry, state: EnvState, keys: jax.Array):
         if self._single:
@@ -285,7 +287,8 @@ class Expert(Policy):
         for i in reversed(range(len(self.steps) - 1)):
             back = (carry.skill > i) & ~held[i]
             carry = carry.replace(skill=jnp.where(back, i, carry.skill), phase=jnp.where(back, 0, carry.phase),
-                                  timer=jnp.where(back, 0, carry.timer))
+                                  timer=jnp.where(back, 0, carry.timer),
+                                  detour=jnp.where(back, jnp.nan, carry.detour))
         branches = [functools.partial(self._operate_one, part=step.part, goal=step.state) if isinstance(step, Operation)
                     else functools.partial(self._push_one if step.push else self._pick_one, move=step)
                     for step in self.steps]
@@ -298,7 +301,8 @@ class Expert(Policy):
                           (carry.phase == (PUSH_RETREAT if step.push else RETREAT)) & risen for step in self.steps])
         finished = (done[carry.skill] | start) & holds_now & (carry.skill < len(self.steps) - 1)
         return carry.replace(skill=carry.skill + finished, phase=jnp.where(finished, 0, carry.phase),
-                             timer=jnp.where(finished, 0, carry.timer)), out
+                             timer=jnp.where(finished, 0, carry.timer),
+                             detour=jnp.where(finished, jnp.nan, carry.detour)), out
 
     # -- helpers -------------------------------------------------------------------------------
     def _highest_near(self, data, start, end, reach: float, held: str | None = None):
@@ -440,17 +444,25 @@ class Expert(Policy):
             xy, along = at - way * (reach + 0.02), way * self._palm_half
             return self._highest_near(data, xy - along, xy + along, PUSHER_REACH, move.obj) < floor + PUSH_CLEARANCE
 
-        # Straight at the goal where the hand can get behind the object; else toward the detour point (of rings
-        # around it) from which it can, by the shortest way there and on (a cabinet right behind the plate): the
-        # ring moves with the object, so it is pushed that way until the straight push is free.
+        # Straight at the goal where the hand can get behind the object; else toward a detour point (of rings
+        # around it) from which it can, by the shortest way there and on (a cabinet right behind the plate). The
+        # point chosen is kept until the object is near it or it stops being usable: chosen afresh every step, it
+        # jumps from side to side as the object moves, and the hand pushes the object back and forth.
+        def usable(w):
+            return free(obj[:2], w) & free(w, goal_xy)
+
         angles = jnp.arange(DETOURS) * (2 * math.pi / DETOURS)
         ring = jnp.stack([jnp.cos(angles), jnp.sin(angles)], -1)
         detours = obj[:2] + (jnp.asarray(DETOUR)[:, None, None] * ring).reshape(-1, 2)
-        usable = jax.vmap(lambda w: free(obj[:2], w) & free(w, goal_xy))(detours)
+        fits = jax.vmap(usable)(detours)
         cost = (jnp.linalg.norm(detours - obj[:2], axis=-1) + jnp.linalg.norm(goal_xy - detours, axis=-1)
-                + jnp.where(usable, 0.0, jnp.inf))
-        straight = free(obj[:2], goal_xy) | ~jnp.any(usable)
-        aim = jnp.where(straight, goal_xy, detours[jnp.argmin(cost)])
+                + jnp.where(fits, 0.0, jnp.inf))
+        kept = (jnp.isfinite(carry.detour).all() & usable(jnp.nan_to_num(carry.detour))
+                & (jnp.linalg.norm(carry.detour - obj[:2]) > DETOUR_REACHED))
+        straight = free(obj[:2], goal_xy) | ~(jnp.any(fits) | kept)
+        detour = jnp.where(kept, carry.detour, detours[jnp.argmin(cost)])
+        aim = jnp.where(straight, goal_xy, detour)
+        carry = carry.replace(detour=jnp.where(straight, jnp.nan, detour))
         direction = (aim - obj[:2]) / jnp.maximum(jnp.linalg.norm(aim - obj[:2]), 1e-6)
         behind = obj[:2] - direction * (reach + 0.02)
         push_z = floor + PAD_BELOW + 0.004
@@ -458,13 +470,17 @@ class Expert(Policy):
         p = carry.phase
         above = jnp.maximum(push_z + carry.lift, self._highest_near(data, grip_pos[:2], behind, FINGER_REACH)
                             + PAD_BELOW + OVER)  # over whatever lies on the way there
+        # Leaving the pushed object (lost it, or done): straight up, unturned, until the pads clear its top; a hand
+        # that moves or turns on the way up drags it along.
+        rising = (p != PUSH_DOWN) & (p != PUSH) & (grip_pos[2] < floor + 2 * move.half[2] + PAD_BELOW + OVER)
         goal = jnp.select(
-            [p == PUSH_ABOVE, p == PUSH_DOWN, p == PUSH],
-            [jnp.concatenate([behind, above[None]]), jnp.concatenate([behind, push_z[None]]),
+            [rising, p == PUSH_ABOVE, p == PUSH_DOWN, p == PUSH],
+            [jnp.concatenate([grip_pos[:2], (push_z + 0.15)[None]]), jnp.concatenate([behind, above[None]]),
+             jnp.concatenate([behind, push_z[None]]),
              jnp.concatenate([obj[:2] - direction * reach + direction * 0.03, push_z[None]])],
             jnp.concatenate([grip_pos[:2], (push_z + 0.15)[None]]))
-        executed_and_intended = self._act(state, goal, pusher_yaw, 1.0, jnp.where(p == PUSH, 0.3, carry.speed),
-                                          key, fine=p != PUSH_ABOVE)
+        executed_and_intended = self._act(state, goal, jnp.where(rising, state.target[3], pusher_yaw), 1.0,
+                                          jnp.where(p == PUSH, 0.3, carry.speed), key, fine=p != PUSH_ABOVE)
         xy_err = jnp.linalg.norm(grip_pos[:2] - behind)
         advance = jnp.select(
             [p == PUSH_ABOVE, p == PUSH_DOWN, p == PUSH],

@@ -279,6 +279,9 @@ def test_expert_success_smoke(tmp_path):
     assert "(seeds 0 to 1)" in (tmp_path / "expert_success_smoke.md").read_text()
     with pytest.raises(SystemExit):
         expert_success.main(["--first-seed", "-1", "--out", str(tmp_path)])
+    with pytest.raises(SystemExit):  # one suite's run would replace the docs' table of all four
+        expert_success.main(["--suites", "libero_goal", "--readme", str(tmp_path / "scenes.md"), "--out", str(tmp_path)])
+    assert not (tmp_path / "scenes.md").exists()
 
 
 def test_expert_success_resumes_after_its_last_finished_task(tmp_path, monkeypatch, capsys):
