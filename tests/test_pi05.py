@@ -97,13 +97,20 @@ def test_bfloat16_as_openpi_runs_it(fixture):
     np.testing.assert_allclose(actions, data["sample/actions"], atol=0.05, rtol=0)
 
 
-def test_query_chunks_keep_the_actions(fixture):
+@pytest.mark.parametrize("merged", [False, True])
+def test_query_chunks_keep_the_actions(fixture, merging, merged):
+    """The decoder's queries in blocks (784 prefix queries: 3 blocks of 300, padded) and SigLIP's (256 a camera: 3
+    blocks of 100; merged, the layers after the merge see 77: one block) give the actions of all at once."""
     data, config, params, obs = fixture
+    config = merging.config if merged else config
     whole = pi05.Pi05(dataclasses.replace(config, query_chunk=None))
-    chunked = pi05.Pi05(dataclasses.replace(config, query_chunk=300))  # 784 prefix queries: 3 blocks, padded
-    np.testing.assert_allclose(chunked.sample_actions(params, jax.random.key(0), obs, noise=data["sample/noise"]),
-                               whole.sample_actions(params, jax.random.key(0), obs, noise=data["sample/noise"]),
-                               atol=1e-5, rtol=0)
+    for knob, chunk in (("query_chunk", 300), ("vision_query_chunk", 100)):
+        chunked = pi05.Pi05(dataclasses.replace(config, **{"query_chunk": None, knob: chunk}))
+        np.testing.assert_allclose(chunked.sample_actions(params, jax.random.key(0), obs, noise=data["sample/noise"]),
+                                   whole.sample_actions(params, jax.random.key(0), obs, noise=data["sample/noise"]),
+                                   atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match="vision_query_chunk must be an int >= 1, got 0"):
+        dataclasses.replace(config, vision_query_chunk=0)
 
 
 def test_per_layer_parameters_act_as_openpis_stacked_tree(fixture, merging):

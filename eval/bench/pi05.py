@@ -178,11 +178,13 @@ def parameters(config: pi05.Pi05Config) -> dict:
 
 
 def run(stack: str, resolutions, keeps, layers, repeats: int, num_steps: int, warmup: int = 1,
-        dtypes=(None,), layouts=("stacked",), drop_masked: bool = False, on_resolution=None) -> dict:
+        dtypes=(None,), layouts=("stacked",), drop_masked: bool = False, vision_query_chunk: int | None = None,
+        on_resolution=None) -> dict:
     """Every schedule of `methods` at each resolution, in each dtype of `dtypes` (None: the stack's) and parameter
     layout of `layouts` (`Pi05Config.layout`), timed in one process, one (dtype, layout) after the other with its own
     random parameters (one tree in memory at a time); `on_resolution(result)` after each resolution
-    with the rows so far (a long run leaves what it measured)."""
+    with the rows so far (a long run leaves what it measured). vision_query_chunk: SigLIP's attention queries per
+    block (`Pi05Config.vision_query_chunk`; None: all at once, as openpi)."""
     dtypes = list(dict.fromkeys(d or STACKS[stack].dtype for d in dtypes))
     layouts = list(dict.fromkeys(layouts))
     if not dtypes or set(dtypes) - {"float32", "bfloat16"}:
@@ -190,9 +192,11 @@ def run(stack: str, resolutions, keeps, layers, repeats: int, num_steps: int, wa
     if not layouts or set(layouts) - set(pi05.LAYOUTS):
         raise ValueError(f"layouts must be some of {pi05.LAYOUTS}; got {layouts}")
     base_config = dataclasses.replace(STACKS[stack], dtype=dtypes[0], layout=layouts[0],
-                                      masked_cameras=(MASKED_CAMERA,) if drop_masked else ())
+                                      masked_cameras=(MASKED_CAMERA,) if drop_masked else (),
+                                      vision_query_chunk=vision_query_chunk)
     result = {"stack": stack, "config": _describe(base_config), "dtypes": dtypes, "layouts": layouts,
-              "cameras": list(base_config.prefix_cameras), "layers": list(layers), "repeats": repeats,
+              "cameras": list(base_config.prefix_cameras), "vision_query_chunk": vision_query_chunk,
+              "layers": list(layers), "repeats": repeats,
               "warmup": warmup, "num_steps": num_steps, "interleaved": True, "shares": {}, "paper": PAPER, "machine": machine_info(),
               "rows": []}
     start = time.perf_counter()
@@ -292,7 +296,9 @@ def markdown(result: dict) -> str:
         lines.append(f"| {res} | " + " | ".join(cells) + " |")
     m = result["machine"]
     lines += ["", f"Stack `{result['stack']}`: {result['config']}. `sample_actions` with {result['num_steps']} flow "
-              f"steps, batch 1, {' and '.join(dtypes)}, cameras {', '.join(result['cameras'])}; merges in SigLIP layers "
+              f"steps, batch 1, {' and '.join(dtypes)}, cameras {', '.join(result['cameras'])}"
+              + (f", SigLIP's queries in blocks of {result['vision_query_chunk']}" if result.get("vision_query_chunk")
+                 else "") + f"; merges in SigLIP layers "
               f"{result['layers']}; compiled ahead of time, then {result['warmup']} untimed and {result['repeats']} timed "
               + ("rounds, each calling every row of a resolution in turn (the median); " if result.get("interleaved")
                  else "calls of each row, one row after the other (the median); ")
@@ -323,6 +329,9 @@ def main(argv=None) -> None:
                              "layer its own parameters, which on CPU saves copying them out of the stack every call")
     parser.add_argument("--drop-masked", action="store_true",
                         help=f"2 cameras: {MASKED_CAMERA} masked and left out of the prefix (LIBERO's case)")
+    parser.add_argument("--vision-query-chunk", type=positive_int, default=None,
+                        help="SigLIP's attention in blocks of this many queries (same result up to rounding; at "
+                             "1024 px it cuts a camera's 1.8 GB of logits); default: all at once, as openpi")
     parser.add_argument("--warmup", type=nonnegative_int, default=1, help="untimed calls after compiling, per row")
     parser.add_argument("--stem", help="results file name and the docs page's block (default: bench_pi05 for the "
                                        "cpu stack, else bench_pi05_<stack>)")
@@ -338,7 +347,7 @@ def main(argv=None) -> None:
         write_results(args.out, stem, result, markdown(result), args.readme, block)
 
     save(run(args.stack, args.resolutions, args.keeps, args.layers, args.repeats, args.num_steps, args.warmup,
-             args.dtypes or (None,), args.layouts, args.drop_masked, on_resolution=save))
+             args.dtypes or (None,), args.layouts, args.drop_masked, args.vision_query_chunk, on_resolution=save))
 
 
 if __name__ == "__main__":

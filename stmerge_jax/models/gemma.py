@@ -27,6 +27,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from stmerge_jax.models.query_blocks import in_query_blocks
+
 PALIGEMMA_VOCAB_SIZE = 257_152
 
 
@@ -170,23 +172,10 @@ def attend(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array, query_chun
     tokens for proportional attention.
 
     Logits and softmax are float32. With query_chunk, the queries go through in blocks of
-    that many (`lax.map`), so the logits never take more than (B, K, G, query_chunk, S):
-    every query's softmax still spans all its keys, so the result is the same up to float
-    rounding, and a 16k-token prefix does not materialise 16k x 16k logits per head.
+    that many (`query_blocks.in_query_blocks`), so the logits never take more than
+    (B, K, G, query_chunk, S) and a 16k-token prefix does not materialise 16k x 16k per head.
     """
-    length = q.shape[1]
-    if query_chunk is None or length <= query_chunk:
-        return _attend_block(q, k, v, mask, key_bias)
-    blocks = -(-length // query_chunk)
-    pad = blocks * query_chunk - length  # padded queries see nothing and are cut off again
-    q = jnp.pad(q, ((0, 0), (0, pad), (0, 0), (0, 0), (0, 0)))
-    mask = jnp.pad(mask, ((0, 0), (0, pad), (0, 0)))
-
-    def split(x):  # (B, blocks * chunk, ...) -> (blocks, B, chunk, ...)
-        return jnp.moveaxis(x.reshape(x.shape[0], blocks, query_chunk, *x.shape[2:]), 1, 0)
-
-    out = jax.lax.map(lambda qm: _attend_block(qm[0], k, v, qm[1], key_bias), (split(q), split(mask)))
-    return jnp.moveaxis(out, 0, 1).reshape(q.shape)[:, :length]
+    return in_query_blocks(lambda q, mask: _attend_block(q, k, v, mask, key_bias), query_chunk, q, mask)
 
 
 class Attention(nn.Module):

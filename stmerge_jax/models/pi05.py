@@ -103,6 +103,8 @@ class Pi05Config:
       query_chunk: the decoder's attention takes queries in blocks of this many, which
         bounds its logits' memory at high resolution (`gemma.attend`; the same result up to
         float rounding); None: all at once, as openpi.
+      vision_query_chunk: the same for SigLIP's attention (at 1024 px a camera's logits are 1.8 GB
+        at once); None: all at once, as openpi.
       prefix: what the language model reads of each camera under the schedule. "merged": the merged
         tokens (the method). Diagnoses that split merging's effect: "unmerged", the tokens merged
         inside SigLIP and broadcast back onto the patch grid before the LM (the encoder's share:
@@ -137,15 +139,17 @@ class Pi05Config:
     schedule: MergeSchedule = MergeSchedule()
     masked_cameras: tuple[str, ...] = ()
     query_chunk: int | None = 2048
+    vision_query_chunk: int | None = None
     prefix: str = "merged"
     size_bias: bool = False
     lm_positions: str = "sequential"
     layout: str = "stacked"
 
     def __post_init__(self):
-        for name in ("action_dim", "action_horizon", "max_token_len", "vocab_size", "query_chunk"):
+        for name in ("action_dim", "action_horizon", "max_token_len", "vocab_size", "query_chunk",
+                     "vision_query_chunk"):
             value = getattr(self, name)
-            if name == "query_chunk" and value is None:
+            if name.endswith("query_chunk") and value is None:
                 continue
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be an int >= 1, got {value!r}")
@@ -335,7 +339,7 @@ class Pi05:
         c, v = self.config, self.config.vision_size
         return siglip.Module(num_classes=v.num_classes, patch_size=v.patch, width=v.width, depth=v.depth,
                              mlp_dim=v.mlp_dim, num_heads=v.num_heads, pool_type="none", scan=c.layout == "stacked",
-                             dtype_mm=c.dtype, schedule=c.schedule,
+                             dtype_mm=c.dtype, schedule=c.schedule, query_chunk=c.vision_query_chunk,
                              posemb_grid=tuple(r // p for r, p in zip(CHECKPOINT_RESOLUTION, v.patch)))
 
     @property

@@ -36,6 +36,7 @@ import numpy as np
 
 from stmerge_jax.flops import ViTSize
 from stmerge_jax.merge import attention_bias, init_state, merge, raster_order
+from stmerge_jax.models.query_blocks import in_query_blocks
 from stmerge_jax.schedule import MergeSchedule
 
 # (width, depth, mlp_dim, num_heads) of big_vision's ViT variants (Table 2 of arXiv:2106.04560, So400m from SigLIP).
@@ -143,10 +144,15 @@ class MlpBlock(nn.Module):
 
 
 class Attention(nn.Module):
-    """Self-attention with the parameters of flax's MultiHeadDotProductAttention; also returns the keys."""
+    """Self-attention with the parameters of flax's MultiHeadDotProductAttention; also returns the keys.
+
+    query_chunk: queries per block of the softmax (`query_blocks.in_query_blocks`: the same result up to float
+    rounding, logits of one block at a time); None: all at once, as openpi.
+    """
 
     num_heads: int
     dtype_mm: str = "float32"
+    query_chunk: int | None = None
 
     @nn.compact
     def __call__(self, x, bias=None):
@@ -160,11 +166,15 @@ class Attention(nn.Module):
             dtype=self.dtype_mm,
         )
         q, k, v = dense(name="query")(x), dense(name="key")(x), dense(name="value")(x)
-        logits = jnp.einsum("bqhd,bkhd->bhqk", q / jnp.sqrt(head_dim).astype(q.dtype), k)
-        if bias is not None:
-            logits = logits + bias.astype(logits.dtype)
-        weights = jax.nn.softmax(logits.astype(jnp.float32), axis=-1).astype(v.dtype)
-        y = jnp.einsum("bhqk,bkhd->bqhd", weights, v)
+
+        def attend(q):
+            logits = jnp.einsum("bqhd,bkhd->bhqk", q / jnp.sqrt(head_dim).astype(q.dtype), k)
+            if bias is not None:
+                logits = logits + bias.astype(logits.dtype)
+            weights = jax.nn.softmax(logits.astype(jnp.float32), axis=-1).astype(v.dtype)
+            return jnp.einsum("bhqk,bkhd->bqhd", weights, v)
+
+        y = in_query_blocks(attend, self.query_chunk, q)
         out = nn.DenseGeneral(d, axis=(-2, -1), kernel_init=nn.initializers.xavier_uniform(), dtype=self.dtype_mm,
                               name="out")(y)
         return out, k
@@ -177,10 +187,11 @@ class Encoder1DBlock(nn.Module):
     num_heads: int = 12
     dropout: float = 0.0
     dtype_mm: str = "float32"
+    query_chunk: int | None = None
 
     def setup(self):
         self.LayerNorm_0 = nn.LayerNorm(dtype=self.dtype_mm)
-        self.MultiHeadDotProductAttention_0 = Attention(self.num_heads, self.dtype_mm)
+        self.MultiHeadDotProductAttention_0 = Attention(self.num_heads, self.dtype_mm, self.query_chunk)
         self.LayerNorm_1 = nn.LayerNorm(dtype=self.dtype_mm)
         self.MlpBlock_0 = MlpBlock(self.mlp_dim, self.dropout, self.dtype_mm)
         self.drop = nn.Dropout(rate=self.dropout)
@@ -209,10 +220,12 @@ class Encoder(nn.Module):
     remat_policy: str = "nothing_saveable"
     dtype_mm: str = "float32"
     schedule: MergeSchedule = MergeSchedule()
+    query_chunk: int | None = None
 
     @nn.compact
     def __call__(self, x, state, deterministic=True):
-        kw = {"mlp_dim": self.mlp_dim, "num_heads": self.num_heads, "dropout": self.dropout, "dtype_mm": self.dtype_mm}
+        kw = {"mlp_dim": self.mlp_dim, "num_heads": self.num_heads, "dropout": self.dropout, "dtype_mm": self.dtype_mm,
+              "query_chunk": self.query_chunk}
         rng = None if deterministic or self.dropout == 0 else self.make_rng("dropout")
         if self.scan:
             if self.is_initializing():  # creates the stacked parameters with openpi's names and initialisers
@@ -268,7 +281,8 @@ class Encoder(nn.Module):
 
 
 class _Module(nn.Module):
-    """ViT with ST-Merge; fields as openpi's `siglip._Module` plus `schedule`, `temporal`, `posemb_grid`.
+    """ViT with ST-Merge; fields as openpi's `siglip._Module` plus `schedule`, `temporal`, `posemb_grid`,
+    `query_chunk` (the attention's queries per block, `Attention`; None: as openpi).
 
     Returns (tokens, out) as openpi's; `out["encoder"]["block<i>"]` holds layer i's output ("+mlp") and its
     attention keys ("keys", (B, N, heads, head_dim): the merge metric's input, over the tokens the layer sees).
@@ -291,6 +305,7 @@ class _Module(nn.Module):
     schedule: MergeSchedule = MergeSchedule()
     temporal: bool = False
     posemb_grid: tuple[int, int] | None = None
+    query_chunk: int | None = None
 
     @property
     def size(self) -> ViTSize:
@@ -340,7 +355,8 @@ class _Module(nn.Module):
         state = init_state(x.shape[0], grid)
         x, state, out["encoder"] = Encoder(
             depth=self.depth, mlp_dim=self.mlp_dim, num_heads=self.num_heads, dropout=self.dropout, scan=self.scan,
-            remat_policy=self.remat_policy, dtype_mm=self.dtype_mm, schedule=self.schedule, name="Transformer",
+            remat_policy=self.remat_policy, dtype_mm=self.dtype_mm, schedule=self.schedule,
+            query_chunk=self.query_chunk, name="Transformer",
         )(x, state, deterministic=not train)
         if self.schedule.raster_output and self.schedule.steps:
             x, state = raster_order(x, state)
@@ -386,6 +402,6 @@ def posemb_sincos_2d(h: int, w: int, width: int, temperature: float = 10_000.0) 
 def Module(num_classes=None, *, variant=None, **kw):  # noqa: N802  (openpi's factory name)
     """openpi's factory: `Module(num_classes=..., variant="So400m/14", pool_type="none", scan=True, ...)`.
 
-    Extra keyword arguments: `schedule` (a MergeSchedule), `temporal`, `posemb_grid`.
+    Extra keyword arguments: `schedule` (a MergeSchedule), `temporal`, `posemb_grid`, `query_chunk`.
     """
     return _Module(num_classes, **{**decode_variant(variant), **kw})

@@ -196,6 +196,9 @@ def test_bench_pi05_two_cameras():
     assert result["cameras"] == ["base_0_rgb", "left_wrist_0_rgb"]
     (base,) = result["rows"]
     assert base["method"] == "baseline" and base["prefix_tokens"] == 2 * 64 + 8 and base["ms"] > 0
+    blocked = bench_pi05.run("smoke", [112], [], [0], repeats=1, num_steps=1, warmup=0, vision_query_chunk=16)
+    assert blocked["vision_query_chunk"] == 16 and "SigLIP's queries in blocks of 16" in bench_pi05.markdown(blocked)
+    assert "blocks of" not in bench_pi05.markdown(result)
 
 
 def test_bench_pi05_times_each_dtype_and_layout_with_its_parameters():
