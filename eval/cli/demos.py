@@ -9,7 +9,12 @@ two episodes at 64 px.
 
     stmerge-demos --rerender data/demos32 --resolution 128 --out data/demos128
 
-draws the same episodes again at another resolution from their recorded positions (no simulation).
+draws the same episodes again at another resolution from their recorded positions (no simulation);
+`--suite`, `--tasks` and `--episodes` (with `--first-seed`), when given, pick which: e.g.
+
+    stmerge-demos --rerender data/demos32x100 --suite libero_object --episodes 50 --resolution 32 --out data/demos32
+
+takes libero_object's seeds 0..49 of a larger set.
 
     stmerge-demos --suite libero_spatial --episodes 10 --first-seed 50 --resolution 32 --out data/demos32_val
 
@@ -37,9 +42,11 @@ from stmerge_eval.sim.env import CONTROL_HZ
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="stmerge-demos", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--suite", choices=scenes.COVERED_SUITES, default="libero_spatial")
+    p.add_argument("--suite", choices=scenes.COVERED_SUITES, default=None,
+                   help="default libero_spatial (with --rerender: every suite of the source)")
     p.add_argument("--tasks", nargs="*", default=None, help="task names or indices in the suite (default: all covered)")
-    p.add_argument("--episodes", type=positive_int, default=50, help="episodes per task")
+    p.add_argument("--episodes", type=positive_int, default=None,
+                   help="episodes per task (default 50; with --rerender: every seed of the source)")
     p.add_argument("--first-seed", type=nonnegative_int, default=0,
                    help="seed of each task's first episode (a validation set: seeds no other set has)")
     p.add_argument("--resolution", type=int, default=128, help="camera resolution in px")
@@ -51,6 +58,13 @@ def parse_args(argv=None) -> argparse.Namespace:
     args = p.parse_args(argv)
     if args.smoke:
         apply_smoke(args, "demos")
+    if args.rerender and args.first_seed and args.episodes is None:
+        p.error(f"--first-seed {args.first_seed} with --rerender picks seeds only with --episodes")
+    # what --rerender draws: everything, unless a suite, tasks or seeds are given
+    args.pick_tasks = args.rerender is None or args.suite is not None or args.tasks is not None
+    args.suite = args.suite or "libero_spatial"
+    args.seeds = None if args.episodes is None else range(args.first_seed, args.first_seed + args.episodes)
+    args.episodes = args.episodes or 50
     if not render.MIN_RESOLUTION <= args.resolution <= render.MAX_RESOLUTION:
         p.error(f"--resolution must be in [{render.MIN_RESOLUTION}, {render.MAX_RESOLUTION}], got {args.resolution}")
     try:
@@ -65,7 +79,11 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     writer = dataset.DatasetWriter(args.out, args.resolution, render.CAMERAS, CONTROL_HZ)
     if args.rerender:
-        added = demos.rerender(dataset.Dataset(args.rerender, successful_only=False), writer)
+        try:
+            added = demos.rerender(dataset.Dataset(args.rerender, successful_only=False), writer,
+                                   {t.name for t in args.task_list} if args.pick_tasks else None, args.seeds)
+        except ValueError as e:
+            raise SystemExit(f"stmerge-demos: {e}") from None
         print(f"dataset: {args.out} ({added} episodes added, {len(writer.meta['episodes'])} in all)")
         return 0
     successes = demos.record(args.task_list, args.episodes, writer, args.batch, args.noise, desc=f"{args.suite} demos",

@@ -31,10 +31,16 @@ def demonstrations(task, seeds: list[int], batch: int, resolution: int, noise: f
                              "success": np.asarray(final.success[i])}
 
 
-def rerender(source: dataset.Dataset, writer: dataset.DatasetWriter) -> int:
-    """Add every episode of `source` that `writer` lacks, its frames drawn at the writer's resolution."""
+def rerender(source: dataset.Dataset, writer: dataset.DatasetWriter, task_names: set[str] | None = None,
+             seeds: range | None = None) -> int:
+    """Add every episode of `source` that `writer` lacks, its frames drawn at the writer's resolution; only the
+    tasks of `task_names` and the seeds in `seeds` where given (None: all). Returns how many were added."""
     tasks = {t["name"]: t for t in source.meta["tasks"]}
-    todo = [i for i, e in enumerate(source.episodes) if not writer.has(e["task"], e["seed"])]
+    if task_names is not None and not task_names & set(tasks):
+        raise ValueError(f"{source.root} holds none of the tasks asked for ({len(task_names)}, e.g. "
+                         f"{sorted(task_names)[0]!r}); it has {sorted(tasks)}")
+    todo = [i for i, e in enumerate(source.episodes) if (task_names is None or e["task"] in task_names)
+            and (seeds is None or e["seed"] in seeds) and not writer.has(e["task"], e["seed"])]
     renderers: dict[str, render.Renderer] = {}
     try:
         for i in tqdm(todo, desc=f"rerender at {writer.meta['resolution']} px", unit="ep"):

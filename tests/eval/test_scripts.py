@@ -270,6 +270,16 @@ def test_demos_smoke_writes_a_loadable_dataset(tmp_path, capsys):
     with render.Renderer(scene.mj_model, 32) as renderer:
         direct = renderer.render(ep["qpos"][-1:], ep["mocap_pos"][-1:], ep["mocap_quat"][-1:])
     np.testing.assert_array_equal(small["wrist"][-1:], direct["wrist"])
+    # a part of a set: seeds and tasks picked, the others left out
+    demos.main(["--rerender", str(out), "--episodes", "1", "--first-seed", "1", "--resolution", "32",
+                "--out", str(tmp_path / "seed1")])
+    assert [e["seed"] for e in dataset.Dataset(tmp_path / "seed1").episodes] == [1]
+    with pytest.raises(SystemExit, match="holds none of the tasks asked for"):
+        demos.main(["--rerender", str(out), "--suite", "libero_object", "--resolution", "32",
+                    "--out", str(tmp_path / "none")])
+    with pytest.raises(SystemExit):
+        demos.main(["--rerender", str(out), "--first-seed", "1", "--resolution", "32", "--out", str(tmp_path / "x")])
+    assert "--first-seed 1 with --rerender picks seeds only with --episodes" in capsys.readouterr().err
 
 
 def test_expert_success_smoke(tmp_path):
