@@ -4,6 +4,7 @@
     stmerge-video make --demos data/demos32 --validation-demos data/demos32_val --out data/videoqa  # + validation
     stmerge-video train --data data/videoqa --out runs/videoqa --steps 3000
     stmerge-video train ... --every-budget 0.5 0.3 0.1      # one model for every budget (random schedules)
+    stmerge-video train ... --init models/videoqa/model --every-budget 0.5 0.3 0.1 --steps 1000   # as a fine-tune
     stmerge-video evaluate --model runs/videoqa/model --readme docs/video.md
     stmerge-video flops --out docs/results --readme docs/video.md      # Qwen2.5-VL-7B's FLOPs, by the model
 
@@ -98,7 +99,11 @@ def train_command(args) -> int:
     model = VideoModel(qwen_vit.VARIANTS[variant], decoder, resolution, frames)
     schedules = every_budget(model, args.every_budget, args.chosen) if args.every_budget else ()
     workdir = pathlib.Path(args.out)
-    final = video_model.train(model, data, config, workdir, args.data, devices=args.devices, schedules=schedules)
+    try:
+        final = video_model.train(model, data, config, workdir, args.data, devices=args.devices, schedules=schedules,
+                                  init=args.init)
+    except ValueError as e:
+        raise SystemExit(f"stmerge-video train: {e}")
     print(f"model: {final}; curve: {workdir / 'loss.png'}")
     return 0
 
@@ -252,6 +257,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "shares, drawn at random")
     t.add_argument("--settings", type=pathlib.Path, help="a sweep results file: ST-Merge's stride, layers and prior "
                                                         "for --every-budget")
+    t.add_argument("--init", type=pathlib.Path, help="a model directory of the same size to start from (a fine-tune, "
+                                                    "e.g. --every-budget from the unmerged model)")
     devices.add_arguments(t, hosts=True)
     t.add_argument("--smoke", action="store_true", help="the smoke size for 12 steps (CI)")
     t.set_defaults(run=train_command)

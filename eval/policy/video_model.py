@@ -101,26 +101,35 @@ def predict_fn(module: answer_model.AnswerModel, extras: bool = False):
 
 
 def train(model: VideoModel, data: dict, config: train_lib.TrainConfig, workdir: pathlib.Path,
-          data_root: str, devices: int = 1, schedules: Sequence[MergeSchedule] = ()) -> pathlib.Path:
-    """Fit `model` (its params ignored: initialised from config.seed) on the clips `data` ({"video", "answers"})
-    in `workdir`, resuming what is there, each batch split over `devices` devices; returns the finished model's
-    directory. schedules: with two or more, each batch is trained under one of them, uniformly at random from
-    the step's key (one set of weights for every budget); with none, unmerged."""
+          data_root: str, devices: int = 1, schedules: Sequence[MergeSchedule] = (),
+          init: str | pathlib.Path | None = None) -> pathlib.Path:
+    """Fit `model` (its params ignored: initialised from config.seed, or the model directory `init` of the same
+    architecture, which a fine-tune starts from) on the clips `data` ({"video", "answers"}) in `workdir`, resuming
+    what is there, each batch split over `devices` devices; returns the finished model's directory. schedules: with
+    two or more, each batch is trained under one of them, uniformly at random from the step's key (one set of
+    weights for every budget); with none, unmerged."""
     schedules = tuple(schedules)
     if len(schedules) == 1 or not all(isinstance(s, MergeSchedule) for s in schedules):
         raise ValueError(f"schedules must be none, or two or more MergeSchedules, got {schedules!r}")
+    start = None if init is None else load_model(init)
+    if start is not None and start.meta() != model.meta():
+        raise ValueError(f"{init} is another model ({start.meta()['encoder']}, {start.meta()['decoder']}) than the one "
+                         f"to train ({model.meta()['encoder']}, {model.meta()['decoder']})")
     module = model.module()
     meta = {"train": dataclasses.asdict(config), "model": model.meta(),
             "data": {"root": os.path.normpath(data_root), "clips": len(data["video"])}}
     if schedules:
         meta["random_schedules"] = [s.to_dict() for s in schedules]
+    if init is not None:
+        meta["init"] = os.path.normpath(init)
     train_lib.start_run(workdir, meta)
     final = workdir / "model"
     if (final / "model.json").exists():
         return final
     questions = jnp.asarray(QUESTION_IDS)
     sample = jnp.zeros((1, model.frames, model.resolution, model.resolution, 3), jnp.float32)
-    params = module.init(jax.random.key(config.seed), sample, questions[None])["params"]
+    params = start.params if start is not None else module.init(jax.random.key(config.seed), sample,
+                                                                  questions[None])["params"]
 
     modules = tuple(model.module(s) for s in schedules)
 

@@ -115,6 +115,14 @@ def test_commands_make_train_evaluate_and_tables(demos, tmp_path):
     plain_rows = [json.loads(line)["loss"] for line in (run / "metrics.jsonl").read_text().splitlines()]
     every_rows = [json.loads(line)["loss"] for line in (every / "metrics.jsonl").read_text().splitlines()]
     assert plain_rows != every_rows  # the same seed and batches: only the schedules differ
+    tuned = tmp_path / "tuned"  # the same as a fine-tune of the unmerged model: it starts where that one ended
+    assert video.main(["train", "--data", str(clips), "--out", str(tuned), "--smoke", "--every-budget", "0.3",
+                       "--init", str(run / "model")]) == 0
+    assert json.loads((tuned / "run.json").read_text())["init"] == str(run / "model")
+    tuned_rows = [json.loads(line)["loss"] for line in (tuned / "metrics.jsonl").read_text().splitlines()]
+    assert tuned_rows[0] < every_rows[0]
+    with pytest.raises(SystemExit, match="is not a video model directory"):
+        video.main(["train", "--data", str(clips), "--out", str(tmp_path / "x"), "--smoke", "--init", str(tmp_path)])
 
     # a validation split from other seeds, the sweep on it, the test table with its choice, the mechanism
     with pytest.raises(SystemExit, match="--validation-demos: 2 validation episodes are also in the train / test"):
