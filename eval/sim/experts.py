@@ -473,12 +473,11 @@ class Expert(Policy):
         # Leaving the pushed object (lost it, or done): straight up, unturned, until the pads clear its top; a hand
         # that moves or turns on the way up drags it along.
         rising = (p != PUSH_DOWN) & (p != PUSH) & (grip_pos[2] < floor + 2 * move.half[2] + PAD_BELOW + OVER)
+        up = jnp.concatenate([grip_pos[:2], (push_z + 0.15)[None]])
         goal = jnp.select(
             [rising, p == PUSH_ABOVE, p == PUSH_DOWN, p == PUSH],
-            [jnp.concatenate([grip_pos[:2], (push_z + 0.15)[None]]), jnp.concatenate([behind, above[None]]),
-             jnp.concatenate([behind, push_z[None]]),
-             jnp.concatenate([obj[:2] - direction * reach + direction * 0.03, push_z[None]])],
-            jnp.concatenate([grip_pos[:2], (push_z + 0.15)[None]]))
+            [up, jnp.concatenate([behind, above[None]]), jnp.concatenate([behind, push_z[None]]),
+             jnp.concatenate([obj[:2] - direction * reach + direction * 0.03, push_z[None]])], up)
         executed_and_intended = self._act(state, goal, jnp.where(rising, state.target[3], pusher_yaw), 1.0,
                                           jnp.where(p == PUSH, 0.3, carry.speed), key, fine=p != PUSH_ABOVE)
         xy_err = jnp.linalg.norm(grip_pos[:2] - behind)
