@@ -1,5 +1,6 @@
 """stmerge_eval.data.video_clips, stmerge_eval.policy.answer_model and the stmerge_eval.cli.video commands, on the smoke size and synthetic episodes."""
 
+import dataclasses
 import json
 import math
 import re
@@ -13,7 +14,7 @@ from stmerge_eval.cli import video
 from stmerge_eval.data import dataset
 from stmerge_eval.data import video_clips as video_data
 from stmerge_eval.loops import video_mechanism
-from stmerge_eval.policy import answer_model
+from stmerge_eval.policy import answer_model, video_model
 from stmerge_eval.report.files import markers
 from stmerge_eval.sim import render, scenes
 from stmerge_jax.merge import pool, unmerge
@@ -123,6 +124,11 @@ def test_commands_make_train_evaluate_and_tables(demos, tmp_path):
     assert tuned_rows[0] < every_rows[0]
     with pytest.raises(SystemExit, match="is not a video model directory"):
         video.main(["train", "--data", str(clips), "--out", str(tmp_path / "x"), "--smoke", "--init", str(tmp_path)])
+    trained = video_model.load_model(run / "model")  # a deeper decoder cannot start from it
+    deeper = dataclasses.replace(trained, decoder=dataclasses.replace(trained.decoder, depth=trained.decoder.depth + 1))
+    with pytest.raises(ValueError, match="is another model"):
+        video_model.train(deeper, {}, None, tmp_path / "y", str(clips), init=run / "model")
+    assert not (tmp_path / "y").exists()
 
     # a validation split from other seeds, the sweep on it, the test table with its choice, the mechanism
     with pytest.raises(SystemExit, match="--validation-demos: 2 validation episodes are also in the train / test"):
