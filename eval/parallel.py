@@ -64,7 +64,9 @@ class DataParallel:
     def replicate(self, tree):
         """Every leaf on every device (the same values on every process)."""
         if self.devices == 1 and jax.process_count() == 1:
-            return tree
+            # one placement for all: a jitted step given leaves on a one-device mesh (restored checkpoints) beside
+            # plain ones returns them all on the mesh, and its second call would compile again
+            return jax.device_put(tree, jax.devices()[0])
         return self._place(tree, NamedSharding(self.mesh, PartitionSpec()))
 
     def split(self, tree):

@@ -459,3 +459,14 @@ def test_agent_policy_answers_openpi_requests_and_rejects_bad_ones(data):
         policy.infer({**policy.example(), "observation/image": np.zeros((224, 224, 3), np.uint8)})
     with pytest.raises(ValueError, match="'prompt' must be a str"):
         policy.infer({**policy.example(), "prompt": 3})
+
+
+def test_fit_compiles_its_step_once_for_restored_params(tmp_path):
+    # checkpoints.restore_params places leaves on a one-device mesh; the optimiser's counters are plain arrays
+    config = train.TrainConfig(steps=3, batch_size=2, warmup_steps=1, checkpoint_every=3, log_every=1)
+    mesh = jax.sharding.Mesh(jax.devices()[:1], ("x",))
+    params = jax.device_put({"w": np.zeros(3, np.float32)}, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
+    trainer = train.Trainer(lambda p, x, rng: ((x @ p["w"] - 1.0) ** 2).mean(), config)
+    batches = lambda start: iter([np.ones((2, 3), np.float32)] * (config.steps - start))
+    train.fit(tmp_path, trainer, params, config, batches, progress=False)
+    assert trainer.step._cache_size() == 1
