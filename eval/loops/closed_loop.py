@@ -139,10 +139,12 @@ def task_run(agent: Agent, env: Env, renderer: Renderer, seeds: list[int], batch
              max_steps: int | None, parallel: DataParallel) -> dict:
     """All of one task's episodes for one agent, `batch` at a time: successes and the calls' counts (plain JSON)."""
     start = time.perf_counter()
-    done = {"successes": 0, "calls": 0, "clipped": 0, "action_entries": 0, "invalid_actions": 0, "call_ms": []}
+    done = {"successes": 0, "outcomes": [], "calls": 0, "clipped": 0, "action_entries": 0, "invalid_actions": 0,
+            "call_ms": []}
     for b in range(0, len(seeds), batch):
         out = run_episodes(agent, env, renderer, seeds[b:b + batch], replan, max_steps, parallel)
         done["successes"] += int(out["success"].sum())
+        done["outcomes"] += [int(s) for s in out["success"]]
         for k in ("calls", "clipped", "action_entries", "invalid_actions", "call_ms"):
             done[k] += out[k]
     return {**done, "seconds": time.perf_counter() - start}
@@ -199,13 +201,14 @@ def evaluate(entries: list[Entry], tasks: list[Task], episodes: int, replan: int
                             continue
                         run = f"{entry.name}@{res}|{task.name}"
                         done = progress_file.done.get(run) if progress_file else None
-                        if done is None:
+                        if done is None or "outcomes" not in done:  # runs recorded before outcomes were kept: again
                             done = task_run(agent, env, renderer, seeds, batch, replan, max_steps, parallel)
                             if progress_file:
                                 progress_file.record(run, done)
                         for k in ("calls", "clipped", "action_entries", "invalid_actions", "call_ms", "seconds"):
                             result[k] += done[k]
-                        result["tasks"][task.name] = TaskResult(task.suite, done["successes"], episodes)
+                        result["tasks"][task.name] = TaskResult(task.suite, done["successes"], episodes,
+                                                                     tuple(done["outcomes"]))
                         bar.set_postfix(entry=f"{entry.name}@{res}", success=f"{done['successes'] / episodes:.2f}")
                         bar.update()
                     if res not in samples:

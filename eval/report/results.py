@@ -14,9 +14,11 @@ import json
 import pathlib
 from typing import Any
 
+import numpy as np
+
 from stmerge_eval.files import atomic_write
 from stmerge_eval.presets import SPLITS
-from stmerge_eval.report.stats import wilson
+from stmerge_eval.report.stats import paired_difference, wilson
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,6 +42,13 @@ class TaskResult:
     suite: str
     successes: int
     episodes: int
+    outcomes: tuple[int, ...] = ()  # each episode's success (1) or not (0), in seed order; () in older files
+
+    def __post_init__(self):
+        if self.outcomes and (len(self.outcomes) != self.episodes or sum(self.outcomes) != self.successes
+                              or not set(self.outcomes) <= {0, 1}):
+            raise ValueError(f"outcomes must be {self.episodes} zeros and ones summing to {self.successes}, got "
+                             f"{list(self.outcomes)}")
 
 
 def summarise(tasks: dict[str, TaskResult]) -> dict[str, Summary]:
@@ -73,6 +82,18 @@ class Row:
     @property
     def success(self) -> Summary:
         return self.suites["all"]
+
+
+def paired(row: Row, other: Row) -> tuple[float, float, float] | None:
+    """Success difference of `row` to `other` on the same episodes, episode by episode, and its 95% interval;
+    None if they were not evaluated on the same tasks or a file lacks the episodes' outcomes."""
+    if row.tasks.keys() != other.tasks.keys() or not all(t.outcomes for r in (row, other) for t in r.tasks.values()):
+        return None
+    names = sorted(row.tasks)
+    a, b = (np.concatenate([r.tasks[n].outcomes for n in names]) for r in (row, other))
+    if a.shape != b.shape:
+        return None
+    return paired_difference(a, b)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -142,7 +163,7 @@ class ClosedLoopResults(_ResultsFile):
         rows = []
         for i, r in enumerate(data["rows"]):
             _check_keys(Row, r, f"{source}, row {i}", "a closed-loop row")
-            tasks = {k: TaskResult(**v) for k, v in r["tasks"].items()}
+            tasks = {k: TaskResult(**{**v, "outcomes": tuple(v.get("outcomes", ()))}) for k, v in r["tasks"].items()}
             suites = {k: Summary(v["successes"], v["episodes"], v["rate"], tuple(v["ci95"])) for k, v in r["suites"].items()}
             rows.append(Row(**{**r, "tasks": tasks, "suites": suites}))
         return cls(**{**data, "rows": tuple(rows), **{k: tuple(data[k]) for k in ("suites", "tasks", "agents",

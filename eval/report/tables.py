@@ -6,7 +6,7 @@ from __future__ import annotations
 import re
 
 from stmerge_eval.presets import MERGE_LAYERS
-from stmerge_eval.report.results import ClosedLoopResults, Summary, TunerRow, VideoResults
+from stmerge_eval.report.results import ClosedLoopResults, Summary, TunerRow, VideoResults, paired
 from stmerge_eval.report.timing import describe_machine
 from stmerge_jax.models import pi05
 
@@ -33,18 +33,34 @@ def _pct(summary: Summary) -> str:
     return f"{summary.rate:.1%} ({lo:.0%}-{hi:.0%})"
 
 
+def _points(difference: tuple[float, float, float] | None) -> str:
+    """A paired difference of success rates in points, or "-" where the episodes' outcomes are not known."""
+    if difference is None:
+        return "-"
+    mean, lo, hi = (100 * v for v in difference)
+    return f"{mean:+.1f} ({lo:+.1f} to {hi:+.1f})"
+
+
 def tables(result: ClosedLoopResults) -> str:
     """The markdown tables of a results record: LIBERO-style success and latency, the ablation."""
     rows, suites = result.rows, result.suites
     base = {r.resolution: r for r in rows if r.name == "baseline"}
-    lines = ["| px | tokens/camera | method | weights | " + " | ".join(suites) + " | average (95% CI) | ms/call "
-             "| speed-up | FLOPs |", "|---|---|---|---|" + "---|" * len(suites) + "---|---|---|---|"]
+    lines = ["| px | tokens/camera | method | weights | " + " | ".join(suites) + " | average (95% CI) | vs baseline, "
+             "paired (95% CI) | ms/call | speed-up | FLOPs |", "|---|---|---|---|" + "---|" * len(suites) + "---|---|---|---|---|"]
     for r in rows:
         b = base.get(r.resolution, r)
         cells = [f"{r.suites[s].rate:.1%}" if s in r.suites else "-" for s in suites]
         lines.append(f"| {r.resolution} | {r.tokens_per_camera} | {r.name} | {r.trained} | " + " | ".join(cells)
-                     + f" | {_pct(r.success)} | {r.latency_ms:.1f} | {b.latency_ms / r.latency_ms:.2f}x | "
-                     f"{r.gflops / b.gflops:.2f} |")
+                     + f" | {_pct(r.success)} | {'-' if r is b else _points(paired(r, b))} | {r.latency_ms:.1f} | "
+                     f"{b.latency_ms / r.latency_ms:.2f}x | {r.gflops / b.gflops:.2f} |")
+    pairs = [(r, o) for r in rows for o in rows if r.resolution == o.resolution and r.trained == o.trained
+             and re.fullmatch(r"st-merge \d+%", r.name) and o.name == "tome " + r.name.split(" ")[1]]
+    if pairs:
+        lines += ["", "ST-Merge against ToMe as published at the same tokens, episode by episode:", "",
+                  "| px | keep | weights | ST-Merge | ToMe | ST-Merge - ToMe, paired (95% CI) |", "|---|---|---|---|---|---|"]
+        for r, o in pairs:
+            lines.append(f"| {r.resolution} | {r.name.split(' ')[1]} | {r.trained} | {_pct(r.success)} | "
+                         f"{_pct(o.success)} | {_points(paired(r, o))} |")
     top = max(base) if base else None
     # the stages' rows are "<method> <keep>%" (not ToMe's own schedule, size-bias or fine-tuned variants)
     ablation = {r.name.split(" ")[0]: r for r in rows if r.resolution == top and (r.name == "baseline" or re.fullmatch(r"\S+ \d+%", r.name))}
@@ -65,7 +81,9 @@ def tables(result: ClosedLoopResults) -> str:
               f"{', '.join(f'{n} {s}' for s, n in result.task_counts.items())}), {result.split} "
               f"seeds from {result.first_seed} (the demonstrations use 0-{result.demo_seeds - 1}); {result.replan} of "
               f"{result.horizon} predicted actions executed per call; ms/call: median of {result.repeats} "
-              f"batch-1 calls ({result.num_steps} flow steps) after compiling, the policies called in turn; "
+              f"batch-1 calls ({result.num_steps} flow steps) after compiling, the policies called in turn; paired: "
+              "the mean of the episodes' success differences, same seeds and policy noise (\"-\": a file without "
+              "the episodes' outcomes); "
               "FLOPs: the analytic model, relative to the baseline at the same resolution; merges in SigLIP layers "
               f"{list(MERGE_LAYERS)}. "
               f"Evaluation took {result.seconds / 60:.0f} min; jax {m['jax']} on {m['backend']} ({describe_machine(m)}), "

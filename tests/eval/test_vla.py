@@ -336,6 +336,8 @@ def test_a_killed_evaluation_resumes_from_its_progress_file(data, tmp_path, monk
     entries = [closed_loop.Entry("x", agent, "no merging")]
     rows = closed_loop.evaluate(entries, [TASK], 2, 5, 1, max_steps=12, progress=False, resume=progress)
     assert list(json.loads(progress.read_text())["done"]) == [f"x@{RES}|{TASK.name}"]
+    done = rows[0].tasks[TASK.name]
+    assert len(done.outcomes) == 2 and sum(done.outcomes) == done.successes  # each episode's, in seed order
 
     def no_episodes(*args, **kwargs):
         raise AssertionError("a run the progress file holds was run again")
@@ -470,3 +472,34 @@ def test_fit_compiles_its_step_once_for_restored_params(tmp_path):
     batches = lambda start: iter([np.ones((2, 3), np.float32)] * (config.steps - start))
     train.fit(tmp_path, trainer, params, config, batches, progress=False)
     assert trainer.step._cache_size() == 1
+
+
+def _row(name, outcomes, trained="no merging"):
+    tasks = {f"task{i}": results.TaskResult("libero_spatial", sum(o), len(o), tuple(o)) for i, o in enumerate(outcomes)}
+    return results.Row(name=name, trained=trained, resolution=64, tokens_per_camera=16, schedule={}, gflops=1.0,
+                       latency_ms=10.0, loop_ms_per_call=10.0, calls=1, seconds=1.0, clipped_share=0.0,
+                       invalid_actions=0, tasks=tasks, suites=results.summarise(tasks))
+
+
+def test_paired_differences_are_episode_by_episode():
+    base = _row("baseline", [(1, 1, 0, 1), (1, 0, 1, 1)])
+    st = _row("st-merge 30%", [(1, 0, 0, 1), (1, 0, 1, 1)])  # one episode lost: -1 of 8
+    tome = _row("tome 30%", [(0, 0, 0, 1), (0, 0, 1, 0)])
+    mean, lo, hi = results.paired(st, base)
+    assert mean == pytest.approx(-1 / 8) and lo < mean < hi
+    d = np.array([1, 0, 0, 0, 1, 0, 0, 1])  # st - tome per episode
+    assert results.paired(st, tome) == pytest.approx(stats.paired_difference(d, np.zeros(8)))
+    older = dataclasses.replace(st, tasks={k: dataclasses.replace(v, outcomes=()) for k, v in st.tasks.items()})
+    assert results.paired(older, base) is None  # a file from before the outcomes were kept
+    assert results.paired(_row("x", [(1, 1, 0, 1)]), base) is None  # other tasks
+    with pytest.raises(ValueError, match="outcomes must be 4 zeros and ones summing to 2"):
+        results.TaskResult("libero_spatial", 2, 4, (1, 1, 1, 0))
+    record = results.ClosedLoopResults(rows=(base, st, tome), suites=("libero_spatial",), tasks=("task0", "task1"),
+                                       task_counts={"libero_spatial": 2}, episodes=4, max_steps=None, replan=5,
+                                       horizon=10, repeats=3, num_steps=10, demo_seeds=50, agents=("a",),
+                                       merge_trained=(), seconds=60.0,
+                                       machine={"jax": "0", "backend": "cpu", "cpu": "x86_64", "date": "2026-12-21"})
+    text = tables.tables(record)
+    assert "| 64 | 16 | st-merge 30% | no merging | 62.5% | 62.5% (31%-86%) | -12.5 (-37.0 to +12.0) |" in text
+    assert "| 64 | 30% | no merging | 62.5% (31%-86%) | 25.0% (7%-59%) | +37.5 (" in text
+    assert results.ClosedLoopResults.from_dict(json.loads(json.dumps(record.to_dict()))) == record
