@@ -6,6 +6,7 @@
     stmerge-vla train ... --every-budget 0.1 0.25 0.5                             # one policy for every budget
     stmerge-vla evaluate --agents runs/base32/agent runs/ft64/agent runs/ft128/agent --readme docs/closed_loop.md
     stmerge-vla tables --results results/vla.json --readme docs/closed_loop.md           # tables from a results file
+    stmerge-vla rank --probe results/probe128.json --results results/vla128.json  # offline score against success
     stmerge-vla tables --results results/vla32.json results/vla64.json ...       # runs split by resolution
     stmerge-vla train --smoke ... ; stmerge-vla evaluate --smoke ...     # tiny, for CI
 
@@ -99,32 +100,45 @@ def every_budget(agent: agent_lib.Agent, keeps, starts) -> list[MergeSchedule]:
 
 
 # -- evaluate ----------------------------------------------------------------------------------------------------
-def entries(agents: list[agent_lib.Agent], keeps: list[float], methods: list[str], ablation: bool,
-            merge_trained: list[agent_lib.Agent], size_bias: bool = False) -> list[closed_loop.Entry]:
-    """What to evaluate: per agent (one per resolution) the baseline and each method keeping its `keep`
-    (and, with `size_bias`, each method again with proportional attention in the language model), ToMe with its
-    own schedule at ST-Merge's policy FLOPs (with both methods); the
-    ablation's "+queues" stage (ST-Merge's config without its prior) at the highest resolution; agents
+def entries(agents: list[agent_lib.Agent], keeps: list[list[float]], methods: list[str], ablation: bool,
+            merge_trained: list[agent_lib.Agent], size_bias: bool = False, starts: list[int] | None = None,
+            raster_output: bool = False) -> list[closed_loop.Entry]:
+    """What to evaluate: per agent (one per resolution) the baseline and each method at each of its `keeps`,
+    merging in the `len(MERGE_LAYERS)` SigLIP layers from each of `starts` (named "... @a-b" where that is not
+    the default; `probe` names its rows the same way); with `size_bias`, each method again with proportional
+    attention in the language model; with `raster_output`, again with the merged tokens in their centroids'
+    raster order; at each keep ToMe with its own schedule at ST-Merge's policy FLOPs (with both methods) and, at
+    the highest resolution with `ablation`, the "+queues" stage (ST-Merge's config without its prior); agents
     fine-tuned with merging under their own schedule."""
+    starts = starts or [MERGE_LAYERS[0]]
     out = []
     top = max(a.resolution for a in agents)
-    for agent, keep in zip(agents, keeps):
+    for agent, agent_keeps in zip(agents, keeps):
         base = agent.with_config(schedule=MergeSchedule())
         out.append(closed_loop.Entry("baseline", base, "no merging"))
-        for method in methods:
-            schedule = merge_schedule(method, keep, base.policy.config)
-            out.append(closed_loop.Entry(f"{method} {keep:.0%}", base.with_config(schedule=schedule), "no merging"))
-            if size_bias:
-                out.append(closed_loop.Entry(f"{method} {keep:.0%} + LM size bias",
-                                             base.with_config(schedule=schedule, size_bias=True), "no merging"))
-        if {"tome", "st-merge"} <= set(methods):  # the ToMe a user tries first: r in every layer, ST-Merge's FLOPs
-            r, own = own_tome_schedule(base, keep)
-            out.append(closed_loop.Entry(f"tome own r={r}", base.with_config(schedule=own), "no merging"))
-        if ablation and agent.resolution == top:
-            grid = base.policy.config.grid
-            queues = dataclasses.replace(method_config("st-merge", grid), sigma=None, window=None)
-            schedule = keep_ratio_schedule(grid, keep, queues, MERGE_LAYERS)
-            out.append(closed_loop.Entry(f"+queues {keep:.0%}", base.with_config(schedule=schedule), "no merging"))
+        for keep in agent_keeps:
+            for start in starts:
+                layers = range(start, start + len(MERGE_LAYERS))
+                where = "" if start == MERGE_LAYERS[0] else f" @{start}-{layers[-1]}"
+                for method in methods:
+                    schedule = merge_schedule(method, keep, base.policy.config, layers)
+                    name = f"{method} {keep:.0%}{where}"
+                    out.append(closed_loop.Entry(name, base.with_config(schedule=schedule), "no merging"))
+                    if size_bias:
+                        out.append(closed_loop.Entry(f"{name} + LM size bias",
+                                                     base.with_config(schedule=schedule, size_bias=True), "no merging"))
+                    if raster_output:
+                        ordered = dataclasses.replace(schedule, raster_output=True)
+                        out.append(closed_loop.Entry(f"{name} in raster order", base.with_config(schedule=ordered),
+                                                     "no merging"))
+            if {"tome", "st-merge"} <= set(methods):  # the ToMe a user tries first: r in every layer, ST-Merge's FLOPs
+                r, own = own_tome_schedule(base, keep)
+                out.append(closed_loop.Entry(f"tome own r={r}", base.with_config(schedule=own), "no merging"))
+            if ablation and agent.resolution == top:
+                grid = base.policy.config.grid
+                queues = dataclasses.replace(method_config("st-merge", grid), sigma=None, window=None)
+                schedule = keep_ratio_schedule(grid, keep, queues, MERGE_LAYERS)
+                out.append(closed_loop.Entry(f"+queues {keep:.0%}", base.with_config(schedule=schedule), "no merging"))
     for agent in merge_trained:
         label = describe_schedule(agent.policy.config)
         out.append(closed_loop.Entry(f"{label} (fine-tuned with it)", agent, label))
@@ -162,21 +176,24 @@ def evaluate_command(args: argparse.Namespace) -> int:
         off = [a.resolution for a in agents if a.resolution not in DEFAULT_KEEP]
         if off:
             raise SystemExit(f"agents at {off} px are on no ladder ({sorted(DEFAULT_KEEP)} px): give --keeps")
-        keeps = [DEFAULT_KEEP[a.resolution] for a in agents]
+        keeps = [[DEFAULT_KEEP[a.resolution]] for a in agents]
     else:
-        keeps = args.keeps if len(args.keeps) == len(agents) else args.keeps * len(agents)
-    if len(keeps) != len(agents):
-        raise SystemExit(f"--keeps needs one value, or one per agent ({len(agents)}), got {args.keeps}")
+        keeps = [list(dict.fromkeys(args.keeps))] * len(agents)
+    depth = min(a.policy.config.vision_size.depth for a in agents)
+    if max(args.layers) + len(MERGE_LAYERS) > depth:
+        raise SystemExit(f"--layers: merging in {len(MERGE_LAYERS)} layers from {max(args.layers)} needs more than "
+                         f"the agents' {depth} SigLIP layers (first layers up to {depth - len(MERGE_LAYERS)})")
     resolutions = [a.resolution for a in agents]
     if len(set(resolutions)) != len(resolutions):
         raise SystemExit(f"--agents must have distinct resolutions, got {resolutions}")
     tasks = [t for t in scenes.covered_tasks() if t.suite in args.suites]
     if args.tasks:
         tasks = tasks[:args.tasks]
-    todo = entries(agents, keeps, args.methods, args.ablation, merge_trained, args.size_bias)
     start = time.perf_counter()
     progress = pathlib.Path(args.out) / f"{args.stem}.progress.json"  # a killed run, started again, resumes
     try:
+        todo = entries(agents, keeps, args.methods, args.ablation, merge_trained, args.size_bias,
+                       list(dict.fromkeys(args.layers)), args.raster_output)
         rows = closed_loop.evaluate(todo, tasks, args.episodes, args.replan, args.repeats, batch=args.batch,
                                     max_steps=args.max_steps, split=args.split, devices=args.devices,
                                     resume=progress)
@@ -282,6 +299,30 @@ def write_offline(result: dict, text: str, args: argparse.Namespace) -> int:
     return 0
 
 
+def rank_command(args: argparse.Namespace) -> int:
+    try:
+        offline = json.loads(args.probe.read_text())
+        record = combine([ClosedLoopResults.read(path) for path in args.results])
+    except (OSError, ValueError) as e:
+        raise SystemExit(f"rank: {e}")
+    if not isinstance(offline, dict) or not isinstance(offline.get("rows"), list):
+        raise SystemExit(f"--probe: {args.probe} is not a probe results file (no 'rows')")
+    resolutions = sorted({r.resolution for r in record.rows})
+    if args.resolution is None and len(resolutions) > 1:
+        raise SystemExit(f"--resolution: the results hold rows at {resolutions} px; say which")
+    px = args.resolution or resolutions[0]
+    rows = [r for r in record.rows if r.resolution == px]
+    if not rows:
+        raise SystemExit(f"--resolution {px}: the results have rows at {resolutions} px only")
+    try:
+        result = probe.agreement(offline, rows, args.variant)
+    except ValueError as e:
+        raise SystemExit(f"rank: {e}")
+    result = {"probe": str(args.probe), "results": [str(p) for p in args.results], "resolution": px, **result,
+              "machine": machine_info()}
+    return write_offline(result, probe.agreement_table(result), args)
+
+
 def keys_command(args: argparse.Namespace) -> int:
     agents = [agent_lib.load_agent(a) for a in args.agents]
     tasks = [t for t in scenes.covered_tasks() if t.suite in args.suites][:args.tasks]
@@ -365,8 +406,13 @@ def parser() -> argparse.ArgumentParser:
     e = sub.add_parser("evaluate", help="closed-loop success and latency: baseline, ToMe, ST-Merge per resolution")
     e.add_argument("--agents", nargs="+", default=[], help="agent directories, one per resolution")
     e.add_argument("--keeps", type=keep_ratio, nargs="+",
-                   help="share of each camera's tokens the merge methods keep: one, or one per agent "
-                        "(default: the ladder's, LADDERS)")
+                   help="shares of each camera's tokens the merge methods keep, each agent at each "
+                        "(default: the ladder's for the agent's resolution, LADDERS)")
+    e.add_argument("--layers", type=nonnegative_int, nargs="+", default=[MERGE_LAYERS[0]], metavar="L",
+                   help=f"the first of the {len(MERGE_LAYERS)} SigLIP layers each method merges in, each of these "
+                        "(default %(default)s; rows at others are named '... @L-M', as `probe` names them)")
+    e.add_argument("--raster-output", action="store_true",
+                   help="each method again with its merged tokens leaving SigLIP in their centroids' raster order")
     e.add_argument("--methods", nargs="*", choices=METHODS, default=list(METHODS))
     e.add_argument("--ablation", action="store_true", help="add the ablation's +queues stage at the top resolution")
     e.add_argument("--size-bias", action="store_true",
@@ -443,6 +489,18 @@ def parser() -> argparse.ArgumentParser:
     k.add_argument("--stem", default="object_keys")
     k.add_argument("--readme", type=pathlib.Path, help="markdown page whose <stem> block to refresh")
     k.set_defaults(run=keys_command)
+
+    a = sub.add_parser("rank", help="offline against closed loop: does the probe rank schedules as success does?")
+    a.add_argument("--probe", required=True, type=pathlib.Path, help="results JSON written by probe")
+    a.add_argument("--results", required=True, nargs="+", type=pathlib.Path,
+                   help="results JSON written by evaluate for the same agent (rows matched by name)")
+    a.add_argument("--resolution", type=positive_int, help="the closed-loop rows of this resolution (needed when "
+                                                           "the results hold several)")
+    a.add_argument("--variant", default="merged", choices=list(probe.VARIANTS), help="the probe's score to rank by")
+    a.add_argument("--out", default="results")
+    a.add_argument("--stem", default="rank")
+    a.add_argument("--readme", type=pathlib.Path, help="markdown page whose <stem> block to refresh")
+    a.set_defaults(run=rank_command)
 
     r = sub.add_parser("tables", help="the tables and the plot again, from results files")
     r.add_argument("--results", required=True, nargs="+",

@@ -24,6 +24,9 @@ from tqdm import tqdm
 
 from stmerge_eval.loops.closed_loop import first_inputs, policy_noise, split_seeds
 from stmerge_eval.policy.agent import Agent
+from stmerge_eval.presets import MERGE_LAYERS
+from stmerge_eval.report.results import Row
+from stmerge_eval.report.stats import spearman
 from stmerge_eval.sim.bddl import Task
 from stmerge_eval.sim.env import ACTION_DIM, Env, release_compiled
 from stmerge_eval.sim.experts import episode_keys
@@ -117,3 +120,31 @@ def table(result: dict) -> str:
               f"{result['baseline_rms']:.3f}."]
     return "\n".join(lines) + "\n"
 
+
+
+def agreement(result: dict, rows: list[Row], variant: str = "merged") -> dict:
+    """Does the offline score rank schedules as the closed loop does? The probe's `result` and closed-loop rows
+    of the same agent, matched by name (the probe's suffix for the default layers, " @0-1", dropped): each
+    schedule's RMS change (`variant`) and success, and Spearman's rho of (minus the change, success) with its
+    permutation p-value (rho 1: the smaller the change, the more successes)."""
+    default = f" @{MERGE_LAYERS[0]}-{MERGE_LAYERS[-1]}"
+    offline = {r["name"].removesuffix(default): r["rms"].get(variant) for r in result["rows"]}
+    pairs = [(r.name, offline[r.name], r.success) for r in rows if offline.get(r.name) is not None]
+    if len(pairs) < 3:
+        raise ValueError(f"need at least 3 schedules with both a {variant!r} probe score and a closed-loop row; "
+                         f"matched {[p[0] for p in pairs]} of probe rows {sorted(offline)} and closed-loop rows "
+                         f"{[r.name for r in rows]}")
+    rho, p_value = spearman([-change for _, change, _ in pairs], [s.rate for _, _, s in pairs])
+    return {"variant": variant, "rows": [{"name": n, "rms": change, "successes": s.successes, "episodes": s.episodes,
+                                          "rate": s.rate} for n, change, s in pairs],
+            "spearman": rho, "p_value": p_value}
+
+
+def agreement_table(result: dict) -> str:
+    """The markdown table of `agreement`."""
+    lines = ["| schedule | offline: RMS change of the action chunk | closed loop: success |", "|---|---|---|"]
+    lines += [f"| {r['name']} | {r['rms']:.3f} | {r['successes']}/{r['episodes']} ({r['rate']:.1%}) |"
+              for r in sorted(result["rows"], key=lambda r: r["rms"])]
+    return "\n".join(lines) + (f"\n\nSpearman's rho of (minus the change, success) over {len(result['rows'])} schedules: "
+                               f"{result['spearman']:.2f} (one-sided permutation p = {result['p_value']:.3f}); "
+                               f"offline variant {result['variant']!r}.\n")

@@ -62,19 +62,21 @@ def tables(result: ClosedLoopResults) -> str:
             lines.append(f"| {r.resolution} | {r.name.split(' ')[1]} | {r.trained} | {_pct(r.success)} | "
                          f"{_pct(o.success)} | {_points(paired(r, o))} |")
     top = max(base) if base else None
-    # the stages' rows are "<method> <keep>%" (not ToMe's own schedule, size-bias or fine-tuned variants)
-    ablation = {r.name.split(" ")[0]: r for r in rows if r.resolution == top and (r.name == "baseline" or re.fullmatch(r"\S+ \d+%", r.name))}
-    if top is not None and "+queues" in ablation:
+    keeps = [r.name.split(" ")[1] for r in rows if r.resolution == top and re.fullmatch(r"\+queues \d+%", r.name)]
+    for keep in keeps:  # the stages' rows are "<method> <keep>%" (not ToMe's own schedule or other variants)
+        named = {r.name: r for r in rows if r.resolution == top}
+        stages = [(named[name], label) for key, label in STAGES
+                  if (name := "baseline" if key == "baseline" else f"{key} {keep}") in named]
         b = base[top]
-        lines += ["", f"Ablation at {top} px (weights trained without merging):", "",
-                  "| stage | tokens/camera | average success (95% CI) | ms/call | speed-up |", "|---|---|---|---|---|"]
-        for key, label in STAGES:
-            if key in ablation:
-                r = ablation[key]
-                lines.append(f"| {label} | {r.tokens_per_camera} | {_pct(r.success)} | {r.latency_ms:.1f} | "
-                             f"{b.latency_ms / r.latency_ms:.2f}x |")
+        lines += ["", f"Ablation at {top} px, keeping {keep} (weights trained without merging):", "",
+                  "| stage | tokens/camera | average success (95% CI) | vs the stage before, paired (95% CI) | ms/call "
+                  "| speed-up |", "|---|---|---|---|---|---|"]
+        for i, (r, label) in enumerate(stages):
+            before = "-" if i == 0 else _points(paired(r, stages[i - 1][0]))
+            lines.append(f"| {label} | {r.tokens_per_camera} | {_pct(r.success)} | {before} | {r.latency_ms:.1f} | "
+                         f"{b.latency_ms / r.latency_ms:.2f}x |")
         lines.append("| + positional correction | - | same as above: SigLIP has learned absolute position embeddings, "
-                     "no RoPE to correct | | |")
+                     "no RoPE to correct | | | |")
     m = result.machine
     limit = f"at most {result.max_steps} steps each" if result.max_steps else "LIBERO's step limits"
     lines += ["", f"{result.episodes} episodes per task ({limit}; {len(result.tasks)} tasks: "

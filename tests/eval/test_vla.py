@@ -13,7 +13,7 @@ import pytest
 from stmerge_eval import presets
 from stmerge_eval.cli import vla
 from stmerge_eval.data import dataset
-from stmerge_eval.loops import closed_loop
+from stmerge_eval.loops import closed_loop, probe
 from stmerge_eval.policy import agent as agent_lib
 from stmerge_eval.policy import train
 from stmerge_eval.report import results, stats, tables
@@ -259,6 +259,10 @@ def test_commands_train_evaluate_and_tables(data, tmp_path, capsys):
     readme = tmp_path / "README.md"
     start, end = markers("vla_libero")
     readme.write_text(f"intro\n{start}\nold\n{end}\n")
+    with pytest.raises(SystemExit, match=r"--layers: merging in 2 layers from 1 needs more than the agents' 2"):
+        vla.main(["evaluate", "--smoke", "--agents", str(run / "agent"), "--layers", "0", "1"])
+    with pytest.raises(SystemExit, match="keep=0.05 is out of reach for ToMe's split"):
+        vla.main(["evaluate", "--smoke", "--agents", str(run / "agent"), "--keeps", "0.05", "--out", str(tmp_path)])
     assert vla.main(["evaluate", "--smoke", "--agents", str(run / "agent"), "--keeps", "0.25", "--ablation",
                      "--size-bias", "--merge-trained", str(merged / "agent"), "--out", str(tmp_path / "res"),
                      "--readme", str(readme)]) == 0
@@ -503,3 +507,41 @@ def test_paired_differences_are_episode_by_episode():
     assert "| 64 | 16 | st-merge 30% | no merging | 62.5% | 62.5% (31%-86%) | -12.5 (-37.0 to +12.0) |" in text
     assert "| 64 | 30% | no merging | 62.5% (31%-86%) | 25.0% (7%-59%) | +37.5 (" in text
     assert results.ClosedLoopResults.from_dict(json.loads(json.dumps(record.to_dict()))) == record
+
+
+def test_evaluate_entries_cover_every_keep_layer_and_variant(data):
+    agent = train.new_agent(presets.MODELS["cpu"], data, presets.PROMPT_TOKENS["cpu"], seed=0)  # 4 SigLIP layers
+    todo = vla.entries([agent], [[0.5, 0.3]], ["tome", "st-merge"], True, [], starts=[0, 1], raster_output=True)
+    names = [e.name for e in todo]
+    assert names[0] == "baseline" and len(names) == 21
+    for keep, at in (("50%", names[1:11]), ("30%", names[11:21])):
+        assert at[:8] == [f"{m} {keep}{w}{v}" for w in ("", " @1-2") for m in ("tome", "st-merge")
+                          for v in ("", " in raster order")]
+        assert re.fullmatch(r"tome own r=\d+", at[8]) and at[9] == f"+queues {keep}"
+    later = next(e for e in todo if e.name == "st-merge 30% @1-2").agent.policy.config.schedule
+    assert [s.layer for s in later.steps] == [1, 2]
+    ordered = next(e for e in todo if e.name == "st-merge 30% in raster order").agent.policy.config.schedule
+    assert ordered.raster_output and ordered.steps == next(e for e in todo if e.name == "st-merge 30%").agent.policy.config.schedule.steps
+
+
+def test_spearman_and_the_probe_against_the_closed_loop(tmp_path):
+    assert stats.ranks(np.array([3.0, 1.0, 3.0, 2.0])).tolist() == [3.5, 1.0, 3.5, 2.0]
+    rho, p = stats.spearman([1, 2, 3, 4], [10, 20, 30, 40])
+    assert rho == pytest.approx(1.0) and p == pytest.approx(1 / 24)  # only the identity ordering does as well
+    assert stats.spearman([1, 2, 3, 4], [40, 30, 20, 10])[0] == pytest.approx(-1.0)
+    with pytest.raises(ValueError, match="same length >= 3"):
+        stats.spearman([1, 2], [1, 2])
+    offline = {"rows": [{"name": f"{m} @0-1", "rms": {"merged": v}} for m, v in
+                        (("tome 30%", 0.3), ("st-merge 30%", 0.1), ("st-merge 10%", 0.2), ("tome 10%", 0.5))]}
+    rows = [_row("baseline", [(1, 1, 1, 1)]), _row("st-merge 30%", [(1, 1, 1, 0)]), _row("tome 30%", [(1, 0, 0, 0)]),
+            _row("st-merge 10%", [(1, 1, 0, 0)]), _row("tome 10%", [(0, 0, 0, 0)]), _row("tome own r=3", [(0, 0, 0, 0)])]
+    result = probe.agreement(offline, rows)
+    assert [r["name"] for r in result["rows"]] == ["st-merge 30%", "tome 30%", "st-merge 10%", "tome 10%"]
+    assert result["spearman"] == pytest.approx(1.0)  # the smaller the change, the more successes
+    assert "| st-merge 30% | 0.100 | 3/4 (75.0%) |" in probe.agreement_table(result)
+    with pytest.raises(ValueError, match=r"need at least 3 schedules .* matched \['st-merge 30%', 'tome 30%'\]"):
+        probe.agreement(offline, rows[:3])
+    probe_file = tmp_path / "probe.json"
+    probe_file.write_text(json.dumps({"rows": "x"}))
+    with pytest.raises(SystemExit, match="is not a probe results file"):
+        vla.main(["rank", "--probe", str(probe_file), "--results", str(ROOT / "docs/results/vla128.json")])
