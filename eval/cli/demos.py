@@ -14,7 +14,8 @@ draws the same episodes again at another resolution from their recorded position
 
     stmerge-demos --rerender data/demos32x100 --suite libero_object --episodes 50 --resolution 32 --out data/demos32
 
-takes libero_object's seeds 0..49 of a larger set.
+takes libero_object's seeds 0..49 of a larger set; with `--segments-patch 8` each episode also keeps what every
+8 x 8 patch shows (the simulator's segmentation), for `stmerge-vla train --key-objective`.
 
     stmerge-demos --suite libero_spatial --episodes 10 --first-seed 50 --resolution 32 --out data/demos32_val
 
@@ -55,7 +56,14 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--out", default="data/demos", help="dataset folder (created, or extended)")
     p.add_argument("--smoke", action="store_true", help="one task, two episodes at 64 px")
     p.add_argument("--rerender", help="dataset folder whose episodes to draw again at --resolution")
+    p.add_argument("--segments-patch", type=positive_int, metavar="P",
+                   help="with --rerender: also keep what each P x P patch shows (the simulator's segmentation), "
+                        "for training with --key-objective (P: the agent's patch size)")
     args = p.parse_args(argv)
+    if args.segments_patch and not args.rerender:
+        p.error("--segments-patch draws the segmentation from recorded positions: it needs --rerender")
+    if args.segments_patch and args.resolution % args.segments_patch:
+        p.error(f"--segments-patch {args.segments_patch} must divide --resolution {args.resolution}")
     if args.smoke:
         apply_smoke(args, "demos")
     if args.rerender and args.first_seed and args.episodes is None:
@@ -77,7 +85,10 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    writer = dataset.DatasetWriter(args.out, args.resolution, render.CAMERAS, CONTROL_HZ)
+    try:
+        writer = dataset.DatasetWriter(args.out, args.resolution, render.CAMERAS, CONTROL_HZ, args.segments_patch)
+    except dataset.DatasetError as e:
+        raise SystemExit(f"--out: {e}") from None
     if args.rerender:
         try:
             added = demos.rerender(dataset.Dataset(args.rerender, successful_only=False), writer,

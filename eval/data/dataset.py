@@ -12,6 +12,9 @@ Layout (format 2):
                                               a policy learns (format 1 had no labels)
       qpos, mocap_pos, mocap_quat             the simulated positions, to re-render at another size
       success            bool []              whether the episode reached its goal (at its last step)
+      agentview_things,  int16 [T, R/p, R/p]  only in a dataset whose manifest has "segments_patch": p: the
+      wrist_things                            thing each p x p patch shows (`sim.segments.patch_labels`; -1:
+                                              the background), for `policy.key_objective`
 
 Every file is written to a temporary name in the same folder and renamed into place, the
 manifest last, so a killed writer never leaves a half-written file under a final name and the
@@ -35,6 +38,7 @@ from stmerge_eval.files import atomic_write
 
 FORMAT = 2
 ARRAYS = ("agentview", "wrist", "state", "actions", "labels", "qpos", "mocap_pos", "mocap_quat", "success")
+THINGS = ("agentview_things", "wrist_things")  # with "segments_patch" in the manifest
 
 
 class DatasetError(ValueError):
@@ -44,35 +48,41 @@ class DatasetError(ValueError):
 class DatasetWriter:
     """Adds episodes to a dataset folder (new, or one of the same resolution and cameras)."""
 
-    def __init__(self, root: str | os.PathLike, resolution: int, cameras: tuple[str, ...], control_hz: int):
+    def __init__(self, root: str | os.PathLike, resolution: int, cameras: tuple[str, ...], control_hz: int,
+                 segments_patch: int | None = None):
+        """segments_patch: every episode also carries what each patch of this size shows (THINGS)."""
         self.root = pathlib.Path(root)
+        if segments_patch is not None and (segments_patch < 1 or resolution % segments_patch):
+            raise ValueError(f"segments_patch must divide the resolution {resolution}, got {segments_patch}")
         manifest = self.root / "dataset.json"
+        want = {"resolution": resolution, "cameras": list(cameras), "control_hz": control_hz,
+                "segments_patch": segments_patch}
         if manifest.exists():
             self.meta = _read_manifest(self.root)
-            want = {"resolution": resolution, "cameras": list(cameras), "control_hz": control_hz}
-            have = {k: self.meta[k] for k in want}
+            have = {k: self.meta.get(k) for k in want}
             if have != want:
                 raise DatasetError(f"{self.root} holds a dataset with {have}; cannot add episodes with {want}")
         else:
-            self.meta = {"format": FORMAT, "resolution": resolution, "cameras": list(cameras),
-                         "control_hz": control_hz, "tasks": [], "episodes": []}
+            self.meta = {"format": FORMAT, **{k: v for k, v in want.items() if v is not None}, "tasks": [],
+                         "episodes": []}
 
     def has(self, task: str, seed: int) -> bool:
         return any(e["task"] == task and e["seed"] == seed for e in self.meta["episodes"])
 
     def add(self, suite: str, task: str, language: str, seed: int, episode: dict[str, np.ndarray]) -> None:
         """Write one episode (arrays named as in the module docstring) and update the manifest."""
-        missing = [k for k in ARRAYS if k not in episode]
+        names = ARRAYS + (THINGS if self.meta.get("segments_patch") else ())
+        missing = [k for k in names if k not in episode]
         if missing:
             raise ValueError(f"episode lacks arrays {missing}")
         length = len(episode["actions"])
-        for k in ARRAYS[:-1]:
-            if len(episode[k]) != length:
+        for k in names:
+            if k != "success" and len(episode[k]) != length:
                 raise ValueError(f"episode array {k} has {len(episode[k])} steps, actions have {length}")
         if self.has(task, seed):
             raise DatasetError(f"{self.root} already has episode {task} seed {seed}")
         buffer = io.BytesIO()
-        np.savez_compressed(buffer, **{k: np.asarray(episode[k]) for k in ARRAYS})
+        np.savez_compressed(buffer, **{k: np.asarray(episode[k]) for k in names})
         payload = buffer.getvalue()
         name = f"episodes/{task}_{seed}.npz"
         atomic_write(self.root / name, payload)
@@ -119,6 +129,11 @@ class Dataset:
     def resolution(self) -> int:
         return self.meta["resolution"]
 
+    @property
+    def segments_patch(self) -> int | None:
+        """The patch size of the episodes' THINGS, or None if they carry none."""
+        return self.meta.get("segments_patch")
+
     def __len__(self) -> int:
         return len(self.episodes)
 
@@ -142,6 +157,8 @@ class Dataset:
         r, n = self.resolution, entry["length"]
         expected = {"agentview": (n, r, r, 3), "wrist": (n, r, r, 3), "state": (n, 8), "actions": (n, 7),
                     "labels": (n, 7)}
+        if self.segments_patch:
+            expected.update(dict.fromkeys(THINGS, (n, r // self.segments_patch, r // self.segments_patch)))
         for k, shape in expected.items():
             if k not in arrays or arrays[k].shape != shape:
                 raise DatasetError(f"{path}: {k} should have shape {shape}, got "
@@ -155,7 +172,7 @@ class Dataset:
         run that starts at batch `start` sees what an uninterrupted one would have seen:
         agentview / wrist uint8 [B, R, R, 3], state [B, 8], prompt (list of B str),
         actions [B, horizon, 7] (the chunk of labels starting at the frame; past an episode's end the
-        last one repeats) and action_is_pad bool [B, horizon]."""
+        last one repeats) and action_is_pad bool [B, horizon]; with segments, the frame's THINGS too."""
         if batch_size < 1 or horizon < 1 or start < 0:
             raise ValueError(f"batch_size and horizon must be >= 1 and start >= 0, got {batch_size}, {horizon}, {start}")
         if not self.episodes:
@@ -167,13 +184,14 @@ class Dataset:
             flat = np.random.default_rng([seed, index]).integers(0, starts[-1], batch_size)
             index += 1
             eps = np.searchsorted(starts, flat, side="right") - 1
-            out = {"agentview": [], "wrist": [], "state": [], "prompt": [], "actions": [], "action_is_pad": []}
+            frame = ("agentview", "wrist", "state") + (THINGS if self.segments_patch else ())
+            out = {**{k: [] for k in frame}, "prompt": [], "actions": [], "action_is_pad": []}
             for e, t in zip(eps, flat - starts[eps]):
                 ep = self.episode(int(e))
                 idx = np.arange(t, t + horizon)
                 out["action_is_pad"].append(idx >= lengths[e])
                 idx = np.minimum(idx, lengths[e] - 1)
-                for k in ("agentview", "wrist", "state"):
+                for k in frame:
                     out[k].append(ep[k][t])
                 out["actions"].append(ep["labels"][idx])
                 out["prompt"].append(ep["prompt"])

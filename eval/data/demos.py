@@ -12,7 +12,7 @@ import numpy as np
 from tqdm import tqdm
 
 from stmerge_eval.data import dataset
-from stmerge_eval.sim import experts, render, scenes
+from stmerge_eval.sim import experts, render, scenes, segments
 from stmerge_eval.sim.env import Env, release_compiled
 
 
@@ -33,8 +33,9 @@ def demonstrations(task, seeds: list[int], batch: int, resolution: int, noise: f
 
 def rerender(source: dataset.Dataset, writer: dataset.DatasetWriter, task_names: set[str] | None = None,
              seeds: range | None = None) -> int:
-    """Add every episode of `source` that `writer` lacks, its frames drawn at the writer's resolution; only the
-    tasks of `task_names` and the seeds in `seeds` where given (None: all). Returns how many were added."""
+    """Add every episode of `source` that `writer` lacks, its frames drawn at the writer's resolution (and, where
+    the writer keeps segments, what each patch shows: `sim.segments`); only the tasks of `task_names` and the
+    seeds in `seeds` where given (None: all). Returns how many were added."""
     tasks = {t["name"]: t for t in source.meta["tasks"]}
     if task_names is not None and not task_names & set(tasks):
         raise ValueError(f"{source.root} holds none of the tasks asked for ({len(task_names)}, e.g. "
@@ -42,6 +43,7 @@ def rerender(source: dataset.Dataset, writer: dataset.DatasetWriter, task_names:
     todo = [i for i, e in enumerate(source.episodes) if (task_names is None or e["task"] in task_names)
             and (seeds is None or e["seed"] in seeds) and not writer.has(e["task"], e["seed"])]
     renderers: dict[str, render.Renderer] = {}
+    patch = writer.meta.get("segments_patch")
     try:
         for i in tqdm(todo, desc=f"rerender at {writer.meta['resolution']} px", unit="ep"):
             entry, episode = source.episodes[i], dict(source.episode(i))
@@ -49,7 +51,14 @@ def rerender(source: dataset.Dataset, writer: dataset.DatasetWriter, task_names:
             if task["name"] not in renderers:
                 scene = scenes.build_scene(scenes.get_task(task["suite"], task["name"]))
                 renderers[task["name"]] = render.Renderer(scene.mj_model, writer.meta["resolution"])
-            episode.update(renderers[task["name"]].render(episode["qpos"], episode["mocap_pos"], episode["mocap_quat"]))
+            renderer, positions = renderers[task["name"]], (episode["qpos"], episode["mocap_pos"], episode["mocap_quat"])
+            episode.update(renderer.render(*positions))
+            if patch:
+                robot = segments.robot_bodies(renderer.model)
+                for camera, bodies in renderer.bodies(*positions).items():
+                    side = bodies.shape[1] // patch
+                    labels = segments.patch_labels(bodies, patch, robot)
+                    episode[f"{camera}_things"] = labels.reshape(len(bodies), side, side).astype(np.int16)
             writer.add(task["suite"], task["name"], task["language"], entry["seed"], episode)
     finally:
         for r in renderers.values():

@@ -32,33 +32,11 @@ from stmerge_eval.sim.bddl import Task
 from stmerge_eval.sim.env import Env, release_compiled
 from stmerge_eval.sim.experts import episode_keys
 from stmerge_eval.sim.render import Renderer
+from stmerge_eval.sim.segments import BACKGROUND, cells, patch_labels, robot_bodies
 from stmerge_jax.merge import unit_keys
 from stmerge_jax.schedule import MergeSchedule
 
-BACKGROUND = -1
 FATES = ("same", "background", "other")
-
-
-def patch_labels(bodies: np.ndarray, patch: int, robot: np.ndarray) -> np.ndarray:
-    """What each patch shows: int [B, h * w] (row-major) of body ids, `robot`'s bodies as the first of them,
-    BACKGROUND for the world's geoms (body 0) and nothing (-1); from a segmentation int [B, R, R]."""
-    if bodies.ndim != 3 or bodies.shape[1] % patch or bodies.shape[2] % patch:
-        raise ValueError(f"segmentation must be [B, R, R] with R a multiple of the patch ({patch}), got {bodies.shape}")
-    label = np.where(bodies <= 0, BACKGROUND, bodies)
-    if len(robot):
-        label = np.where(np.isin(label, robot), robot[0], label)
-    cells = _cells(label, patch)
-    flat = cells.reshape(-1, cells.shape[-1])
-    majority = [v[np.argmax(c)] for v, c in (np.unique(cell, return_counts=True) for cell in flat)]  # ties: lowest
-    return np.asarray(majority, np.int64).reshape(cells.shape[:2])
-
-
-def _cells(x: np.ndarray, patch: int) -> np.ndarray:
-    """[B, R, R, ...] -> [B, h * w, p * p, ...]: each patch's pixels, patches row-major (whole patches only)."""
-    b, h, w = x.shape[0], x.shape[1] // patch, x.shape[2] // patch
-    x = x[:, :h * patch, :w * patch].reshape((b, h, patch, w, patch) + x.shape[3:])
-    x = np.moveaxis(x, 3, 2)  # (B, h, w, p, p, ...)
-    return x.reshape((b, h * w, patch * patch) + x.shape[5:])
 
 
 def nearest_fates(features: np.ndarray, labels: np.ndarray) -> dict[str, int]:
@@ -101,7 +79,7 @@ def observations(agent: Agent, tasks: list[Task], episodes: int, progress: bool 
     for task in tqdm(tasks, desc="observations", unit="task", disable=not progress):
         env, seeds = Env(task), split_seeds("validation", episodes)
         m = env.mj_model
-        robot = np.flatnonzero(m.body_rootid == m.body("gripper").id)
+        robot = robot_bodies(m)
         state = env.reset(episode_keys(task.name, seeds)[0])
         args = (state.data.qpos, state.data.mocap_pos, state.data.mocap_quat)
         with Renderer(m, agent.resolution) as renderer:
@@ -116,7 +94,7 @@ def observations(agent: Agent, tasks: list[Task], episodes: int, progress: bool 
 def _patches(frames: np.ndarray, patch: int) -> np.ndarray:
     """uint8 [B, R, R, 3] -> float [B, h * w, p * p * 3], each patch's pixels less the view's mean colour (so that
     cosine compares colours, not brightness over the view)."""
-    x = _cells(frames.astype(np.float32), patch)
+    x = cells(frames.astype(np.float32), patch)
     x = x - x.mean(axis=(1, 2), keepdims=True)
     return x.reshape(x.shape[:2] + (-1,))
 

@@ -8,20 +8,10 @@ import pytest
 
 from stmerge_eval.cli import vla
 from stmerge_eval.loops import object_keys
+from stmerge_eval.sim import segments
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
-B = object_keys.BACKGROUND
-
-
-def test_patch_labels_take_each_patchs_majority_body():
-    bodies = np.array([[[3, 3, 0, 0],
-                        [3, 9, -1, 0],
-                        [7, 8, 4, 4],
-                        [8, 8, 4, 0]]])
-    labels = object_keys.patch_labels(bodies, 2, robot=np.array([7, 8]))  # 7 and 8: the gripper, one thing
-    np.testing.assert_array_equal(labels, [[3, B, 7, 4]])
-    with pytest.raises(ValueError, match="multiple of the patch \\(3\\)"):
-        object_keys.patch_labels(bodies, 3, robot=np.array([]))
+B = segments.BACKGROUND
 
 
 def test_nearest_patch_fates_and_their_chance():

@@ -19,7 +19,7 @@ from stmerge_eval.cli import demo, demos
 from stmerge_eval.data import dataset
 from stmerge_eval.report import files as report
 from stmerge_eval.report import stats
-from stmerge_eval.sim import render, scenes
+from stmerge_eval.sim import render, scenes, segments
 
 
 def test_bench_serve_smoke(tmp_path):
@@ -270,6 +270,26 @@ def test_demos_smoke_writes_a_loadable_dataset(tmp_path, capsys):
     with render.Renderer(scene.mj_model, 32) as renderer:
         direct = renderer.render(ep["qpos"][-1:], ep["mocap_pos"][-1:], ep["mocap_quat"][-1:])
     np.testing.assert_array_equal(small["wrist"][-1:], direct["wrist"])
+    # with what each 8 x 8 patch shows, as the segmentation of the same frames gives it
+    demos.main(["--rerender", str(out), "--resolution", "32", "--segments-patch", "8", "--out", str(tmp_path / "seg")])
+    seg = dataset.Dataset(tmp_path / "seg")
+    things = seg.episode(0)["agentview_things"]
+    assert seg.segments_patch == 8 and things.shape == (n, 4, 4) and things.dtype == np.int16
+    with render.Renderer(scene.mj_model, 32) as renderer:
+        bodies = renderer.bodies(ep["qpos"][-1:], ep["mocap_pos"][-1:], ep["mocap_quat"][-1:])
+    expected = segments.patch_labels(bodies["agentview"], 8, segments.robot_bodies(scene.mj_model))
+    np.testing.assert_array_equal(things[-1].ravel(), expected[0])
+    assert len(np.unique(things)) > 2  # the background and more than one thing
+    batch = next(seg.batches(3, 10))
+    assert batch["wrist_things"].shape == (3, 4, 4) and "agentview_things" not in next(ds.batches(3, 10))
+    with pytest.raises(SystemExit, match="holds a dataset with"):  # one dataset: all episodes with segments, or none
+        demos.main(["--rerender", str(out), "--resolution", "32", "--out", str(tmp_path / "seg")])
+    for bad in (["--segments-patch", "8", "--out", str(tmp_path / "y")],
+                ["--rerender", str(out), "--resolution", "32", "--segments-patch", "5", "--out", str(tmp_path / "y")]):
+        with pytest.raises(SystemExit):
+            demos.main(bad)
+    err = capsys.readouterr().err
+    assert "it needs --rerender" in err and "--segments-patch 5 must divide --resolution 32" in err
     # a part of a set: seeds and tasks picked, the others left out
     demos.main(["--rerender", str(out), "--episodes", "1", "--first-seed", "1", "--resolution", "32",
                 "--out", str(tmp_path / "seed1")])
