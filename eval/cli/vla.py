@@ -83,8 +83,12 @@ def train_command(args: argparse.Namespace) -> int:
     print(f"training {args.out}: {len(data)} episodes at {res} px, {agent.policy.config.tokens_per_camera} tokens "
           "per camera, "
           f"{config.steps} steps of {config.batch_size}")
-    train_lib.train(agent, data, config, args.out, init=os.path.normpath(args.init) if args.init else None,
-                    snapshot_every=args.snapshot_every, devices=args.devices, schedules=schedules)
+    try:
+        train_lib.train(agent, data, config, args.out, init=os.path.normpath(args.init) if args.init else None,
+                        snapshot_every=args.snapshot_every, devices=args.devices, schedules=schedules,
+                        key_objective=args.key_objective)
+    except ValueError as e:
+        raise SystemExit(f"stmerge-vla train: {e}")
     print(f"agent: {pathlib.Path(args.out) / 'agent'}; curve: {pathlib.Path(args.out) / 'loss.png'}")
     return 0
 
@@ -385,6 +389,9 @@ def parser() -> argparse.ArgumentParser:
     t.add_argument("--every-budget-layers", type=nonnegative_int, nargs="+", default=[MERGE_LAYERS[0]], metavar="L",
                    help=f"with --every-budget: the first of the {len(MERGE_LAYERS)} SigLIP layers each draw merges in, "
                         "one of these (default %(default)s)")
+    t.add_argument("--key-objective", type=positive_float, default=0.0, metavar="WEIGHT",
+                   help="add this weight of a loss that makes the keys of the layers that merge group patches by "
+                        "the thing they show (policy.key_objective; needs data with --segments-patch)")
     t.add_argument("--steps", type=positive_int, default=5000)
     t.add_argument("--batch-size", type=positive_int, default=32)
     t.add_argument("--lr", type=positive_float, default=3e-4, help="peak learning rate")

@@ -41,7 +41,9 @@ from stmerge_eval import files
 from stmerge_eval.data.dataset import Dataset
 from stmerge_eval.data.tokenizer import SentencePieceTokenizer
 from stmerge_eval.parallel import DataParallel, is_main
-from stmerge_eval.policy.agent import STATE_DIM, Agent, Quantiles, load_agent, model_config
+from stmerge_eval.policy.agent import CAMERAS, STATE_DIM, Agent, Quantiles, load_agent, model_config
+from stmerge_eval.policy.key_objective import grouping_loss
+from stmerge_eval.presets import MERGE_LAYERS
 from stmerge_eval.report import plots
 from stmerge_jax.models import pi05
 from stmerge_jax.schedule import MergeSchedule
@@ -166,16 +168,21 @@ class AgentLoss:
     own schedule.
     """
 
-    def __init__(self, agent: Agent, config: TrainConfig, schedules: Sequence[MergeSchedule] = ()):
+    def __init__(self, agent: Agent, config: TrainConfig, schedules: Sequence[MergeSchedule] = (),
+                 key_objective: float = 0.0):
         schedules = tuple(schedules)
         if len(schedules) == 1 or not all(isinstance(s, MergeSchedule) for s in schedules):
             raise ValueError(f"schedules must be none, or two or more MergeSchedules, got {schedules!r}")
-        self.agent, self.config = agent, config
+        if not key_objective >= 0:
+            raise ValueError(f"key_objective must be a weight >= 0, got {key_objective!r}")
+        self.agent, self.config, self.key_objective = agent, config, float(key_objective)
+        self.unmerged = agent.with_config(schedule=MergeSchedule()).policy
         self.max_shift = round(config.shift * agent.resolution)
         self.policies = tuple(agent.with_config(schedule=s).policy for s in schedules)
 
     def __call__(self, params, inputs, rng):
-        obs, actions, weight = inputs
+        obs, actions, weight = inputs[:3]
+        grouping = self._grouping(params, obs, inputs[3]) if self.key_objective else 0.0  # before the shift
         shift_rng, loss_rng = jax.random.split(rng)
         obs = obs.replace(images=augment(shift_rng, obs.images, self.max_shift))
 
@@ -188,25 +195,40 @@ class AgentLoss:
             per_step = jax.lax.switch(pick, [loss_under(p) for p in self.policies])
         else:
             per_step = loss_under(self.agent.policy)()
-        return jnp.sum(per_step * weight) / jnp.maximum(jnp.sum(weight), 1.0)
+        return jnp.sum(per_step * weight) / jnp.maximum(jnp.sum(weight), 1.0) + self.key_objective * grouping
 
-    def inputs(self, batch: dict) -> tuple[pi05.Observation, jax.Array, jax.Array]:
-        """A dataset batch as the model's observation, normalised action targets and loss weights [B, H]."""
+    def _grouping(self, params, obs, things):
+        """`key_objective.grouping_loss` of the unmerged SigLIP's keys in the layers that merge, averaged."""
+        keys = self.unmerged.image_keys(params, obs)
+        views = things.reshape((-1,) + things.shape[2:])
+        return sum(grouping_loss(keys[i].reshape((-1,) + keys[i].shape[2:]), views) for i in MERGE_LAYERS) / len(
+            MERGE_LAYERS)
+
+    def inputs(self, batch: dict) -> tuple:
+        """A dataset batch as the model's observation, normalised action targets and loss weights [B, H]; with the
+        key objective, also what each patch of the prefix cameras shows, int [B, C, N]."""
         agent = self.agent
         obs = agent.observation({"agentview": batch["agentview"], "wrist": batch["wrist"]}, batch["state"],
                                 batch["prompt"])
         weight = jnp.asarray(~batch["action_is_pad"], jnp.float32)
-        return obs, jnp.asarray(agent.model_actions(batch["actions"])), weight
+        out = (obs, jnp.asarray(agent.model_actions(batch["actions"])), weight)
+        if not self.key_objective:
+            return out
+        scene = {key: name for name, key in CAMERAS.items()}
+        things = np.stack([batch[f"{scene[k]}_things"] for k in agent.policy.config.prefix_cameras], axis=1)
+        return out + (jnp.asarray(things.reshape(things.shape[:2] + (-1,)), jnp.int32),)
 
 
 def describe(agent: Agent, config: TrainConfig, data: Dataset, init: str | None,
-             schedules: Sequence[MergeSchedule] = ()) -> dict:
+             schedules: Sequence[MergeSchedule] = (), key_objective: float = 0.0) -> dict:
     """What identifies a run: a rerun in the same directory must describe itself the same way."""
     out = {"train": dataclasses.asdict(config), "model": agent.policy.config.to_dict(), "agent": agent.meta(),
            "data": {"root": os.path.normpath(data.root), "episodes": len(data),
                     "resolution": data.resolution}, "init": init}
     if schedules:
         out["random_schedules"] = [s.to_dict() for s in schedules]
+    if key_objective:
+        out["key_objective"] = key_objective
     return out
 
 
@@ -253,13 +275,16 @@ def _metrics(path: pathlib.Path, upto: int | None) -> list[dict]:
 
 def train(agent: Agent, data: Dataset, config: TrainConfig, workdir: str | pathlib.Path, *, init: str | None = None,
           on_step: Callable[[int], None] | None = None, progress: bool = True,
-          snapshot_every: int | None = None, devices: int = 1, schedules: Sequence[MergeSchedule] = ()) -> Agent:
+          snapshot_every: int | None = None, devices: int = 1, schedules: Sequence[MergeSchedule] = (),
+          key_objective: float = 0.0) -> Agent:
     """Train `agent` on `data` in `workdir` (resuming what is there) and return the finished agent.
 
     init: where the initial agent came from (recorded in run.json). on_step(step) is called after
     each step (tests use it to interrupt a run). snapshot_every: also write the agent of every that
     many steps to `snapshots/<step>` (it changes nothing in the training). schedules: train each batch under one
-    of them, drawn at random (`AgentLoss`); the agent keeps its own schedule.
+    of them, drawn at random (`AgentLoss`); the agent keeps its own schedule. key_objective: the weight of
+    `key_objective.grouping_loss` on the keys of the layers that merge (the data must carry segments at the
+    agent's patch size); 0, the default, leaves it out.
     """
     if snapshot_every is not None and (isinstance(snapshot_every, bool) or not isinstance(snapshot_every, int)
                                        or snapshot_every < 1):
@@ -272,9 +297,14 @@ def train(agent: Agent, data: Dataset, config: TrainConfig, workdir: str | pathl
         raise ValueError("data must be a non-empty Dataset")
     if data.resolution != agent.resolution:
         raise ValueError(f"the data's frames are {data.resolution} px but the agent sees {agent.resolution} px")
+    if key_objective and data.segments_patch != agent.policy.config.vision_size.patch[0]:
+        raise ValueError(f"the key objective needs what each {agent.policy.config.vision_size.patch[0]}-px patch "
+                         f"shows, and {data.root} has " + (f"{data.segments_patch}-px patches" if data.segments_patch
+                                                           else "no segments (stmerge-demos --rerender "
+                                                                "--segments-patch)"))
     final = workdir / "agent"
-    loss = AgentLoss(agent, config, schedules)
-    start_run(workdir, describe(agent, config, data, init, schedules))
+    loss = AgentLoss(agent, config, schedules, key_objective)
+    start_run(workdir, describe(agent, config, data, init, schedules, key_objective))
     if (final / "agent.json").exists():
         return load_agent(final)
 

@@ -15,7 +15,7 @@ from stmerge_eval.cli import vla
 from stmerge_eval.data import dataset
 from stmerge_eval.loops import closed_loop, probe
 from stmerge_eval.policy import agent as agent_lib
-from stmerge_eval.policy import train
+from stmerge_eval.policy import key_objective, train
 from stmerge_eval.report import results, stats, tables
 from stmerge_eval.report.files import markers
 from stmerge_eval.sim import scenes
@@ -27,10 +27,10 @@ RES = 32
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 
 
-def _write_dataset(root, episodes=4, length=12):
+def _write_dataset(root, episodes=4, length=12, segments_patch=None):
     """Random frames; labels a fixed function of the state, so there is something to learn (the executed
-    actions are noise: training must not read them)."""
-    w = dataset.DatasetWriter(root, RES, ("agentview", "wrist"), 20)
+    actions are noise: training must not read them); with `segments_patch`, random things per patch."""
+    w = dataset.DatasetWriter(root, RES, ("agentview", "wrist"), 20, segments_patch)
     for seed in range(episodes):
         rng = np.random.default_rng(seed)
         state = rng.uniform(-0.5, 0.5, (length, 8)).astype(np.float32)
@@ -40,7 +40,9 @@ def _write_dataset(root, episodes=4, length=12):
             "wrist": rng.integers(0, 255, (length, RES, RES, 3), np.uint8), "state": state, "labels": labels,
             "actions": rng.uniform(-1, 1, (length, 7)).astype(np.float32),
             "qpos": np.zeros((length, 3)), "mocap_pos": np.zeros((length, 1, 3)),
-            "mocap_quat": np.zeros((length, 1, 4)), "success": np.asarray(True)})
+            "mocap_quat": np.zeros((length, 1, 4)), "success": np.asarray(True),
+            **({k: rng.integers(-1, 3, (length, RES // segments_patch, RES // segments_patch)).astype(np.int16)
+                for k in dataset.THINGS} if segments_patch else {})})
     return dataset.Dataset(root)
 
 
@@ -245,7 +247,7 @@ def test_snapshots_make_a_learning_curve(data, tmp_path):
         vla.main([*args, "--every", "5"])
     with pytest.raises(SystemExit, match="has no snapshots"):
         vla.main(["curve", "--run", str(tmp_path / "res")])
-    with pytest.raises(ValueError, match="must be a multiple of checkpoint_every"):
+    with pytest.raises(SystemExit, match="stmerge-vla train: snapshot_every \(4\) must be a multiple of checkpoint_every"):
         vla.main(["train", "--smoke", "--data", str(data.root), "--out", str(tmp_path / "x"), "--snapshot-every", "4"])
 
 
@@ -545,3 +547,29 @@ def test_spearman_and_the_probe_against_the_closed_loop(tmp_path):
     probe_file.write_text(json.dumps({"rows": "x"}))
     with pytest.raises(SystemExit, match="is not a probe results file"):
         vla.main(["rank", "--probe", str(probe_file), "--results", str(ROOT / "docs/results/vla128.json")])
+
+
+def test_the_key_objective_adds_its_weighted_loss_and_is_refused_without_segments(data, tmp_path):
+    segmented = _write_dataset(tmp_path / "seg", segments_patch=8)
+    agent = _fresh(segmented)
+    batch = next(segmented.batches(4, agent.horizon, seed=1))
+    plain, with_keys = train.AgentLoss(agent, CONFIG), train.AgentLoss(agent, CONFIG, key_objective=0.5)
+    inputs = with_keys.inputs(batch)
+    assert inputs[3].shape == (4, 2, (RES // 8) ** 2)  # both cameras' patches
+    rng = jax.random.key(3)
+    keys = agent.policy.image_keys(agent.params, inputs[0])
+    views = inputs[3].reshape((-1,) + inputs[3].shape[2:])
+    grouping = np.mean([key_objective.grouping_loss(keys[i].reshape((-1,) + keys[i].shape[2:]), views)
+                        for i in presets.MERGE_LAYERS])
+    assert float(with_keys(agent.params, inputs, rng)) == pytest.approx(
+        float(plain(agent.params, inputs[:3], rng)) + 0.5 * grouping, rel=1e-5)
+    config = dataclasses.replace(CONFIG, steps=2)
+    train.train(agent, segmented, config, tmp_path / "run", progress=False, key_objective=0.5)
+    assert json.loads((tmp_path / "run" / "run.json").read_text())["key_objective"] == 0.5
+    assert "key_objective" not in train.describe(agent, config, segmented, None)  # older runs resume unchanged
+    with pytest.raises(ValueError, match="has no segments"):
+        train.train(_fresh(data), data, config, tmp_path / "x", progress=False, key_objective=0.5)
+    with pytest.raises(SystemExit, match=r"stmerge-vla train: the key objective needs what each 8-px patch shows"):
+        vla.main(["train", "--smoke", "--data", str(data.root), "--out", str(tmp_path / "y"), "--key-objective", "0.1"])
+    with pytest.raises(ValueError, match="key_objective must be a weight >= 0"):
+        train.AgentLoss(agent, CONFIG, key_objective=-1.0)
