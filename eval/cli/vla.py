@@ -247,6 +247,10 @@ def curve_command(args: argparse.Namespace) -> int:
         if not steps:
             raise SystemExit(f"--every {args.every}: no snapshot of {args.run_dir} is at a multiple of it "
                              f"(its steps: {sorted(set(found) | measured)})")
+    if args.measured_only:
+        steps = [step for step in steps if step in measured]
+        if not steps:
+            raise SystemExit(f"--measured-only: no snapshot of {args.run_dir} is measured with these settings yet")
     losses = {r["step"]: r["loss"] for r in train_lib.read_metrics(args.run_dir)}
     points = []
     for step in tqdm(steps, desc="curve", unit="snapshot"):
@@ -467,6 +471,8 @@ def parser() -> argparse.ArgumentParser:
     lc.add_argument("--max-steps", type=positive_int, help="end episodes after this many steps")
     lc.add_argument("--every", type=positive_int, help="only the snapshots at multiples of this many steps "
                     "(default: every one)")
+    lc.add_argument("--measured-only", action="store_true",
+                    help="evaluate nothing: the table and picture of the snapshots measured so far (while a curve runs)")
     lc.add_argument("--replan", type=positive_int, default=REPLAN_STEPS)
     lc.add_argument("--out", default="results")
     lc.add_argument("--stem", default="curve")

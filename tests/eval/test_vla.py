@@ -245,6 +245,11 @@ def test_snapshots_make_a_learning_curve(data, tmp_path):
     assert [p["step"] for p in json.loads((tmp_path / "res" / "c.json").read_text())["points"]] == [12]
     with pytest.raises(SystemExit, match="no snapshot of .* is at a multiple of it"):
         vla.main([*args, "--every", "5"])
+    (cached[1]).unlink()  # as while a curve runs: step 12 not measured yet
+    assert vla.main([*args, "--measured-only"]) == 0 and not cached[1].exists()  # nothing evaluated
+    assert [p["step"] for p in json.loads((tmp_path / "res" / "c.json").read_text())["points"]] == [6]
+    with pytest.raises(SystemExit, match="--measured-only: no snapshot of .* is measured"):
+        vla.main([*args, "--every", "12", "--measured-only"])
     with pytest.raises(SystemExit, match="has no snapshots"):
         vla.main(["curve", "--run", str(tmp_path / "res")])
     with pytest.raises(SystemExit, match="stmerge-vla train: snapshot_every \(4\) must be a multiple of checkpoint_every"):
