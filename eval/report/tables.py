@@ -63,8 +63,8 @@ def tables(result: ClosedLoopResults) -> str:
                          f"{_pct(o.success)} | {_points(paired(r, o))} |")
     top = max(base) if base else None
     keeps = [r.name.split(" ")[1] for r in rows if r.resolution == top and re.fullmatch(r"\+queues \d+%", r.name)]
+    named = {r.name: r for r in rows if r.resolution == top}
     for keep in keeps:  # the stages' rows are "<method> <keep>%" (not ToMe's own schedule or other variants)
-        named = {r.name: r for r in rows if r.resolution == top}
         stages = [(named[name], label) for key, label in STAGES
                   if (name := "baseline" if key == "baseline" else f"{key} {keep}") in named]
         b = base[top]

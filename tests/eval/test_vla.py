@@ -552,6 +552,14 @@ def test_spearman_and_the_probe_against_the_closed_loop(tmp_path):
     probe_file.write_text(json.dumps({"rows": "x"}))
     with pytest.raises(SystemExit, match="is not a probe results file"):
         vla.main(["rank", "--probe", str(probe_file), "--results", str(ROOT / "docs/results/vla128.json")])
+    both = ["rank", "--probe", str(ROOT / "docs/results/probe128.json"), "--results",
+            str(ROOT / "docs/results/vla64.json"), str(ROOT / "docs/results/vla128.json"), "--out", str(tmp_path)]
+    with pytest.raises(SystemExit, match=r"--resolution: the results hold rows at \[64, 128\] px; say which"):
+        vla.main(both)
+    with pytest.raises(SystemExit, match=r"--resolution 32: the results have rows at \[64, 128\] px only"):
+        vla.main([*both, "--resolution", "32"])
+    with pytest.raises(SystemExit, match=r"rank: need at least 3 schedules"):  # ft128's files share two
+        vla.main([*both, "--resolution", "128"])
 
 
 def test_the_key_objective_adds_its_weighted_loss_and_is_refused_without_segments(data, tmp_path):
