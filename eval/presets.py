@@ -60,6 +60,7 @@ SMOKE = {
     "video evaluate": {"repeats": 3, "batch": 4},
     "video sweep": {"grid": "smoke", "clips": 8, "batch": 4},
     "video mechanism": {"clips": 4, "batch": 4},
+    "video budgets": {"clips": 4, "batch": 4, "repeats": 3},
     "demos": {"tasks": ["0"], "episodes": 2, "resolution": 64, "batch": 2},
     "bench experts": {"episodes": 2, "batch": 2, "tasks": 1},
     "bench scenes": {"batches": [2], "resolutions": [64], "steps": 3, "tasks": 1},

@@ -38,7 +38,7 @@ from stmerge_eval.cli import devices
 from stmerge_eval.data import video_clips as video_data
 from stmerge_eval.data.dataset import Dataset, DatasetError
 from stmerge_eval.files import atomic_write
-from stmerge_eval.loops import video_mechanism, video_qa, video_sweep
+from stmerge_eval.loops import video_budgets, video_mechanism, video_qa, video_sweep
 from stmerge_eval.policy import train as train_lib
 from stmerge_eval.policy import video_model
 from stmerge_eval.policy.video_model import VideoModel, load_model
@@ -48,7 +48,7 @@ from stmerge_eval.report.files import replace_block, write_results
 from stmerge_eval.report.results import VideoResults
 from stmerge_eval.report.tables import video_table
 from stmerge_jax.models import qwen_vit
-from stmerge_jax.schedule import MergeSchedule, ablation_configs, keep_ratio_schedule
+from stmerge_jax.schedule import MergeSchedule
 
 
 # -- make --------------------------------------------------------------------------------------------------------
@@ -109,25 +109,23 @@ def train_command(args) -> int:
 
 
 def every_budget(model: VideoModel, keeps: list[float], chosen: dict | None) -> list[MergeSchedule]:
-    """No merging, and ToMe (as published) and ST-Merge keeping each share: ST-Merge with a sweep's `chosen`
-    stride, layers and prior, or the defaults (stride 2 2 2, the first full-attention layer, sigma 1, sigma_t 1)."""
-    c = chosen or {"stride": (2, 2, 2), "layers": (model.encoder.full_attention[0],), "sigma": 1.0, "sigma_t": 1.0}
-    config = ablation_configs(stride=tuple(c["stride"]), sigma=c["sigma"], sigma_t=c["sigma_t"])["+poscorr"]
-    _check_layers(model, c["layers"])
+    """`video_budgets.budget_schedules` in its order, or exit naming the fault."""
+    _check_layers(model, (chosen or video_budgets.default_settings(model))["layers"])
     try:
-        return [MergeSchedule()] + [s for keep in keeps for s in (
-            model.tome_schedule(keep, c["layers"]), keep_ratio_schedule(model.grid(), keep, config, c["layers"]))]
+        return list(video_budgets.budget_schedules(model, keeps, chosen).values())
     except ValueError as e:
         raise SystemExit(f"--every-budget: {e}")
 
 
 # -- evaluate ----------------------------------------------------------------------------------------------------
-def _model_and_split(args, name: str) -> tuple[VideoModel, dict]:
-    """--model and the split `name` of --data, checked against each other, or exit naming the fault."""
+def _model_and_split(args, name: str, model_dir: str | None = None) -> tuple[VideoModel, dict]:
+    """The model `model_dir` (default --model) and the split `name` of --data, checked against each other, or exit
+    naming the fault."""
+    option = "--model" if model_dir is None else "--models"
     try:
-        model = load_model(args.model)
+        model = load_model(model_dir or args.model)
     except ValueError as e:
-        raise SystemExit(f"--model: {e}")
+        raise SystemExit(f"{option}: {e}")
     try:
         split = video_data.read_split(args.data, name)
     except DatasetError as e:
@@ -155,6 +153,44 @@ def _check_layers(model: VideoModel, layers) -> None:
     bad = [layer for layer in layers if layer not in model.encoder.full_attention]
     if bad:
         raise SystemExit(f"--layers {bad}: merging runs in the full-attention layers {list(model.encoder.full_attention)}")
+
+
+# -- budgets -----------------------------------------------------------------------------------------------------
+def budgets_command(args) -> int:
+    models = {}
+    for path in args.models:
+        model, split = _model_and_split(args, args.split, path)
+        _check_layers(model, (args.chosen or video_budgets.default_settings(model))["layers"])
+        label = pathlib.Path(path).resolve().parent.name if pathlib.Path(path).name == "model" else pathlib.Path(path).name
+        if label in models:
+            raise SystemExit(f"--models: two models are both called {label!r} (name each by its own run directory)")
+        models[label] = (model, path)
+    chosen = video_data.spread(range(len(split["video"])), args.clips)
+    try:
+        result = video_budgets.compare({k: m for k, (m, _) in models.items()}, split["video"][chosen],
+                                       split["answers"][chosen], args.keeps, args.chosen, args.batch, args.repeats,
+                                       pathlib.Path(args.work), args.split, devices=args.devices)
+    except ValueError as e:
+        raise SystemExit(f"stmerge-video budgets: {e}")
+    result["trained"] = {label: _how_trained(path) for label, (_, path) in models.items()}
+    out = pathlib.Path(args.out)
+    write_results(out, args.stem, result, video_budgets.markdown(result, result["trained"]), args.readme,
+                  "video_budgets")
+    plots.cost_curves(video_budgets.curves(result), "share of the visual tokens kept", f"{args.split} accuracy (%)",
+                      args.plot or out / f"{args.stem}.png", title="one model for every budget against training-free merging")
+    return 0
+
+
+def _how_trained(model_dir: str) -> str:
+    """What the run beside a model directory says of its training (steps, start, random schedules)."""
+    run = pathlib.Path(model_dir).parent / "run.json"
+    if not run.is_file():
+        return "no run.json beside it"
+    meta = json.loads(run.read_text())
+    steps = meta["train"]["steps"]
+    how = f"fine-tuned for {steps} steps from {meta['init']}" if meta.get("init") else f"trained for {steps} steps"
+    drawn = meta.get("random_schedules")
+    return f"{how}, each batch under one of {len(drawn)} schedules drawn at random" if drawn else f"{how}, unmerged"
 
 
 # -- mechanism ---------------------------------------------------------------------------------------------------
@@ -304,6 +340,26 @@ def parse_args(argv=None) -> argparse.Namespace:
     h.add_argument("--smoke", action="store_true", help="the first 4 clips (CI)")
     h.set_defaults(run=mechanism_command)
 
+    b = sub.add_parser("budgets", help="models under ToMe and ST-Merge at several keeps, paired on the same clips")
+    b.add_argument("--models", required=True, nargs="+",
+                   help="model directories, all of one size; the first is the reference (e.g. the training-free one)")
+    b.add_argument("--data", required=True)
+    b.add_argument("--split", choices=("validation", "test"), default="validation",
+                   help="the clips to answer (test: once, after everything was chosen on validation)")
+    b.add_argument("--keeps", type=merged_share, nargs="+", default=[0.5, 0.3, 0.1])
+    b.add_argument("--settings", type=pathlib.Path, help="a sweep results file: ST-Merge's stride, layers and prior")
+    b.add_argument("--clips", type=nonnegative_int, default=0, help="N clips evenly spread over the split (0: all)")
+    b.add_argument("--batch", type=positive_int, default=8)
+    b.add_argument("--repeats", type=positive_int, default=20, help="timed batch-1 calls per schedule")
+    b.add_argument("--work", default="runs/video_budgets", help="folder of each model's scored answers (resumes)")
+    b.add_argument("--out", default="results")
+    b.add_argument("--stem", default="video_budgets")
+    b.add_argument("--plot", type=pathlib.Path, help="where to save the picture (default <out>/<stem>.png)")
+    b.add_argument("--readme", type=pathlib.Path, help="markdown page whose video_budgets block to refresh")
+    devices.add_arguments(b, hosts=False)
+    b.add_argument("--smoke", action="store_true", help="the first clips, three timed calls (CI)")
+    b.set_defaults(run=budgets_command)
+
     f = sub.add_parser("flops", help="Qwen2.5-VL-7B's FLOPs on standard video inputs, by the FLOPs model")
     f.add_argument("--keeps", type=merged_share, nargs="+", default=[0.5, 0.3], help="shares of visual tokens kept")
     f.add_argument("--text-tokens", type=nonnegative_int, default=64, help="prompt tokens beside the video")
@@ -345,13 +401,13 @@ def _check(p: argparse.ArgumentParser, args) -> None:
         p.error(f"--warmup must be in [0, --steps), got {args.warmup}")
     if args.command == "train":
         devices.start(p, args, args.batch_size)
-    if args.command in ("mechanism", "train"):
+    if args.command in ("mechanism", "train", "budgets"):
         if args.command == "train" and args.settings and not args.every_budget:
             p.error("--settings is for --every-budget's ST-Merge schedules; give --every-budget too")
         args.chosen = _read_settings(p, args.settings)[0] if args.settings else None
     if args.command == "evaluate":
         _settings(p, args)
-    if args.command in ("evaluate", "sweep"):
+    if args.command in ("evaluate", "sweep", "budgets"):
         devices.start(p, args, args.batch)
     if args.command in ("evaluate", "sweep", "tables"):
         option = "results" if args.command == "tables" else "model"

@@ -13,7 +13,7 @@ import pytest
 from stmerge_eval.cli import video
 from stmerge_eval.data import dataset
 from stmerge_eval.data import video_clips as video_data
-from stmerge_eval.loops import video_mechanism
+from stmerge_eval.loops import video_budgets, video_mechanism
 from stmerge_eval.policy import answer_model, video_model
 from stmerge_eval.report.files import markers
 from stmerge_eval.sim import render, scenes
@@ -195,6 +195,40 @@ def test_commands_make_train_evaluate_and_tables(demos, tmp_path):
         assert sum(r["fates"].values()) == r["mover_groups"] and 0 <= r["accuracy"] <= 1
     assert (tmp_path / "res" / "video_mechanism.png").stat().st_size > 5000
 
+    # the training-free model beside the every-budget one, on the test clips the ablation table answered
+    budgets = ["budgets", "--models", str(run / "model"), str(every / "model"), "--data", str(clips), "--split", "test",
+               "--keeps", "0.3", "--settings", str(tmp_path / "res" / "video_sweep.json"), "--smoke",
+               "--work", str(tmp_path / "answers"), "--out", str(tmp_path / "res")]
+    assert video.main(budgets) == 0
+    both = json.loads((tmp_path / "res" / "video_budgets.json").read_text())
+    assert both["reference"] == "run" and both["models"] == ["run", "every"] and both["clips"] == 2
+    assert [(r["model"], r["schedule"]) for r in both["rows"]] == [
+        (m, s) for m in ("run", "every") for s in ("unmerged", "ToMe (as published) 30%", "ST-Merge 30%")]
+    ablation = {r["name"]: r for r in result["rows"]}  # the same model, schedules and clips: the same answers
+    for name, row in (("baseline", both["rows"][0]), ("ToMe (as published)", both["rows"][1]),
+                      ("+ positional correction (ST-Merge)", both["rows"][2])):
+        assert row["accuracy"] == ablation[name]["accuracy"] and row["tokens"] == ablation[name]["visual_tokens"]
+    assert all(r["vs_reference"] is None for r in both["rows"][:3]) and both["rows"][0]["vs_unmerged"] is None
+    tuned_st = both["rows"][5]
+    assert tuned_st["vs_reference"][0] == pytest.approx(tuned_st["accuracy"] - both["rows"][2]["accuracy"])
+    assert both["rows"][2]["gflops"] < both["rows"][0]["gflops"] and all(r["ms"] > 0 for r in both["rows"])
+    assert both["trained"]["every"].endswith("each batch under one of 3 schedules drawn at random")
+    assert both["trained"]["run"] == "trained for 12 steps, unmerged"
+    assert (tmp_path / "res" / "video_budgets.png").stat().st_size > 5000
+    saved = sorted((tmp_path / "answers").glob("budget_answers_*.npz"))
+    assert len(saved) == 2 and all(len(np.load(f).files) == 3 for f in saved)
+    stamps = [f.stat().st_mtime_ns for f in saved]
+    assert video.main(budgets) == 0  # everything scored: answered from what was kept
+    assert [f.stat().st_mtime_ns for f in saved] == stamps
+    again = json.loads((tmp_path / "res" / "video_budgets.json").read_text())
+    assert [r["accuracy"] for r in again["rows"]] == [r["accuracy"] for r in both["rows"]]
+    with pytest.raises(ValueError, match="is another size"):
+        video_budgets.compare({"run": trained, "deeper": deeper}, np.zeros((1, 1)), np.zeros((1, 4)), [0.3], None, 1,
+                              1, tmp_path / "none", "test")
+    assert not (tmp_path / "none").exists()
+    with pytest.raises(SystemExit, match="two models are both called 'run'"):
+        video.main(budgets[:2] + [str(run / "model"), str(run / "model")] + budgets[4:])
+
 
 def test_flops_at_the_papers_scale(tmp_path, capsys):
     readme = tmp_path / "video.md"
@@ -306,6 +340,11 @@ def test_bad_command_lines_exit_with_a_message(demos, tmp_path, capsys):
         (["sweep", "--model", str(tmp_path), "--data", str(tmp_path)], "--model: .* \\(no model.json\\)"),
         (["train", "--data", str(tmp_path), "--out", str(tmp_path / "r"), "--settings", str(tmp_path / "s.json")],
          "--settings is for --every-budget's ST-Merge schedules"),
+        (["budgets", "--models", str(tmp_path), "--data", str(tmp_path)], "--models: .* \\(no model.json\\)"),
+        (["budgets", "--models", str(tmp_path), "--data", str(tmp_path), "--keeps", "0.3", "1"],
+         "argument --keeps: must be a share of tokens kept in \\(0, 1\\), got '1'"),
+        (["budgets", "--models", str(tmp_path), "--data", str(tmp_path), "--settings", str(tmp_path / "s.json")],
+         "--settings .*s.json: it was measured on split 'test', not on validation"),
     ]:
         with pytest.raises(SystemExit) as e:
             video.main(argv)

@@ -1,0 +1,159 @@
+"""One answer model for every budget against training-free merging, on the same clips.
+
+`stmerge-video train --every-budget` fits one set of weights under random schedules (unmerged, or ToMe as published
+or ST-Merge keeping one of a few shares). `compare` answers the same clips with each given model under each of
+those schedules and pairs the answers: each row against its own model unmerged, and against the first model (the
+training-free one) under the same schedule. The schedules are the same computation for every model of one size,
+so each schedule's XLA FLOPs count and batch-1 latency are measured once, all timed in turn.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import pathlib
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+from stmerge_eval.files import atomic_write, npz_bytes
+from stmerge_eval.loops.video_qa import accuracy, answers_of
+from stmerge_eval.parallel import DataParallel
+from stmerge_eval.policy.video_model import VideoModel, predict_fn
+from stmerge_eval.report.stats import paired_difference
+from stmerge_eval.report.timing import machine_info, time_interleaved
+from stmerge_jax.schedule import MergeSchedule, ablation_configs, keep_ratio_schedule
+
+UNMERGED = "unmerged"
+
+
+def default_settings(model: VideoModel) -> dict:
+    """ST-Merge's settings where no sweep chose them: stride 2 2 2, the first full-attention layer, sigma 1, sigma_t 1."""
+    return {"stride": (2, 2, 2), "layers": (model.encoder.full_attention[0],), "sigma": 1.0, "sigma_t": 1.0}
+
+
+def budget_schedules(model: VideoModel, keeps, settings: dict | None = None) -> dict[str, MergeSchedule]:
+    """Unmerged, then ToMe (as published) and ST-Merge (all stages, with `settings`' stride, layers and prior, or
+    `default_settings`) keeping each share, in this order (a training run's random draws index it).
+    ValueError where a keep is out of reach of the layers."""
+    if not keeps or any(isinstance(k, bool) or not 0.0 < k < 1.0 for k in keeps):
+        raise ValueError(f"keeps must be shares of tokens kept in (0, 1), got {list(keeps)!r}")
+    c = settings or default_settings(model)
+    config = ablation_configs(stride=tuple(c["stride"]), sigma=c["sigma"], sigma_t=c["sigma_t"])["+poscorr"]
+    schedules = {UNMERGED: MergeSchedule()}
+    for keep in keeps:
+        schedules[f"ToMe (as published) {keep:.0%}"] = model.tome_schedule(keep, c["layers"])
+        schedules[f"ST-Merge {keep:.0%}"] = keep_ratio_schedule(model.grid(), keep, config, c["layers"])
+    return schedules
+
+
+def _fingerprint(*arrays: np.ndarray) -> str:
+    return hashlib.sha256(b"".join(np.ascontiguousarray(a).tobytes() for a in arrays)).hexdigest()[:16]
+
+
+def compare(models: dict[str, VideoModel], clips: np.ndarray, truth: np.ndarray, keeps, settings: dict | None,
+            batch: int, repeats: int, work: pathlib.Path, split: str, devices: int = 1) -> dict:
+    """Every model (label -> model, all of one size; the first the reference) under every `budget_schedules` entry
+    on the clips (uint8 (N, T, R, R, 3)) against the answers `truth` (N, Q). Each model's answers are kept in
+    `work` as they are scored (a rerun on the same clips and weights scores only what is missing)."""
+    if not models:
+        raise ValueError("compare needs at least one model")
+    first = next(iter(models.values()))
+    for label, model in models.items():
+        if (model.encoder, model.decoder, model.resolution, model.frames) != (
+                first.encoder, first.decoder, first.resolution, first.frames):
+            raise ValueError(f"model {label!r} is another size than {next(iter(models))!r}: the rows would not be "
+                             "the same computation")
+    start = time.perf_counter()
+    schedules = budget_schedules(first, keeps, settings)
+    parallel = DataParallel(devices)
+    for size in sorted({len(clips[i:i + batch]) for i in range(0, len(clips), batch)}):
+        parallel.check_batch(size, "number of clips in a batch (--batch, and the last one)")
+    work.mkdir(parents=True, exist_ok=True)
+    clips_key = _fingerprint(clips[:, :, ::7, ::7], truth)
+    correct: dict[tuple[str, str], np.ndarray] = {}
+    bar = tqdm(total=len(models) * len(schedules), desc="budgets", unit="row")
+    for label, model in models.items():
+        weights = _fingerprint(*[np.asarray(leaf) for leaf in jax.tree_util.tree_leaves(model.params)])
+        path = work / f"budget_answers_{clips_key}_{weights}.npz"  # another model or other clips: another file
+        cache = dict(np.load(path)) if path.exists() else {}
+        placed = parallel.replicate(model.params)
+        for name, schedule in schedules.items():
+            if name not in cache:
+                predict = predict_fn(model.module(schedule, "group"))
+                cache[name] = answers_of(predict, placed, clips, batch, parallel) == truth
+                atomic_write(path, npz_bytes(cache))  # a killed run keeps every row it scored
+            correct[label, name] = cache[name]
+            bar.update()
+    bar.close()
+
+    sample = jnp.asarray(clips[:1])
+    groups = first.grid()
+    costs, calls = {}, []
+    for name, schedule in schedules.items():  # one size: the same program for every model
+        single = predict_fn(first.module(schedule, "group")).lower(first.params, sample).compile()
+        analysis = single.cost_analysis()
+        costs[name] = {"gflops": (analysis[0] if isinstance(analysis, list) else analysis)["flops"] / 1e9,
+                       "tokens": int(schedule.plan(groups, first.encoder.depth)[-1][1])}
+        calls.append(lambda single=single: single(first.params, sample))
+    times = dict(zip(schedules, time_interleaved(calls, repeats=repeats)))
+
+    reference = next(iter(models))
+    rows = []
+    for label in models:
+        for name in schedules:
+            c = correct[label, name]
+            rows.append({"model": label, "schedule": name, "merge_schedule": schedules[name].to_dict(), **costs[name],
+                         "kept": costs[name]["tokens"] / math.prod(groups), "ms": times[name],
+                         "speedup": times[UNMERGED] / times[name], **accuracy(c),
+                         "vs_unmerged": (None if name == UNMERGED else
+                                          list(paired_difference(c, correct[label, UNMERGED]))),
+                         "vs_reference": (None if label == reference else
+                                          list(paired_difference(c, correct[reference, name])))})
+    return {"split": split, "clips": len(clips), "questions": int(truth.shape[1]), "keeps": list(keeps),
+            "settings": {k: list(v) if isinstance(v, tuple) else v for k, v in
+                         (settings or default_settings(first)).items() if k in ("stride", "layers", "sigma", "sigma_t")},
+            "reference": reference, "models": list(models), "rows": rows, "repeats": repeats, "model": first.meta(),
+            "seconds": time.perf_counter() - start, "machine": machine_info()}
+
+
+def markdown(result: dict, trained: dict[str, str] | None = None) -> str:
+    """The table: each model under each schedule; `trained`: label -> how that model was trained (a note)."""
+    ref = result["reference"]
+    lines = ["| model | schedule | visual tokens | GFLOPs | ms/clip | speed-up | accuracy (95% CI) | "
+             "vs its own unmerged (95% CI) | vs " + ref + " at the same schedule (95% CI) | object | gripper | "
+             "direction | motion |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+
+    def diff(d):
+        return "-" if d is None else f"{100 * d[0]:+.1f} ({100 * d[1]:+.1f} to {100 * d[2]:+.1f})"
+
+    for r in result["rows"]:
+        q = r["per_question"]
+        lines.append(f"| {r['model']} | {r['schedule']} | {r['tokens']} | {r['gflops']:.2f} | {r['ms']:.1f} | "
+                     f"{r['speedup']:.2f}x | {100 * r['accuracy']:.1f}% ({100 * r['ci'][0]:.0f}-{100 * r['ci'][1]:.0f}%)"
+                     f" | {diff(r['vs_unmerged'])} | {diff(r['vs_reference'])} | "
+                     + " | ".join(f"{100 * q[k]:.0f}%" for k in ("object", "gripper", "direction", "motion")) + " |")
+    s, m = result["settings"], result["machine"]
+    notes = "".join(f" {label}: {how}." for label, how in (trained or {}).items())
+    lines += ["", f"{result['clips']} {result['split']} clips x {result['questions']} questions; ST-Merge with stride "
+                  f"{tuple(s['stride'])}, layers {list(s['layers'])}, sigma {s['sigma']}, sigma_t {s['sigma_t']}; "
+                  f"GFLOPs: XLA's count of the compiled batch-1 call, ms/clip: median of {result['repeats']} batch-1 "
+                  f"calls, the schedules called in turn (the same programs for every model of one size); paired "
+                  f"differences on the same questions.{notes} {result['seconds'] / 60:.0f} min; jax {m['jax']} on "
+                  f"{m['backend']}, {m['date']}."]
+    return "\n".join(lines) + "\n"
+
+
+def curves(result: dict) -> dict[str, tuple[list[float], list[float]]]:
+    """Accuracy (%) against the share of visual tokens kept, per model and method (each starting unmerged)."""
+    series = {}
+    for label in result["models"]:
+        rows = [r for r in result["rows"] if r["model"] == label]
+        base = next(r for r in rows if r["schedule"] == UNMERGED)
+        for method in ("ToMe (as published)", "ST-Merge"):
+            line = [base] + sorted((r for r in rows if r["schedule"].startswith(method + " ")), key=lambda r: -r["kept"])
+            series[f"{label}: {method}"] = ([r["kept"] for r in line], [100 * r["accuracy"] for r in line])
+    return series
