@@ -80,7 +80,8 @@ def apply_smoke(args, command: str) -> None:
 
 VIDEO_SIZES = {  # encoder variant, decoder, resolution (px), frames
     "cpu": ("cpu", DecoderConfig(), 112, 16),
-    # the decoder deep enough for FastV-style pruning after its second layer to save compute (issue 29)
-    "cpu-deep": ("cpu", DecoderConfig(depth=8), 112, 16),
+    # a decoder with the language model's share of the paper's FLOPs (about 70% of the unmerged call; Qwen2.5-VL-7B:
+    # 73%), deep enough for FastV's pruning after its second layer to save compute (issue 29)
+    "cpu-llm": ("cpu", DecoderConfig(width=512, depth=8, num_heads=8, mlp_dim=1376), 112, 16),
     "smoke": ("smoke", DecoderConfig(width=32, depth=2, num_heads=2, mlp_dim=64, fourier=4), 32, 8),
 }

@@ -101,7 +101,7 @@ def train_command(args) -> int:
     workdir = pathlib.Path(args.out)
     try:
         final = video_model.train(model, data, config, workdir, args.data, devices=args.devices, schedules=schedules,
-                                  init=args.init)
+                                  init=args.init, init_encoder=args.init_encoder)
     except ValueError as e:
         raise SystemExit(f"stmerge-video train: {e}")
     print(f"model: {final}; curve: {workdir / 'loss.png'}")
@@ -295,6 +295,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                                                         "for --every-budget")
     t.add_argument("--init", type=pathlib.Path, help="a model directory of the same size to start from (a fine-tune, "
                                                     "e.g. --every-budget from the unmerged model)")
+    t.add_argument("--init-encoder", type=pathlib.Path, help="a model directory whose encoder (of this size) to start "
+                                                            "from, with a new decoder (e.g. --size cpu-llm)")
     devices.add_arguments(t, hosts=True)
     t.add_argument("--smoke", action="store_true", help="the smoke size for 12 steps (CI)")
     t.set_defaults(run=train_command)
@@ -402,6 +404,8 @@ def _check(p: argparse.ArgumentParser, args) -> None:
     if args.command == "train":
         devices.start(p, args, args.batch_size)
     if args.command in ("mechanism", "train", "budgets"):
+        if args.command == "train" and args.init and args.init_encoder:
+            p.error("--init starts from a whole model, --init-encoder from a model's encoder: give one")
         if args.command == "train" and args.settings and not args.every_budget:
             p.error("--settings is for --every-budget's ST-Merge schedules; give --every-budget too")
         args.chosen = _read_settings(p, args.settings)[0] if args.settings else None

@@ -76,7 +76,8 @@ def variants(model: VideoModel, keep: float, layers: list[int], sigma: float | N
         "ST-Merge, single-token units": {"schedule": on(stages["+poscorr"], tokens), "merge_unit": "token",
                                          "what": "patches merged one by one, unmerged before the 2x2 merger"},
         "FastV-style pruning": {"schedule": MergeSchedule(), "prune": (prune_at, max(1, round(keep * visual))),
-                                "what": f"decoder layer {prune_at} on: each question's most attended visual tokens"},
+                                "what": f"decoder layer {prune_at} on: the visual tokens most attended in layer "
+                                        f"{prune_at - 1} (FastV)"},
         "temporal-only merge (TempMe-style)": {"schedule": on(MergeConfig(stride=(2, 1, 1), positional_correction=False)),
                                                "what": "neighbouring slices' groups at one place, no prior"},
     })

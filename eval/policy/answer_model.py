@@ -18,9 +18,10 @@ encoder's share: the decoder reads every group at its place); "averaged", the un
 averaged over the groups the merge forms (the decoder's share: clean features, fewer tokens; the encoder runs
 twice). "merged" (the default) is the method.
 
-FastV-style pruning (`prune=(layer, keep)`, the paper's comparison inside the answer model): after
-`layer` layers of the decoder, each question keeps the `keep` visual tokens that it attended to most in
-the layer before (averaged over heads); the later layers see only those.
+FastV-style pruning (`prune=(layer, keep)`, the paper's comparison inside the answer model), as FastV does it:
+after `layer` layers of the decoder, the `keep` visual tokens that received the most attention in the layer before
+(averaged over its heads and all its queries) stay, the rest are dropped for the later layers, so they compute
+on fewer tokens (with each question choosing its own tokens, they would compute on more).
 """
 
 from __future__ import annotations
@@ -131,32 +132,34 @@ class AnswerModel(nn.Module):
         asked = nn.Embed(self.num_questions, c.width, name="question")(questions)
         x = jnp.concatenate([visual, asked], axis=1)
         log_size = jnp.log(state.size)  # (B, M)
-        # visual tokens see visual tokens; question tokens see them and themselves
-        sees = np.zeros((m + q, m + q), bool)
-        sees[:, :m] = True
-        sees[np.arange(m, m + q), np.arange(m, m + q)] = True
-        bias = jnp.where(sees, jnp.concatenate([log_size, jnp.zeros((b, q))], axis=1)[:, None, :], -jnp.inf)
-        pruned, weights = False, None
+        bias, weights = _bias(log_size, m, q), None
         for layer in range(c.depth):
             if self.prune is not None and layer == self.prune[0]:
-                x, bias = _prune(x, weights, log_size, m, q, self.prune[1])
-                pruned = True
+                x, bias = fastv_prune(x, weights, log_size, m, q, self.prune[1])
             x, weights = DecoderLayer(c, name=f"layers_{layer}")(x, bias)
-        out = x[:, -1].reshape(b, q, c.width) if pruned else x[:, -q:]
+        out = x[:, -q:]
         return nn.Dense(self.num_answers, name="answer")(nn.RMSNorm(name="final_norm")(out)), {"tokens": tokens,
                                                                                                 **extras}
 
 
-def _prune(x, weights, log_size, m: int, q: int, keep: int):
-    """FastV for each question: its `keep` most attended visual tokens and itself, (B * Q, keep + 1, W)."""
-    b, _, width = x.shape
-    received = weights[:, :, m:, :m].mean(axis=1)  # (B, Q, M): each question's attention to the visual tokens
-    _, top = jax.lax.top_k(received, keep)  # (B, Q, keep)
-    visual = jnp.take_along_axis(jnp.broadcast_to(x[:, None, :m], (b, q, m, width)), top[..., None], axis=2)
-    sizes = jnp.take_along_axis(jnp.broadcast_to(log_size[:, None], (b, q, m)), top, axis=2)
-    seq = jnp.concatenate([visual, x[:, m:, None]], axis=2).reshape(b * q, keep + 1, width)
-    sees = np.zeros((keep + 1, keep + 1), bool)
-    sees[:, :keep] = True
-    sees[keep, keep] = True
-    bias = jnp.concatenate([sizes, jnp.zeros((b, q, 1))], axis=2).reshape(b * q, 1, keep + 1)
-    return seq, jnp.where(sees, bias, -jnp.inf)
+def fastv_prune(x, weights, log_size, m: int, q: int, keep: int):
+    """FastV as published: the `keep` visual tokens that receive the most attention in the layer before (weights
+    (B, heads, L, L), averaged over its heads and every query), in their order, then the question tokens.
+
+    x (B, M + Q, W) -> (B, keep + Q, W) and its logit bias (B, keep + Q, keep + Q), as the decoder's mask: visual
+    tokens see visual tokens, question tokens them and themselves."""
+    received = weights[:, :, :, :m].mean(axis=(1, 2))  # (B, M)
+    top = jnp.sort(jax.lax.top_k(received, keep)[1], axis=-1)  # (B, keep), in sequence order
+    visual = jnp.take_along_axis(x[:, :m], top[..., None], axis=1)
+    sizes = jnp.take_along_axis(log_size, top, axis=1)
+    return jnp.concatenate([visual, x[:, m:]], axis=1), _bias(sizes, keep, q)
+
+
+def _bias(log_size, m: int, q: int):
+    """The decoder's logit bias (B, M + Q, M + Q): visual tokens see the visual tokens, each question token them
+    and itself; a visual token's logit gains the log of its size (proportional attention)."""
+    sees = np.zeros((m + q, m + q), bool)
+    sees[:, :m] = True
+    sees[np.arange(m, m + q), np.arange(m, m + q)] = True
+    b = log_size.shape[0]
+    return jnp.where(sees, jnp.concatenate([log_size, jnp.zeros((b, q))], axis=1)[:, None, :], -jnp.inf)

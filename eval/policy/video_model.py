@@ -102,19 +102,28 @@ def predict_fn(module: answer_model.AnswerModel, extras: bool = False):
 
 def train(model: VideoModel, data: dict, config: train_lib.TrainConfig, workdir: pathlib.Path,
           data_root: str, devices: int = 1, schedules: Sequence[MergeSchedule] = (),
-          init: str | pathlib.Path | None = None) -> pathlib.Path:
+          init: str | pathlib.Path | None = None, init_encoder: str | pathlib.Path | None = None) -> pathlib.Path:
     """Fit `model` (its params ignored: initialised from config.seed, or the model directory `init` of the same
-    architecture, which a fine-tune starts from) on the clips `data` ({"video", "answers"}) in `workdir`, resuming
-    what is there, each batch split over `devices` devices; returns the finished model's directory. schedules: with
-    two or more, each batch is trained under one of them, uniformly at random from the step's key (one set of
-    weights for every budget); with none, unmerged."""
+    architecture, which a fine-tune starts from, or with the encoder of the model directory `init_encoder`, whose
+    encoder and input are this one's, and a new decoder) on the clips `data` ({"video", "answers"}) in `workdir`,
+    resuming what is there, each batch split over `devices` devices; returns the finished model's directory.
+    schedules: with two or more, each batch is trained under one of them, uniformly at random from the step's key
+    (one set of weights for every budget); with none, unmerged."""
     schedules = tuple(schedules)
     if len(schedules) == 1 or not all(isinstance(s, MergeSchedule) for s in schedules):
         raise ValueError(f"schedules must be none, or two or more MergeSchedules, got {schedules!r}")
+    if init is not None and init_encoder is not None:
+        raise ValueError("start from a whole model (init) or from a model's encoder (init_encoder), not both")
     start = None if init is None else load_model(init)
     if start is not None and start.meta() != model.meta():
         raise ValueError(f"{init} is another model ({start.meta()['encoder']}, {start.meta()['decoder']}) than the one "
                          f"to train ({model.meta()['encoder']}, {model.meta()['decoder']})")
+    donor = None if init_encoder is None else load_model(init_encoder)
+    if donor is not None and (donor.encoder, donor.resolution, donor.frames) != (
+            model.encoder, model.resolution, model.frames):
+        raise ValueError(f"{init_encoder}'s encoder reads {donor.frames} frames at {donor.resolution} px with "
+                         f"{dataclasses.asdict(donor.encoder)}; the model to train needs {model.frames} frames at "
+                         f"{model.resolution} px with {dataclasses.asdict(model.encoder)}")
     module = model.module()
     meta = {"train": dataclasses.asdict(config), "model": model.meta(),
             "data": {"root": os.path.normpath(data_root), "clips": len(data["video"])}}
@@ -122,6 +131,8 @@ def train(model: VideoModel, data: dict, config: train_lib.TrainConfig, workdir:
         meta["random_schedules"] = [s.to_dict() for s in schedules]
     if init is not None:
         meta["init"] = os.path.normpath(init)
+    if init_encoder is not None:
+        meta["init_encoder"] = os.path.normpath(init_encoder)
     train_lib.start_run(workdir, meta)
     final = workdir / "model"
     if (final / "model.json").exists():
@@ -130,6 +141,8 @@ def train(model: VideoModel, data: dict, config: train_lib.TrainConfig, workdir:
     sample = jnp.zeros((1, model.frames, model.resolution, model.resolution, 3), jnp.float32)
     params = start.params if start is not None else module.init(jax.random.key(config.seed), sample,
                                                                   questions[None])["params"]
+    if donor is not None:
+        params = {**params, "encoder": donor.params["encoder"]}
 
     modules = tuple(model.module(s) for s in schedules)
 

@@ -15,6 +15,7 @@ from stmerge_eval.data import dataset
 from stmerge_eval.data import video_clips as video_data
 from stmerge_eval.loops import video_budgets, video_mechanism
 from stmerge_eval.policy import answer_model, video_model
+from stmerge_eval.policy import train as train_lib
 from stmerge_eval.report.files import markers
 from stmerge_eval.sim import render, scenes
 from stmerge_jax.merge import pool, unmerge
@@ -129,6 +130,22 @@ def test_commands_make_train_evaluate_and_tables(demos, tmp_path):
     with pytest.raises(ValueError, match="is another model"):
         video_model.train(deeper, {}, None, tmp_path / "y", str(clips), init=run / "model")
     assert not (tmp_path / "y").exists()
+    # a new decoder on the trained encoder: at a vanishing learning rate the encoder stays the trained one
+    still = train_lib.TrainConfig(steps=2, batch_size=2, peak_lr=1e-12, warmup_steps=0, decay_lr=1e-12, shift=0.0,
+                                  checkpoint_every=1, log_every=1)
+    grown = video_model.load_model(video_model.train(deeper, video_data.read_split(clips, "train"), still,
+                                                     tmp_path / "grown", str(clips), init_encoder=run / "model"))
+    for a, b in zip(jax.tree_util.tree_leaves(grown.params["encoder"]), jax.tree_util.tree_leaves(trained.params["encoder"])):
+        np.testing.assert_allclose(a, b, atol=1e-6)
+    assert grown.decoder.depth == trained.decoder.depth + 1
+    assert json.loads((tmp_path / "grown" / "run.json").read_text())["init_encoder"] == str(run / "model")
+    with pytest.raises(ValueError, match="encoder reads 8 frames at 32 px"):
+        video_model.train(dataclasses.replace(deeper, resolution=64), {}, None, tmp_path / "z", str(clips),
+                          init_encoder=run / "model")
+    with pytest.raises(SystemExit):
+        video.main(["train", "--data", str(clips), "--out", str(tmp_path / "z"), "--smoke", "--init", str(run / "model"),
+                    "--init-encoder", str(run / "model")])
+    assert not (tmp_path / "z").exists()
 
     # a validation split from other seeds, the sweep on it, the test table with its choice, the mechanism
     with pytest.raises(SystemExit, match="--validation-demos: 2 validation episodes are also in the train / test"):
@@ -296,7 +313,30 @@ def test_mechanism_says_what_the_moving_objects_groups_were_merged_with():
                                                                   "mixed": 0}
 
 
-def test_pruning_keeps_each_questions_most_attended_tokens():
+def test_pruning_keeps_the_most_attended_visual_tokens_in_order():
+    x = jnp.arange(2 * 6 * 3, dtype=jnp.float32).reshape(2, 6, 3)  # 4 visual tokens and 2 questions, width 3
+    weights = jnp.zeros((2, 2, 6, 6)).at[0, :, :, 3].set(0.5).at[0, :, :, 1].set(0.4).at[1, 0, :, 0].set(0.9)
+    log_size = jnp.log(jnp.arange(1.0, 9.0).reshape(2, 4))
+    seq, bias = answer_model.fastv_prune(x, weights, log_size, 4, 2, 2)
+    np.testing.assert_array_equal(seq[0], x[0, [1, 3, 4, 5]])  # tokens 3 and 1, in their order, then the questions
+    assert seq.shape == (2, 4, 3) and seq[1, 0].tolist() == x[1, 0].tolist()
+    np.testing.assert_allclose(bias[0, 0, :2], np.log([2.0, 4.0]))
+    assert np.isinf(bias[0, 2, 3]) and bias[0, 3, 3] == 0 and np.isinf(bias[0, 0, 2])  # questions: visual and self
+    enc = qwen_vit.VARIANTS["smoke"]
+    dec = answer_model.DecoderConfig(width=32, depth=3, num_heads=2, mlp_dim=64, fourier=4)
+    video_in = jnp.zeros((1, 4, 32, 32, 3))
+    questions = jnp.arange(4)[None]
+
+    def flops(prune):
+        module = answer_model.AnswerModel(enc, dec, 4, 5, prune=prune)
+        params = jax.eval_shape(module.init, jax.random.key(1), video_in, questions)["params"]
+        analysis = jax.jit(lambda p: module.apply({"params": p}, video_in, questions)).lower(params).compile()
+        cost = analysis.cost_analysis()
+        return (cost[0] if isinstance(cost, list) else cost)["flops"]
+    assert flops((1, 8)) < flops(None)  # the later layers compute on the kept tokens only
+
+
+def test_pruning_keeps_the_clips_most_attended_tokens():
     enc = qwen_vit.VARIANTS["smoke"]
     dec = answer_model.DecoderConfig(width=32, depth=2, num_heads=2, mlp_dim=64, fourier=4)
     video_in = jax.random.uniform(jax.random.key(0), (2, 4, 32, 32, 3), minval=-1, maxval=1)
