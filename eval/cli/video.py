@@ -315,10 +315,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     e.add_argument("--clips", type=nonnegative_int, default=0, help="only the first N test clips (0: all)")
     e.add_argument("--batch", type=positive_int, default=8)
     e.add_argument("--repeats", type=positive_int, default=20, help="timed batch-1 calls per row")
-    e.add_argument("--out", default="results")
-    e.add_argument("--stem", default="video_ablation")
-    e.add_argument("--plot", type=pathlib.Path, help="where to save the fidelity plot")
-    e.add_argument("--readme", type=pathlib.Path, help="markdown page whose video_ablation block to refresh (docs/video.md)")
+    _output_arguments(e, "video_ablation")
     devices.add_arguments(e, hosts=False)
     e.add_argument("--smoke", action="store_true", help="three timed calls per row (CI)")
     e.set_defaults(run=evaluate_command)
@@ -354,10 +351,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     b.add_argument("--batch", type=positive_int, default=8)
     b.add_argument("--repeats", type=positive_int, default=20, help="timed batch-1 calls per schedule")
     b.add_argument("--work", default="runs/video_budgets", help="folder of each model's scored answers (resumes)")
-    b.add_argument("--out", default="results")
-    b.add_argument("--stem", default="video_budgets")
-    b.add_argument("--plot", type=pathlib.Path, help="where to save the picture (default <out>/<stem>.png)")
-    b.add_argument("--readme", type=pathlib.Path, help="markdown page whose video_budgets block to refresh")
+    _output_arguments(b, "video_budgets")
     devices.add_arguments(b, hosts=False)
     b.add_argument("--smoke", action="store_true", help="the first clips, three timed calls (CI)")
     b.set_defaults(run=budgets_command)
@@ -387,10 +381,15 @@ def _validation_arguments(p: argparse.ArgumentParser, stem: str) -> None:
     p.add_argument("--model", required=True, help="model directory (train's <out>/model)")
     p.add_argument("--data", required=True, help="video QA folder with a validation split")
     p.add_argument("--batch", type=positive_int, default=8)
+    _output_arguments(p, stem)
+
+
+def _output_arguments(p: argparse.ArgumentParser, stem: str) -> None:
+    """Where a command writes: the results folder and stem, the picture, the docs page whose `stem` block it fills."""
     p.add_argument("--out", default="results")
     p.add_argument("--stem", default=stem)
     p.add_argument("--plot", type=pathlib.Path, help="where to save the picture (default <out>/<stem>.png)")
-    p.add_argument("--readme", type=pathlib.Path, help=f"markdown page whose {stem} block to refresh")
+    p.add_argument("--readme", type=pathlib.Path, help=f"markdown page whose {stem} block to refresh (docs/video.md)")
 
 
 def _check(p: argparse.ArgumentParser, args) -> None:
