@@ -138,13 +138,14 @@ def _model_and_split(args, name: str, model_dir: str | None = None) -> tuple[Vid
 
 
 def evaluate_command(args) -> int:
-    model, test = _model_and_split(args, "test")
-    clips = test["video"][:args.clips] if args.clips else test["video"]
-    truth = test["answers"][:len(clips)]
+    model, split = _model_and_split(args, args.split)
+    clips = split["video"][:args.clips] if args.clips else split["video"]
+    truth = split["answers"][:len(clips)]
     layers = args.layers or [model.encoder.full_attention[0]]
     _check_layers(model, layers)
     result = video_qa.evaluate(model, clips, truth, args.keep, layers, args.sigma, args.sigma_t, args.batch, args.repeats,
-                               devices=args.devices, stride=args.stride, settings=args.settings_source)
+                               devices=args.devices, stride=args.stride, settings=args.settings_source,
+                               split=args.split, trained=_how_trained(args.model))
     write_outputs(result, pathlib.Path(args.out), args.stem, args.readme, args.plot)
     return 0
 
@@ -185,12 +186,12 @@ def _how_trained(model_dir: str) -> str:
     """What the run beside a model directory says of its training (steps, start, random schedules)."""
     run = pathlib.Path(model_dir).parent / "run.json"
     if not run.is_file():
-        return "no run.json beside it"
+        return "whose training is not recorded (no run.json beside it)"
     meta = json.loads(run.read_text())
     steps = meta["train"]["steps"]
     how = f"fine-tuned for {steps} steps from {meta['init']}" if meta.get("init") else f"trained for {steps} steps"
     drawn = meta.get("random_schedules")
-    return f"{how}, each batch under one of {len(drawn)} schedules drawn at random" if drawn else f"{how}, unmerged"
+    return f"{how}, each batch under one of {len(drawn)} schedules drawn at random" if drawn else f"{how} without merging"
 
 
 # -- mechanism ---------------------------------------------------------------------------------------------------
@@ -312,7 +313,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     e.add_argument("--sigma", type=positive_float, help="spatial prior scale in groups (default 1)")
     e.add_argument("--sigma-t", type=positive_float, help="temporal prior scale in slices (default 1)")
     e.add_argument("--stride", type=positive_int, nargs=3, help="ST-Merge's anchor stride t y x (default 2 2 2)")
-    e.add_argument("--clips", type=nonnegative_int, default=0, help="only the first N test clips (0: all)")
+    e.add_argument("--split", choices=("test", "validation"), default="test",
+                   help="the clips to answer (validation: to look before the test table is measured once)")
+    e.add_argument("--clips", type=nonnegative_int, default=0, help="only the first N clips of the split (0: all)")
     e.add_argument("--batch", type=positive_int, default=8)
     e.add_argument("--repeats", type=positive_int, default=20, help="timed batch-1 calls per row")
     _output_arguments(e, "video_ablation")

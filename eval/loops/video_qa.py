@@ -107,7 +107,8 @@ def answers_of(predict, params, clips: np.ndarray, batch: int, parallel: DataPar
 
 def evaluate(model: VideoModel, clips: np.ndarray, truth: np.ndarray, keep: float, layers: list[int],
              sigma: float | None, sigma_t: float | None, batch: int, repeats: int, devices: int = 1,
-             stride: tuple[int, int, int] = (2, 2, 2), settings: str = "set by hand") -> VideoResults:
+             stride: tuple[int, int, int] = (2, 2, 2), settings: str = "set by hand", split: str = "test",
+             trained: str = "trained without merging") -> VideoResults:
     """Every row of `variants` on the clips (uint8 (N, T, R, R, 3)) against the answers `truth` (N, Q): accuracy,
     the paired difference to the baseline, XLA's FLOPs count, batch-1 latency (all rows timed in turn, after
     all are compiled), the encoder's per-layer fidelity to the baseline's. devices: the answers' batches split
@@ -149,4 +150,5 @@ def evaluate(model: VideoModel, clips: np.ndarray, truth: np.ndarray, keep: floa
         rows=tuple(VideoRow(**r, ms=ms, speedup=times[0] / ms) for r, ms in zip(results, times)), clips=len(clips),
         questions=tuple(q.key for q in video_data.QUESTIONS), keep=keep, layers=tuple(layers), sigma=sigma,
         sigma_t=sigma_t, repeats=repeats, model=model.meta(), majority=majority(truth),
-        seconds=time.perf_counter() - start, machine=machine_info(), stride=tuple(stride), settings=settings)
+        seconds=time.perf_counter() - start, machine=machine_info(), stride=tuple(stride), settings=settings,
+        split=split, trained=trained)

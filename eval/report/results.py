@@ -241,6 +241,8 @@ class VideoResults(_ResultsFile):
     machine: dict
     stride: tuple[int, int, int] = (2, 2, 2)  # ST-Merge's anchor stride (groups)
     settings: str = "set by hand"  # where keep, layers, sigma, sigma_t and stride came from
+    split: str = "test"  # the clips answered: "test" (held out) or "validation"
+    trained: str = "trained without merging"  # how the model was trained (`stmerge-video train`'s run beside it)
 
     @classmethod
     def from_dict(cls, data: Any, source: str = "the results") -> VideoResults:

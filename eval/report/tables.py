@@ -167,10 +167,12 @@ def video_table(result: VideoResults) -> str:
     lines.append(f"| always the commonest answer | - | - | - | - | {100 * m['accuracy']:.1f}% | - | - | "
                  + " | ".join(f"{100 * m['per_question'][k]:.0f}%" for k in keys) + " |")
     model, machine = result.model, result.machine
-    note = (f"\n{result.clips} held-out clips x {len(keys)} questions ({model['frames']} frames at "
+    clips = ("held-out clips" if result.split == "test" else
+             f"{result.split} clips (demonstration seeds neither trained on nor tested)")
+    note = (f"\n{result.clips} {clips} x {len(keys)} questions ({model['frames']} frames at "
             f"{model['resolution']} px; demonstration seeds never trained on); merging in encoder layer(s) "
             f"{list(result.layers)} keeps {round(100 * result.keep)}% of the visual tokens, switched on at "
-            f"evaluation of a model trained without it; ST-Merge's settings (sigma {result.sigma}, sigma_t "
+            f"evaluation of a model {result.trained}; ST-Merge's settings (sigma {result.sigma}, sigma_t "
             f"{result.sigma_t}, stride {tuple(result.stride)}, layers, keep): {result.settings}; GFLOPs: XLA's count of the compiled batch-1 call (encoder "
             "and answer decoder); ms/clip: median of "
             f"{result.repeats} batch-1 calls, the rows called in turn; vs baseline: paired difference on the same "

@@ -179,6 +179,7 @@ def test_commands_make_train_evaluate_and_tables(demos, tmp_path):
     result = json.loads((tmp_path / "res" / "video_ablation.json").read_text())
     assert (result["sigma"], result["sigma_t"], result["layers"]) == (best["sigma"], best["sigma_t"], best["layers"])
     assert result["settings"].startswith("chosen on 4 validation clips")
+    assert result["split"] == "test" and result["trained"] == "trained for 12 steps without merging"
     names = [r["name"] for r in result["rows"]]
     assert names[0] == "baseline" and "+ positional correction (ST-Merge)" in names and len(names) == 14
     tome = next(r for r in result["rows"] if r["name"] == "ToMe (as published)")
@@ -230,7 +231,7 @@ def test_commands_make_train_evaluate_and_tables(demos, tmp_path):
     assert tuned_st["vs_reference"][0] == pytest.approx(tuned_st["accuracy"] - both["rows"][2]["accuracy"])
     assert both["rows"][2]["gflops"] < both["rows"][0]["gflops"] and all(r["ms"] > 0 for r in both["rows"])
     assert both["trained"]["every"].endswith("each batch under one of 3 schedules drawn at random")
-    assert both["trained"]["run"] == "trained for 12 steps, unmerged"
+    assert both["trained"]["run"] == "trained for 12 steps without merging"
     assert (tmp_path / "res" / "video_budgets.png").stat().st_size > 5000
     saved = sorted((tmp_path / "answers").glob("budget_answers_*.npz"))
     assert len(saved) == 2 and all(len(np.load(f).files) == 3 for f in saved)
@@ -243,6 +244,12 @@ def test_commands_make_train_evaluate_and_tables(demos, tmp_path):
         video_budgets.compare({"run": trained, "deeper": deeper}, np.zeros((1, 1)), np.zeros((1, 4)), [0.3], None, 1,
                               1, tmp_path / "none", "test")
     assert not (tmp_path / "none").exists()
+    assert video.main(["evaluate", "--model", str(every / "model"), "--data", str(clips), "--split", "validation",
+                       "--clips", "2", "--smoke", "--out", str(tmp_path / "val")]) == 0
+    looked = json.loads((tmp_path / "val" / "video_ablation.json").read_text())
+    assert looked["split"] == "validation" and looked["clips"] == 2 and "random" in looked["trained"]
+    assert "2 validation clips (demonstration seeds neither trained on nor tested)" in (
+        tmp_path / "val" / "video_ablation.md").read_text()
     with pytest.raises(SystemExit, match="two models are both called 'run'"):
         video.main(budgets[:2] + [str(run / "model"), str(run / "model")] + budgets[4:])
 
