@@ -67,6 +67,9 @@ def compare(models: dict[str, VideoModel], clips: np.ndarray, truth: np.ndarray,
                 first.encoder, first.decoder, first.resolution, first.frames):
             raise ValueError(f"model {label!r} is another size than {next(iter(models))!r}: the rows would not be "
                              "the same computation")
+    if clips.shape[1:] != (first.frames, first.resolution, first.resolution, 3) or truth.shape[:1] != clips.shape[:1]:
+        raise ValueError(f"clips must be (N, {first.frames}, {first.resolution}, {first.resolution}, 3) with answers "
+                         f"(N, Q), got {clips.shape} and {truth.shape}")
     start = time.perf_counter()
     schedules = budget_schedules(first, keeps, settings)
     parallel = DataParallel(devices)

@@ -243,6 +243,9 @@ def test_commands_make_train_evaluate_and_tables(demos, tmp_path):
     with pytest.raises(ValueError, match="is another size"):
         video_budgets.compare({"run": trained, "deeper": deeper}, np.zeros((1, 1)), np.zeros((1, 4)), [0.3], None, 1,
                               1, tmp_path / "none", "test")
+    with pytest.raises(ValueError, match="clips must be \\(N, 8, 32, 32, 3\\) with answers \\(N, Q\\)"):
+        video_budgets.compare({"run": trained}, np.zeros((2, 8, 32, 32, 3), np.uint8), np.zeros((3, 4)), [0.3], None,
+                              1, 1, tmp_path / "none", "test")
     assert not (tmp_path / "none").exists()
     assert video.main(["evaluate", "--model", str(every / "model"), "--data", str(clips), "--split", "validation",
                        "--clips", "2", "--smoke", "--out", str(tmp_path / "val")]) == 0
