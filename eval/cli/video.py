@@ -118,14 +118,21 @@ def every_budget(model: VideoModel, keeps: list[float], chosen: dict | None) -> 
 
 
 # -- evaluate ----------------------------------------------------------------------------------------------------
-def _model_and_split(args, name: str, model_dir: str | None = None) -> tuple[VideoModel, dict]:
-    """The model `model_dir` (default --model) and the split `name` of --data, checked against each other, or exit
-    naming the fault."""
-    option = "--model" if model_dir is None else "--models"
+def _model_and_split(args, name: str) -> tuple[VideoModel, dict]:
+    """--model and the split `name` of --data, checked against each other, or exit naming the fault."""
+    model = _load(args.model, "--model")
+    return model, _split_for(args, name, model)
+
+
+def _load(path: str, option: str) -> VideoModel:
     try:
-        model = load_model(model_dir or args.model)
+        return load_model(path)
     except ValueError as e:
         raise SystemExit(f"{option}: {e}")
+
+
+def _split_for(args, name: str, model: VideoModel) -> dict:
+    """The split `name` of --data, whose clips `model` reads, or exit naming the fault."""
     try:
         split = video_data.read_split(args.data, name)
     except DatasetError as e:
@@ -134,7 +141,7 @@ def _model_and_split(args, name: str, model_dir: str | None = None) -> tuple[Vid
     if split["video"].shape[1:] != (model.frames, model.resolution, model.resolution, 3):
         raise SystemExit(f"--data: {name} clips are {split['video'].shape[1:]}, the model reads "
                          f"{(model.frames, model.resolution, model.resolution, 3)}")
-    return model, split
+    return split
 
 
 def evaluate_command(args) -> int:
@@ -160,12 +167,13 @@ def _check_layers(model: VideoModel, layers) -> None:
 def budgets_command(args) -> int:
     models = {}
     for path in args.models:
-        model, split = _model_and_split(args, args.split, path)
+        model = _load(path, "--models")
         _check_layers(model, (args.chosen or video_budgets.default_settings(model))["layers"])
         label = pathlib.Path(path).resolve().parent.name if pathlib.Path(path).name == "model" else pathlib.Path(path).name
         if label in models:
             raise SystemExit(f"--models: two models are both called {label!r} (name each by its own run directory)")
         models[label] = (model, path)
+    split = _split_for(args, args.split, next(iter(models.values()))[0])  # compare checks the others' sizes
     chosen = video_data.spread(range(len(split["video"])), args.clips)
     try:
         result = video_budgets.compare({k: m for k, (m, _) in models.items()}, split["video"][chosen],
@@ -187,9 +195,14 @@ def _how_trained(model_dir: str) -> str:
     run = pathlib.Path(model_dir).parent / "run.json"
     if not run.is_file():
         return "whose training is not recorded (no run.json beside it)"
-    meta = json.loads(run.read_text())
-    steps = meta["train"]["steps"]
-    how = f"fine-tuned for {steps} steps from {meta['init']}" if meta.get("init") else f"trained for {steps} steps"
+    try:
+        meta = json.loads(run.read_text())
+        steps = meta["train"]["steps"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise SystemExit(f"{run}: not the description of a training run ({e!r})")
+    how = (f"fine-tuned for {steps} steps from {meta['init']}" if meta.get("init") else
+           f"trained for {steps} steps from the encoder of {meta['init_encoder']}" if meta.get("init_encoder") else
+           f"trained for {steps} steps")
     drawn = meta.get("random_schedules")
     return f"{how}, each batch under one of {len(drawn)} schedules drawn at random" if drawn else f"{how} without merging"
 

@@ -139,6 +139,12 @@ def test_commands_make_train_evaluate_and_tables(demos, tmp_path):
         np.testing.assert_allclose(a, b, atol=1e-6)
     assert grown.decoder.depth == trained.decoder.depth + 1
     assert json.loads((tmp_path / "grown" / "run.json").read_text())["init_encoder"] == str(run / "model")
+    assert video._how_trained(str(tmp_path / "grown" / "model")) == (
+        f"trained for 2 steps from the encoder of {run / 'model'} without merging")
+    (tmp_path / "junk").mkdir()
+    (tmp_path / "junk" / "run.json").write_text("{}")
+    with pytest.raises(SystemExit, match="junk/run.json: not the description of a training run"):
+        video._how_trained(str(tmp_path / "junk" / "model"))
     with pytest.raises(ValueError, match="encoder reads 8 frames at 32 px"):
         video_model.train(dataclasses.replace(deeper, resolution=64), {}, None, tmp_path / "z", str(clips),
                           init_encoder=run / "model")
