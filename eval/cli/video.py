@@ -183,8 +183,7 @@ def budgets_command(args) -> int:
         raise SystemExit(f"stmerge-video budgets: {e}")
     result["trained"] = {label: _how_trained(path) for label, (_, path) in models.items()}
     out = pathlib.Path(args.out)
-    write_results(out, args.stem, result, video_budgets.markdown(result, result["trained"]), args.readme,
-                  "video_budgets")
+    write_results(out, args.stem, result, video_budgets.markdown(result, result["trained"]), args.readme, args.stem)
     plots.cost_curves(video_budgets.curves(result), "share of the visual tokens kept", f"{args.split} accuracy (%)",
                       args.plot or out / f"{args.stem}.png", title="one model for every budget against training-free merging")
     return 0
@@ -331,7 +330,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     e.add_argument("--clips", type=nonnegative_int, default=0, help="only the first N clips of the split (0: all)")
     e.add_argument("--batch", type=positive_int, default=8)
     e.add_argument("--repeats", type=positive_int, default=20, help="timed batch-1 calls per row")
-    _output_arguments(e, "video_ablation")
+    _output_arguments(e, "video_ablation", "video_ablation")
     devices.add_arguments(e, hosts=False)
     e.add_argument("--smoke", action="store_true", help="three timed calls per row (CI)")
     e.set_defaults(run=evaluate_command)
@@ -397,15 +396,17 @@ def _validation_arguments(p: argparse.ArgumentParser, stem: str) -> None:
     p.add_argument("--model", required=True, help="model directory (train's <out>/model)")
     p.add_argument("--data", required=True, help="video QA folder with a validation split")
     p.add_argument("--batch", type=positive_int, default=8)
-    _output_arguments(p, stem)
+    _output_arguments(p, stem, stem)
 
 
-def _output_arguments(p: argparse.ArgumentParser, stem: str) -> None:
-    """Where a command writes: the results folder and stem, the picture, the docs page whose `stem` block it fills."""
+def _output_arguments(p: argparse.ArgumentParser, stem: str, block: str | None = None) -> None:
+    """Where a command writes: the results folder and stem, the picture, the docs page whose block it fills (`block`,
+    or the one named as the stem)."""
     p.add_argument("--out", default="results")
     p.add_argument("--stem", default=stem)
     p.add_argument("--plot", type=pathlib.Path, help="where to save the picture (default <out>/<stem>.png)")
-    p.add_argument("--readme", type=pathlib.Path, help=f"markdown page whose {stem} block to refresh (docs/video.md)")
+    p.add_argument("--readme", type=pathlib.Path, help=f"markdown page whose {block or '<stem>'} block to refresh "
+                                                       "(docs/video.md)")
 
 
 def _check(p: argparse.ArgumentParser, args) -> None:

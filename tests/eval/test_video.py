@@ -222,8 +222,11 @@ def test_commands_make_train_evaluate_and_tables(demos, tmp_path):
     # the training-free model beside the every-budget one, on the test clips the ablation table answered
     budgets = ["budgets", "--models", str(run / "model"), str(every / "model"), "--data", str(clips), "--split", "test",
                "--keeps", "0.3", "--settings", str(tmp_path / "res" / "video_sweep.json"), "--smoke",
-               "--work", str(tmp_path / "answers"), "--out", str(tmp_path / "res")]
+               "--work", str(tmp_path / "answers"), "--out", str(tmp_path / "res"), "--readme", str(readme)]
+    start, end = markers("video_budgets")  # the block named as the stem
+    readme.write_text(readme.read_text() + f"{start}\n{end}\n")
     assert video.main(budgets) == 0
+    assert (tmp_path / "res" / "video_budgets.md").read_text() in readme.read_text()
     both = json.loads((tmp_path / "res" / "video_budgets.json").read_text())
     assert both["reference"] == "run" and both["models"] == ["run", "every"] and both["clips"] == 2
     assert [(r["model"], r["schedule"]) for r in both["rows"]] == [
