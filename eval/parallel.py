@@ -61,6 +61,12 @@ class DataParallel:
             raise ValueError(f"the {what} {batch_size} must be a multiple of the devices ({self.devices}) it is "
                              "split over")
 
+    def check_batches(self, n: int, batch: int,
+                      what: str = "number of clips in a batch (--batch, and the last one)") -> None:
+        """`check_batch` for every batch of n items taken `batch` at a time (the last one may be smaller)."""
+        for size in sorted({min(batch, n - i) for i in range(0, n, batch)}):
+            self.check_batch(size, what)
+
     def replicate(self, tree):
         """Every leaf on every device (the same values on every process)."""
         if self.devices == 1 and jax.process_count() == 1:

@@ -73,8 +73,7 @@ def compare(models: dict[str, VideoModel], clips: np.ndarray, truth: np.ndarray,
     start = time.perf_counter()
     schedules = budget_schedules(first, keeps, settings)
     parallel = DataParallel(devices)
-    for size in sorted({len(clips[i:i + batch]) for i in range(0, len(clips), batch)}):
-        parallel.check_batch(size, "number of clips in a batch (--batch, and the last one)")
+    parallel.check_batches(len(clips), batch)
     work.mkdir(parents=True, exist_ok=True)
     clips_key = _fingerprint(clips[:, :, ::7, ::7], truth)
     correct: dict[tuple[str, str], np.ndarray] = {}

@@ -115,8 +115,7 @@ def evaluate(model: VideoModel, clips: np.ndarray, truth: np.ndarray, keep: floa
     over the first `devices` devices (each batch a multiple of them); FLOPs and latency are of one device."""
     start = time.perf_counter()
     parallel = DataParallel(devices)
-    for size in sorted({len(clips[i:i + batch]) for i in range(0, len(clips), batch)}):
-        parallel.check_batch(size, "number of clips in a batch (--batch, and the last one)")
+    parallel.check_batches(len(clips), batch)
     placed = parallel.replicate(model.params)
     rows = variants(model, keep, layers, sigma, sigma_t, stride)
     fns, results = {}, []

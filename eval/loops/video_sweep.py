@@ -99,8 +99,7 @@ def sweep(model: VideoModel, clips: np.ndarray, truth: np.ndarray, batch: int, w
         raise ValueError(f"max_keep must be a fraction in (0, 1], got {max_keep!r}")
     start = time.perf_counter()
     parallel = DataParallel(devices)
-    for size in sorted({len(clips[i:i + batch]) for i in range(0, len(clips), batch)}):
-        parallel.check_batch(size, "number of clips in a batch (--batch, and the last one)")
+    parallel.check_batches(len(clips), batch)
     placed = parallel.replicate(model.params)
     groups = model.grid()
     work.mkdir(parents=True, exist_ok=True)
