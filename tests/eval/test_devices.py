@@ -50,11 +50,12 @@ SCRIPT = FIT + textwrap.dedent("""
     out = {devices: run(pathlib.Path(sys.argv[1]) / f"d{devices}", devices) for devices in (1, 2)}
     errors = []
     for make in (lambda: DataParallel(3), lambda: DataParallel(2).check_batch(7), lambda: DataParallel(0),
-                 lambda: DataParallel(2).split({"x": np.float32(1.0)})):
+                 lambda: DataParallel(2).split({"x": np.float32(1.0)}), lambda: DataParallel(2).check_batches(9, 4)):
         try:
             make()
         except ValueError as e:
             errors.append(str(e))
+    DataParallel(2).check_batches(10, 4)  # batches of 4, 4 and 2: each splits
     print(json.dumps({"one": out[1], "two": out[2], "errors": errors}))
 """)
 
@@ -92,6 +93,7 @@ def test_training_over_two_devices_is_the_one_device_run(tmp_path):
     assert "batch size 7 must be a multiple of the devices (2)" in out["errors"][1]
     assert "got 0" in out["errors"][2]
     assert "needs a leading (batch) axis; got a scalar" in out["errors"][3]
+    assert "clips in a batch (--batch, and the last one) 1 must be a multiple of the devices (2)" in out["errors"][4]
 
 
 def test_training_over_two_processes_is_the_one_process_run(tmp_path):
