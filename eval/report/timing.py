@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import platform
+import re
 import statistics
 import threading
 import time
@@ -81,10 +82,25 @@ def cpu_model() -> str | None:
         return None
 
 
+def huge_pages(thp_mode_file: str = "/sys/kernel/mm/transparent_hugepage/enabled") -> str | None:
+    """Whether this process's large buffers get huge pages: the kernel's transparent-huge-page mode, and glibc's
+    `glibc.malloc.hugetlb` tunable where it is set (with mode madvise, 1 makes malloc ask for them). XLA on CPU
+    takes its buffers afresh from malloc on every call; on 4 KB pages a large call spends a share of its time in
+    page faults, more where its buffers are larger (docs/models.md). None where the kernel does not say."""
+    try:
+        with open(thp_mode_file) as f:
+            mode = re.search(r"\[(\w+)\]", f.read())
+    except OSError:
+        return None
+    tunable = re.search(r"glibc\.malloc\.hugetlb=(\d+)", os.environ.get("GLIBC_TUNABLES", ""))
+    return (mode[1] if mode else "unknown") + (f", glibc.malloc.hugetlb={tunable[1]}" if tunable else "")
+
+
 def describe_machine(machine: dict) -> str:
-    """A results file's machine in words: "x86_64, AMD EPYC, 2 cores" (files from before the model and the cores
-    were recorded give the architecture alone)."""
-    parts = [machine["cpu"], machine.get("cpu_model"), machine.get("cores") and f"{machine['cores']} cores"]
+    """A results file's machine in words: "x86_64, AMD EPYC, 2 cores, huge pages madvise" (files from before the
+    model, the cores or the huge pages were recorded give what they have)."""
+    parts = [machine["cpu"], machine.get("cpu_model"), machine.get("cores") and f"{machine['cores']} cores",
+             machine.get("huge_pages") and f"huge pages {machine['huge_pages']}"]
     return ", ".join(str(p) for p in parts if p)
 
 
@@ -97,6 +113,7 @@ def machine_info() -> dict:
         "cpu": platform.processor() or platform.machine(),
         "cpu_model": cpu_model(),
         "cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+        "huge_pages": huge_pages(),
         "python": platform.python_version(),
         "date": time.strftime("%Y-%m-%d"),
     }

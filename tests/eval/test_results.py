@@ -8,7 +8,7 @@ import pytest
 
 from stmerge_eval.report import results, tables
 from stmerge_eval.report.files import markers
-from stmerge_eval.report.timing import describe_machine, machine_info
+from stmerge_eval.report.timing import describe_machine, huge_pages, machine_info
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 RESULTS = ROOT / "docs" / "results"
@@ -62,3 +62,14 @@ def test_results_name_the_machine_they_ran_on():
     assert info["cores"] >= 1 and describe_machine(info).startswith(info["cpu"])
     assert describe_machine({"cpu": "x86_64"}) == "x86_64"  # a file from before the model and cores were kept
     assert describe_machine({"cpu": "x86_64", "cpu_model": "AMD EPYC", "cores": 2}) == "x86_64, AMD EPYC, 2 cores"
+    assert describe_machine({"cpu": "x86_64", "cores": 2, "huge_pages": "madvise"}) == "x86_64, 2 cores, huge pages madvise"
+
+
+def test_huge_pages_reads_the_kernel_mode_and_the_malloc_tunable(tmp_path, monkeypatch):
+    mode = tmp_path / "enabled"
+    mode.write_text("always [madvise] never\n")
+    monkeypatch.delenv("GLIBC_TUNABLES", raising=False)
+    assert huge_pages(str(mode)) == "madvise"
+    monkeypatch.setenv("GLIBC_TUNABLES", "glibc.malloc.arena_max=2:glibc.malloc.hugetlb=1")
+    assert huge_pages(str(mode)) == "madvise, glibc.malloc.hugetlb=1"
+    assert huge_pages(str(tmp_path / "missing")) is None
