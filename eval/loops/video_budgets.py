@@ -2,9 +2,10 @@
 
 `stmerge-video train --every-budget` fits one set of weights under random schedules (unmerged, or ToMe as published
 or ST-Merge keeping one of a few shares). `compare` answers the same clips with each given model under each of
-those schedules and pairs the answers: each row against its own model unmerged, and against the first model (the
-training-free one) under the same schedule. The schedules are the same computation for every model of one size,
-so each schedule's XLA FLOPs count and batch-1 latency are measured once, all timed in turn.
+those schedules, and with FastV-style pruning in the decoder keeping the same shares (`video_qa.fastv`), and pairs
+the answers: each row against its own model unmerged, and against the first model (the training-free one) under the
+same schedule. The rows are the same computation for every model of one size, so each row's XLA FLOPs count and
+batch-1 latency are measured once, all timed in turn.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import numpy as np
 from tqdm import tqdm
 
 from stmerge_eval.files import atomic_write, npz_bytes
-from stmerge_eval.loops.video_qa import accuracy, answers_of
+from stmerge_eval.loops.video_qa import accuracy, answers_of, fastv
 from stmerge_eval.parallel import DataParallel
 from stmerge_eval.policy.video_model import VideoModel, predict_fn
 from stmerge_eval.report.stats import paired_difference
@@ -28,6 +29,7 @@ from stmerge_eval.report.timing import machine_info, time_interleaved
 from stmerge_jax.schedule import MergeSchedule, ablation_configs, keep_ratio_schedule
 
 UNMERGED = "unmerged"
+FASTV = "FastV-style pruning"
 
 
 def default_settings(model: VideoModel) -> dict:
@@ -72,6 +74,9 @@ def compare(models: dict[str, VideoModel], clips: np.ndarray, truth: np.ndarray,
                          f"(N, Q), got {clips.shape} and {truth.shape}")
     start = time.perf_counter()
     schedules = budget_schedules(first, keeps, settings)
+    prunes = dict.fromkeys(schedules)  # row name -> FastV's (layer, tokens kept), None for the merge schedules
+    for keep in keeps:
+        schedules[f"{FASTV} {keep:.0%}"], prunes[f"{FASTV} {keep:.0%}"] = MergeSchedule(), fastv(first, keep)
     parallel = DataParallel(devices)
     parallel.check_batches(len(clips), batch)
     work.mkdir(parents=True, exist_ok=True)
@@ -85,7 +90,7 @@ def compare(models: dict[str, VideoModel], clips: np.ndarray, truth: np.ndarray,
         placed = parallel.replicate(model.params)
         for name, schedule in schedules.items():
             if name not in cache:
-                predict = predict_fn(model.module(schedule, "group"))
+                predict = predict_fn(model.module(schedule, "group", prunes[name]))
                 cache[name] = answers_of(predict, placed, clips, batch, parallel) == truth
                 atomic_write(path, npz_bytes(cache))  # a killed run keeps every row it scored
             correct[label, name] = cache[name]
@@ -96,10 +101,11 @@ def compare(models: dict[str, VideoModel], clips: np.ndarray, truth: np.ndarray,
     groups = first.grid()
     costs, calls = {}, []
     for name, schedule in schedules.items():  # one size: the same program for every model
-        single = predict_fn(first.module(schedule, "group")).lower(first.params, sample).compile()
+        single = predict_fn(first.module(schedule, "group", prunes[name])).lower(first.params, sample).compile()
         analysis = single.cost_analysis()
+        tokens = prunes[name][1] if prunes[name] else int(schedule.plan(groups, first.encoder.depth)[-1][1])
         costs[name] = {"gflops": (analysis[0] if isinstance(analysis, list) else analysis)["flops"] / 1e9,
-                       "tokens": int(schedule.plan(groups, first.encoder.depth)[-1][1])}
+                       "tokens": tokens}
         calls.append(lambda single=single: single(first.params, sample))
     times = dict(zip(schedules, time_interleaved(calls, repeats=repeats)))
 
@@ -108,7 +114,8 @@ def compare(models: dict[str, VideoModel], clips: np.ndarray, truth: np.ndarray,
     for label in models:
         for name in schedules:
             c = correct[label, name]
-            rows.append({"model": label, "schedule": name, "merge_schedule": schedules[name].to_dict(), **costs[name],
+            rows.append({"model": label, "schedule": name, "merge_schedule": schedules[name].to_dict(),
+                         "prune": list(prunes[name]) if prunes[name] else None, **costs[name],
                          "kept": costs[name]["tokens"] / math.prod(groups), "ms": times[name],
                          "speedup": times[UNMERGED] / times[name], **accuracy(c),
                          "vs_unmerged": (None if name == UNMERGED else
@@ -150,12 +157,13 @@ def markdown(result: dict, trained: dict[str, str] | None = None) -> str:
 
 
 def curves(result: dict) -> dict[str, tuple[list[float], list[float]]]:
-    """Accuracy (%) against the share of visual tokens kept, per model and method (each starting unmerged)."""
+    """Accuracy (%) against the share of visual tokens kept, per model and method (each starting unmerged; FastV's
+    share is of the tokens its decoder keeps from layer K on)."""
     series = {}
     for label in result["models"]:
         rows = [r for r in result["rows"] if r["model"] == label]
         base = next(r for r in rows if r["schedule"] == UNMERGED)
-        for method in ("ToMe (as published)", "ST-Merge"):
+        for method in ("ToMe (as published)", "ST-Merge", FASTV):
             line = [base] + sorted((r for r in rows if r["schedule"].startswith(method + " ")), key=lambda r: -r["kept"])
             series[f"{label}: {method}"] = ([r["kept"] for r in line], [100 * r["accuracy"] for r in line])
     return series

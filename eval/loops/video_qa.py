@@ -26,6 +26,12 @@ from stmerge_jax.schedule import (
 from stmerge_jax.tuner import mean_cosine
 
 
+def fastv(model: VideoModel, keep: float) -> tuple[int, int]:
+    """FastV's `prune` (layer, visual tokens kept): from decoder layer K = 2 on as published (layer 1 where the
+    decoder has only 2 layers), the `keep` share of the clip's unmerged visual tokens."""
+    return min(2, model.decoder.depth - 1), max(1, round(keep * math.prod(model.grid("group"))))
+
+
 def variants(model: VideoModel, keep: float, layers: list[int], sigma: float | None, sigma_t: float | None,
              stride: tuple[int, int, int] = (2, 2, 2)) -> dict[str, dict]:
     """The rows of the ablation and comparison: name -> schedule, merge unit, pruning, what it is."""
@@ -35,9 +41,8 @@ def variants(model: VideoModel, keep: float, layers: list[int], sigma: float | N
     def on(config, grid=groups):
         return keep_ratio_schedule(grid, keep, config, layers)
 
-    visual = math.prod(groups)
-    prune_at = min(2, model.decoder.depth - 1)  # FastV's K = 2, where the decoder is deep enough
     rows = {"baseline": {"schedule": MergeSchedule(), "what": "Qwen2.5-VL-style encoder, no merging"}}
+    prune = fastv(model, keep)
     tome = model.tome_schedule(keep, layers)
     st_merge = on(stages["+poscorr"])
 
@@ -75,9 +80,9 @@ def variants(model: VideoModel, keep: float, layers: list[int], sigma: float | N
                                                       "ToMe's groups"},
         "ST-Merge, single-token units": {"schedule": on(stages["+poscorr"], tokens), "merge_unit": "token",
                                          "what": "patches merged one by one, unmerged before the 2x2 merger"},
-        "FastV-style pruning": {"schedule": MergeSchedule(), "prune": (prune_at, max(1, round(keep * visual))),
-                                "what": f"decoder layer {prune_at} on: the visual tokens most attended in layer "
-                                        f"{prune_at - 1} (FastV)"},
+        "FastV-style pruning": {"schedule": MergeSchedule(), "prune": prune,
+                                "what": f"decoder layer {prune[0]} on: the visual tokens most attended in layer "
+                                        f"{prune[0] - 1} (FastV)"},
         "temporal-only merge (TempMe-style)": {"schedule": on(MergeConfig(stride=(2, 1, 1), positional_correction=False)),
                                                "what": "neighbouring slices' groups at one place, no prior"},
     })

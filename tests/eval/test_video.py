@@ -230,20 +230,25 @@ def test_commands_make_train_evaluate_and_tables(demos, tmp_path):
     both = json.loads((tmp_path / "res" / "video_budgets.json").read_text())
     assert both["reference"] == "run" and both["models"] == ["run", "every"] and both["clips"] == 2
     assert [(r["model"], r["schedule"]) for r in both["rows"]] == [
-        (m, s) for m in ("run", "every") for s in ("unmerged", "ToMe (as published) 30%", "ST-Merge 30%")]
+        (m, s) for m in ("run", "every")
+        for s in ("unmerged", "ToMe (as published) 30%", "ST-Merge 30%", "FastV-style pruning 30%")]
     ablation = {r["name"]: r for r in result["rows"]}  # the same model, schedules and clips: the same answers
     for name, row in (("baseline", both["rows"][0]), ("ToMe (as published)", both["rows"][1]),
                       ("+ positional correction (ST-Merge)", both["rows"][2])):
         assert row["accuracy"] == ablation[name]["accuracy"] and row["tokens"] == ablation[name]["visual_tokens"]
     assert all(r["vs_reference"] is None for r in both["rows"][:3]) and both["rows"][0]["vs_unmerged"] is None
-    tuned_st = both["rows"][5]
+    tuned_st = both["rows"][6]
     assert tuned_st["vs_reference"][0] == pytest.approx(tuned_st["accuracy"] - both["rows"][2]["accuracy"])
     assert both["rows"][2]["gflops"] < both["rows"][0]["gflops"] and all(r["ms"] > 0 for r in both["rows"])
+    fastv = both["rows"][3]  # pruned after the smoke decoder's layer 1 of 2: that layer computes on fewer tokens
+    assert fastv["prune"] == [1, round(0.3 * 64)] and fastv["tokens"] == round(0.3 * 64)
+    assert fastv["gflops"] < both["rows"][0]["gflops"]
+    assert fastv["accuracy"] == ablation["FastV-style pruning"]["accuracy"]
     assert both["trained"]["every"].endswith("each batch under one of 3 schedules drawn at random")
     assert both["trained"]["run"] == "trained for 12 steps without merging"
     assert (tmp_path / "res" / "video_budgets.png").stat().st_size > 5000
     saved = sorted((tmp_path / "answers").glob("budget_answers_*.npz"))
-    assert len(saved) == 2 and all(len(np.load(f).files) == 3 for f in saved)
+    assert len(saved) == 2 and all(len(np.load(f).files) == 4 for f in saved)
     stamps = [f.stat().st_mtime_ns for f in saved]
     assert video.main(budgets) == 0  # everything scored: answered from what was kept
     assert [f.stat().st_mtime_ns for f in saved] == stamps
