@@ -179,12 +179,13 @@ def parameters(config: pi05.Pi05Config) -> dict:
 
 def run(stack: str, resolutions, keeps, layers, repeats: int, num_steps: int, warmup: int = 1,
         dtypes=(None,), layouts=("stacked",), drop_masked: bool = False, vision_query_chunk: int | None = None,
-        on_resolution=None) -> dict:
+        own_schedule: bool = True, on_resolution=None) -> dict:
     """Every schedule of `methods` at each resolution, in each dtype of `dtypes` (None: the stack's) and parameter
     layout of `layouts` (`Pi05Config.layout`), timed in one process, one (dtype, layout) after the other with its own
     random parameters (one tree in memory at a time); `on_resolution(result)` after each resolution
     with the rows so far (a long run leaves what it measured). vision_query_chunk: SigLIP's attention queries per
-    block (`Pi05Config.vision_query_chunk`; None: all at once, as openpi)."""
+    block (`Pi05Config.vision_query_chunk`; None: all at once, as openpi). own_schedule: False leaves out ToMe's
+    own-schedule rows."""
     dtypes = list(dict.fromkeys(d or STACKS[stack].dtype for d in dtypes))
     layouts = list(dict.fromkeys(layouts))
     if not dtypes or set(dtypes) - {"float32", "bfloat16"}:
@@ -196,6 +197,7 @@ def run(stack: str, resolutions, keeps, layers, repeats: int, num_steps: int, wa
                                       vision_query_chunk=vision_query_chunk)
     result = {"stack": stack, "config": _describe(base_config), "dtypes": dtypes, "layouts": layouts,
               "cameras": list(base_config.prefix_cameras), "vision_query_chunk": vision_query_chunk,
+              "own_schedule": own_schedule,
               "layers": list(layers), "repeats": repeats,
               "warmup": warmup, "num_steps": num_steps, "interleaved": True, "shares": {}, "paper": PAPER, "machine": machine_info(),
               "rows": []}
@@ -206,7 +208,7 @@ def run(stack: str, resolutions, keeps, layers, repeats: int, num_steps: int, wa
             params = parameters(config)
             for res in tqdm(resolutions, desc=f"bench_pi05 {dtype} {layout}", unit="res"):
                 _resolution(result, dataclasses.replace(config, resolution=(res, res)), params, keeps, layers,
-                            repeats, warmup, num_steps)
+                            repeats, warmup, num_steps, own_schedule)
                 result["seconds"] = time.perf_counter() - start
                 if on_resolution is not None:
                     on_resolution(result)
@@ -214,13 +216,14 @@ def run(stack: str, resolutions, keeps, layers, repeats: int, num_steps: int, wa
     return result
 
 
-def _resolution(result: dict, config: pi05.Pi05Config, params, keeps, layers, repeats, warmup, num_steps) -> None:
+def _resolution(result: dict, config: pi05.Pi05Config, params, keeps, layers, repeats, warmup, num_steps,
+                own_schedule: bool = True) -> None:
     """Add the rows of every schedule at the config's resolution and dtype to `result`."""
     res = config.resolution[0]
     full = dataclasses.replace(FULL, resolution=(res, res), masked_cameras=config.masked_cameras)
     obs = observation(config)
     schedules = methods(config.vision_size, config.grid, keeps, layers,  # ToMe's own schedule at equal policy FLOPs
-                        lambda s, c=config: dataclasses.replace(c, schedule=s).flops(num_steps)["total"])
+                        lambda s, c=config: dataclasses.replace(c, schedule=s).flops(num_steps)["total"], own_schedule)
     result["shares"][res] = {"flops": shares(config.flops(num_steps)), "full_flops": shares(full.flops(num_steps))}
     first = {(r["resolution"], r["method"]): r["ms"] for r in result["rows"]
              if (r["dtype"], r["layout"]) == (result["dtypes"][0], result["layouts"][0])}
@@ -333,6 +336,9 @@ def main(argv=None) -> None:
                         help="SigLIP's attention in blocks of this many queries (same result up to rounding; at "
                              "1024 px it cuts a camera's 1.8 GB of logits); default: all at once, as openpi")
     parser.add_argument("--warmup", type=nonnegative_int, default=1, help="untimed calls after compiling, per row")
+    parser.add_argument("--no-own-schedule", dest="own_schedule", action="store_false",
+                        help="leave out ToMe's own-schedule rows (r in every SigLIP layer holds more memory: at full "
+                             "size, 3 cameras and 1024 px the process passed this machine's 24 GB)")
     parser.add_argument("--stem", help="results file name and the docs page's block (default: bench_pi05 for the "
                                        "cpu stack, else bench_pi05_<stack>)")
     args = parser.parse_args(argv)
@@ -347,7 +353,8 @@ def main(argv=None) -> None:
         write_results(args.out, stem, result, markdown(result), args.readme, block)
 
     save(run(args.stack, args.resolutions, args.keeps, args.layers, args.repeats, args.num_steps, args.warmup,
-             args.dtypes or (None,), args.layouts, args.drop_masked, args.vision_query_chunk, on_resolution=save))
+             args.dtypes or (None,), args.layouts, args.drop_masked, args.vision_query_chunk, args.own_schedule,
+             on_resolution=save))
 
 
 if __name__ == "__main__":

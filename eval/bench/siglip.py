@@ -56,18 +56,19 @@ ROOT = pathlib.Path(__file__).resolve().parents[2]  # the repository (an editabl
 FIDELITY_AGENT = ROOT / "agents" / "ft128"
 
 
-def methods(size: ViTSize, grid, keeps, layers, cost=None) -> dict[str, MergeSchedule]:
+def methods(size: ViTSize, grid, keeps, layers, cost=None, own_schedule: bool = True) -> dict[str, MergeSchedule]:
     """name -> schedule: the baseline, then at each keep ratio ToMe and ST-Merge keeping it after `layers` (ToMe,
-    which removes at most half a layer, in the layers after them as it needs), and ToMe with its own schedule (r in
-    every layer, ToMe's `model.r`, cut to half a layer's tokens as ToMe cuts it) at the FLOPs of the ST-Merge row:
-    the encoder's, or those of `cost(schedule)` (e.g. the whole policy's)."""
+    which removes at most half a layer, in the layers after them as it needs), and, unless `own_schedule` is False,
+    ToMe with its own schedule (r in every layer, ToMe's `model.r`, cut to half a layer's tokens as ToMe cuts it) at
+    the FLOPs of the ST-Merge row: the encoder's, or those of `cost(schedule)` (e.g. the whole policy's)."""
     out = {"baseline": MergeSchedule()}
     cost = cost or (lambda schedule: vit_flops(size, grid, schedule)["total"])
     for keep in keeps:
         for method in METHODS:
             out[f"{method} {keep:.0%}"] = method_schedule(method, grid, keep, layers, depth=size.depth)
-        r, own = constant_r_schedule(grid, range(size.depth), cost(out[f"st-merge {keep:.0%}"]), tome_config(), cost)
-        out[f"tome, own schedule r={r} (FLOPs of st-merge {keep:.0%})"] = own
+        if own_schedule:
+            r, own = constant_r_schedule(grid, range(size.depth), cost(out[f"st-merge {keep:.0%}"]), tome_config(), cost)
+            out[f"tome, own schedule r={r} (FLOPs of st-merge {keep:.0%})"] = own
     return out
 
 

@@ -201,6 +201,19 @@ def test_bench_pi05_two_cameras():
     assert "blocks of" not in bench_pi05.markdown(result)
 
 
+def test_bench_pi05_can_leave_out_tomes_own_schedule():
+    """`--no-own-schedule` (memory at full size, 3 cameras, 1024 px): the baseline and both methods at every keep
+    stay, only ToMe's own-schedule rows go; the results file says which."""
+    size = bench_pi05.STACKS["smoke"].vision_size
+    grid = (1, 8, 8)
+    every = bench_siglip.methods(size, grid, [0.5, 0.3], [0, 1])
+    without = bench_siglip.methods(size, grid, [0.5, 0.3], [0, 1], own_schedule=False)
+    assert list(without) == ["baseline", "tome 50%", "st-merge 50%", "tome 30%", "st-merge 30%"]
+    assert [k for k in every if k not in without] == [k for k in every if k.startswith("tome, own schedule")] != []
+    result = bench_pi05.run("smoke", [112], [], [0], repeats=1, num_steps=1, warmup=0, own_schedule=False)
+    assert result["own_schedule"] is False
+
+
 def test_bench_pi05_times_each_dtype_and_layout_with_its_parameters():
     """bfloat16 rows run bfloat16 parameters (as openpi serves them), per-layer rows per-layer ones; each row is set
     against the first variant's (float32, stacked)."""
