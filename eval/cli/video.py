@@ -178,7 +178,7 @@ def budgets_command(args) -> int:
     try:
         result = video_budgets.compare({k: m for k, (m, _) in models.items()}, split["video"][chosen],
                                        split["answers"][chosen], args.keeps, args.chosen, args.batch, args.repeats,
-                                       pathlib.Path(args.work), args.split, devices=args.devices)
+                                       pathlib.Path(args.work), args.split, devices=args.devices, profile=args.profile)
     except ValueError as e:
         raise SystemExit(f"stmerge-video budgets: {e}")
     result["trained"] = {label: _how_trained(path) for label, (_, path) in models.items()}
@@ -364,7 +364,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     b.add_argument("--settings", type=pathlib.Path, help="a sweep results file: ST-Merge's stride, layers and prior")
     b.add_argument("--clips", type=nonnegative_int, default=0, help="N clips evenly spread over the split (0: all)")
     b.add_argument("--batch", type=positive_int, default=8)
-    b.add_argument("--repeats", type=positive_int, default=20, help="timed batch-1 calls per schedule")
+    b.add_argument("--repeats", type=positive_int, default=20,
+                   help="timed batch-1 calls per schedule (and as many calls of --batch clips)")
+    b.add_argument("--profile", action="store_true",
+                   help="also XLA's per-op times of each schedule's batch-1 call, by category")
     b.add_argument("--work", default="runs/video_budgets", help="folder of each model's scored answers (resumes)")
     _output_arguments(b, "video_budgets")
     devices.add_arguments(b, hosts=False)

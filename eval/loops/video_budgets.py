@@ -4,8 +4,10 @@
 or ST-Merge keeping one of a few shares). `compare` answers the same clips with each given model under each of
 those schedules, and with FastV-style pruning in the decoder keeping the same shares (`video_qa.fastv`), and pairs
 the answers: each row against its own model unmerged, and against the first model (the training-free one) under the
-same schedule. The rows are the same computation for every model of one size, so each row's XLA FLOPs count and
-batch-1 latency are measured once, all timed in turn.
+same schedule. The rows are the same computation for every model of one size, so each row's XLA FLOPs count, its
+batch-1 latency and its time per clip at the answering batch (where a call's fixed costs are shared by the batch's
+clips) are measured once, all timed in turn; with `profile`, also XLA's per-op times of each batch-1 call by category
+(`stmerge_eval.report.profile`).
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from stmerge_eval.files import atomic_write, npz_bytes
 from stmerge_eval.loops.video_qa import accuracy, answers_of, fastv
 from stmerge_eval.parallel import DataParallel
 from stmerge_eval.policy.video_model import VideoModel, predict_fn
+from stmerge_eval.report.profile import CATEGORIES, op_profile
 from stmerge_eval.report.stats import paired_difference
 from stmerge_eval.report.timing import machine_info, time_interleaved
 from stmerge_jax.schedule import MergeSchedule, ablation_configs, keep_ratio_schedule
@@ -57,10 +60,11 @@ def _fingerprint(*arrays: np.ndarray) -> str:
 
 
 def compare(models: dict[str, VideoModel], clips: np.ndarray, truth: np.ndarray, keeps, settings: dict | None,
-            batch: int, repeats: int, work: pathlib.Path, split: str, devices: int = 1) -> dict:
+            batch: int, repeats: int, work: pathlib.Path, split: str, devices: int = 1, profile: bool = False) -> dict:
     """Every model (label -> model, all of one size; the first the reference) under every `budget_schedules` entry
     on the clips (uint8 (N, T, R, R, 3)) against the answers `truth` (N, Q). Each model's answers are kept in
-    `work` as they are scored (a rerun on the same clips and weights scores only what is missing)."""
+    `work` as they are scored (a rerun on the same clips and weights scores only what is missing). Latency: batch-1
+    calls, and calls of `batch` clips on one device (per clip); profile: each batch-1 call's op times too."""
     if not models:
         raise ValueError("compare needs at least one model")
     first = next(iter(models.values()))
@@ -97,17 +101,22 @@ def compare(models: dict[str, VideoModel], clips: np.ndarray, truth: np.ndarray,
             bar.update()
     bar.close()
 
-    sample = jnp.asarray(clips[:1])
+    sample, many = jnp.asarray(clips[:1]), jnp.asarray(clips[:batch])
     groups = first.grid()
-    costs, calls = {}, []
+    costs, calls, batched, profiles = {}, [], [], {}
     for name, schedule in schedules.items():  # one size: the same program for every model
-        single = predict_fn(first.module(schedule, "group", prunes[name])).lower(first.params, sample).compile()
+        predict = predict_fn(first.module(schedule, "group", prunes[name]))
+        single, whole = (predict.lower(first.params, x).compile() for x in (sample, many))
         analysis = single.cost_analysis()
         tokens = prunes[name][1] if prunes[name] else int(schedule.plan(groups, first.encoder.depth)[-1][1])
         costs[name] = {"gflops": (analysis[0] if isinstance(analysis, list) else analysis)["flops"] / 1e9,
                        "tokens": tokens}
         calls.append(lambda single=single: single(first.params, sample))
+        batched.append(lambda whole=whole: whole(first.params, many))
+        if profile:
+            profiles[name] = op_profile(single, first.params, sample, calls=repeats, top=0)
     times = dict(zip(schedules, time_interleaved(calls, repeats=repeats)))
+    per_clip = {name: ms / len(many) for name, ms in zip(schedules, time_interleaved(batched, repeats=repeats))}
 
     reference = next(iter(models))
     rows = []
@@ -117,7 +126,10 @@ def compare(models: dict[str, VideoModel], clips: np.ndarray, truth: np.ndarray,
             rows.append({"model": label, "schedule": name, "merge_schedule": schedules[name].to_dict(),
                          "prune": list(prunes[name]) if prunes[name] else None, **costs[name],
                          "kept": costs[name]["tokens"] / math.prod(groups), "ms": times[name],
-                         "speedup": times[UNMERGED] / times[name], **accuracy(c),
+                         "speedup": times[UNMERGED] / times[name], "ms_batched": per_clip[name],
+                         "speedup_batched": per_clip[UNMERGED] / per_clip[name],
+                         "profile": ({k: v for k, v in profiles[name].items() if k != "top"} if profile else None),
+                         **accuracy(c),
                          "vs_unmerged": (None if name == UNMERGED else
                                           list(paired_difference(c, correct[label, UNMERGED]))),
                          "vs_reference": (None if label == reference else
@@ -125,16 +137,19 @@ def compare(models: dict[str, VideoModel], clips: np.ndarray, truth: np.ndarray,
     return {"split": split, "clips": len(clips), "questions": int(truth.shape[1]), "keeps": list(keeps),
             "settings": {k: list(v) if isinstance(v, tuple) else v for k, v in
                          (settings or default_settings(first)).items() if k in ("stride", "layers", "sigma", "sigma_t")},
-            "reference": reference, "models": list(models), "rows": rows, "repeats": repeats, "model": first.meta(),
+            "reference": reference, "models": list(models), "rows": rows, "repeats": repeats, "batch": len(many),
+            "model": first.meta(),
             "seconds": time.perf_counter() - start, "machine": machine_info()}
 
 
 def markdown(result: dict, trained: dict[str, str] | None = None) -> str:
     """The table: each model under each schedule; `trained`: label -> how that model was trained (a note)."""
     ref = result["reference"]
-    lines = ["| model | schedule | visual tokens | GFLOPs | ms/clip | speed-up | accuracy (95% CI) | "
+    b = result.get("batch")  # results files from before the batched timing have none
+    lines = ["| model | schedule | visual tokens | GFLOPs | ms/clip | speed-up | "
+             + (f"ms/clip at batch {b} | speed-up at batch {b} | " if b else "") + "accuracy (95% CI) | "
              "vs its own unmerged (95% CI) | vs " + ref + " at the same schedule (95% CI) | object | gripper | "
-             "direction | motion |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "direction | motion |", "|---|---|---|---|---|---|" + ("---|---|" if b else "") + "---|---|---|---|---|---|---|"]
 
     def diff(d):
         return "-" if d is None else f"{100 * d[0]:+.1f} ({100 * d[1]:+.1f} to {100 * d[2]:+.1f})"
@@ -142,7 +157,9 @@ def markdown(result: dict, trained: dict[str, str] | None = None) -> str:
     for r in result["rows"]:
         q = r["per_question"]
         lines.append(f"| {r['model']} | {r['schedule']} | {r['tokens']} | {r['gflops']:.2f} | {r['ms']:.1f} | "
-                     f"{r['speedup']:.2f}x | {100 * r['accuracy']:.1f}% ({100 * r['ci'][0]:.0f}-{100 * r['ci'][1]:.0f}%)"
+                     f"{r['speedup']:.2f}x | "
+                     + (f"{r['ms_batched']:.1f} | {r['speedup_batched']:.2f}x | " if b else "")
+                     + f"{100 * r['accuracy']:.1f}% ({100 * r['ci'][0]:.0f}-{100 * r['ci'][1]:.0f}%)"
                      f" | {diff(r['vs_unmerged'])} | {diff(r['vs_reference'])} | "
                      + " | ".join(f"{100 * q[k]:.0f}%" for k in ("object", "gripper", "direction", "motion")) + " |")
     s, m = result["settings"], result["machine"]
@@ -150,9 +167,20 @@ def markdown(result: dict, trained: dict[str, str] | None = None) -> str:
     lines += ["", f"{result['clips']} {result['split']} clips x {result['questions']} questions; ST-Merge with stride "
                   f"{tuple(s['stride'])}, layers {list(s['layers'])}, sigma {s['sigma']}, sigma_t {s['sigma_t']}; "
                   f"GFLOPs: XLA's count of the compiled batch-1 call, ms/clip: median of {result['repeats']} batch-1 "
-                  f"calls, the schedules called in turn (the same programs for every model of one size); paired "
+                  + (f"calls (at batch {b}: of as many calls of {b} clips on one device, per clip)" if b else "calls")
+                  + ", the schedules called in turn (the same programs for every model of one size); paired "
                   f"differences on the same questions.{notes} {result['seconds'] / 60:.0f} min; jax {m['jax']} on "
                   f"{m['backend']}, {m['date']}."]
+    profiled = [r for r in result["rows"] if r["model"] == ref and r.get("profile")]
+    if profiled:  # one program per schedule: the reference model's rows stand for all
+        lines += ["", "XLA's op time of each batch-1 call by category (`stmerge_eval.report.profile`; ops traced over "
+                      f"{result['repeats']} calls, per call; the trace's own overhead inflates small ops):", "",
+                  "| schedule | traced call ms | op ms | " + " | ".join(CATEGORIES) + " |",
+                  "|---|---|---|" + "---|" * len(CATEGORIES)]
+        for r in profiled:
+            p = r["profile"]
+            lines.append(f"| {r['schedule']} | {p['traced_wall_ms']:.1f} | {p['op_ms']:.1f} | " + " | ".join(
+                f"{p['categories'][k]['ms']:.1f} ({p['categories'][k]['share']:.0%})" for k in CATEGORIES) + " |")
     return "\n".join(lines) + "\n"
 
 

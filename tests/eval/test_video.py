@@ -250,10 +250,17 @@ def test_commands_make_train_evaluate_and_tables(demos, tmp_path):
     saved = sorted((tmp_path / "answers").glob("budget_answers_*.npz"))
     assert len(saved) == 2 and all(len(np.load(f).files) == 4 for f in saved)
     stamps = [f.stat().st_mtime_ns for f in saved]
-    assert video.main(budgets) == 0  # everything scored: answered from what was kept
+    assert both["batch"] == 2 and all(r["ms_batched"] > 0 and r["profile"] is None for r in both["rows"])
+    assert both["rows"][0]["speedup_batched"] == 1.0 and "ms/clip at batch 2" in readme.read_text()
+    assert video.main(budgets + ["--profile"]) == 0  # everything scored: answered from what was kept
     assert [f.stat().st_mtime_ns for f in saved] == stamps
     again = json.loads((tmp_path / "res" / "video_budgets.json").read_text())
     assert [r["accuracy"] for r in again["rows"]] == [r["accuracy"] for r in both["rows"]]
+    for r in again["rows"]:  # each schedule's batch-1 call, by op category
+        assert set(r["profile"]["categories"]) == {"matmul", "data movement", "merge bookkeeping", "other"}
+        assert r["profile"]["categories"]["matmul"]["ms"] > 0 and r["profile"]["op_ms"] > 0
+    assert again["rows"][2]["profile"]["categories"]["merge bookkeeping"]["ms"] > 0  # ST-Merge's top-r and gathers
+    assert "XLA's op time of each batch-1 call by category" in (tmp_path / "res" / "video_budgets.md").read_text()
     with pytest.raises(ValueError, match="is another size"):
         video_budgets.compare({"run": trained, "deeper": deeper}, np.zeros((1, 1)), np.zeros((1, 4)), [0.3], None, 1,
                               1, tmp_path / "none", "test")
