@@ -20,6 +20,13 @@ takes libero_object's seeds 0..49 of a larger set; with `--segments-patch 8` eac
     stmerge-demos --suite libero_spatial --episodes 10 --first-seed 50 --resolution 32 --out data/demos32_val
 
 records each task's seeds 50..59: episodes no dataset of seeds 0..49 holds (a validation set).
+
+    stmerge-demos --dagger agents/base32 --suite libero_spatial --episodes 10 --first-seed 50000 --out data/dagger32
+
+lets the agent drive while the expert labels every state it reaches (DAgger: `stmerge_eval.loops.dagger`), at
+the agent's resolution; `--beta 0.5` hands half the chunks to the expert. `stmerge-vla train --data
+data/demos32 data/dagger32 --init agents/base32 ...` then trains on both. Demonstrations of every kind stay below
+the evaluation's seeds (from 100000).
 """
 
 from __future__ import annotations
@@ -31,11 +38,15 @@ runtime.configure()  # an entry point: XLA's flag and headless OpenGL before jax
 # isort: on
 
 import argparse
+import functools
+import os
 import sys
 
 from stmerge_eval.arguments import nonnegative_int, positive_int
 from stmerge_eval.data import dataset, demos
-from stmerge_eval.presets import apply_smoke
+from stmerge_eval.loops import dagger
+from stmerge_eval.policy.agent import load_agent
+from stmerge_eval.presets import REPLAN_STEPS, apply_smoke
 from stmerge_eval.sim import render, scenes
 from stmerge_eval.sim.env import CONTROL_HZ
 
@@ -50,7 +61,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="episodes per task (default 50; with --rerender: every seed of the source)")
     p.add_argument("--first-seed", type=nonnegative_int, default=0,
                    help="seed of each task's first episode (a validation set: seeds no other set has)")
-    p.add_argument("--resolution", type=int, default=128, help="camera resolution in px")
+    p.add_argument("--resolution", type=int, default=None,
+                   help="camera resolution in px (default 128; with --dagger the agent's, and only that)")
     p.add_argument("--batch", type=positive_int, default=16, help="episodes simulated at once")
     p.add_argument("--noise", type=float, default=0.1, help="std of the expert's action noise")
     p.add_argument("--out", default="data/demos", help="dataset folder (created, or extended)")
@@ -59,13 +71,38 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--segments-patch", type=positive_int, metavar="P",
                    help="with --rerender: also keep what each P x P patch shows (the simulator's segmentation), "
                         "for training with --key-objective (P: the agent's patch size)")
+    p.add_argument("--dagger", metavar="AGENT",
+                   help="agent directory: it drives, the expert labels every state it reaches (DAgger)")
+    p.add_argument("--beta", type=float, default=0.0,
+                   help="with --dagger: the share of chunks the expert drives instead, drawn per episode and call "
+                        "(default 0: the agent alone)")
+    p.add_argument("--replan", type=positive_int, default=REPLAN_STEPS,
+                   help="with --dagger: actions of each predicted chunk executed before the agent is asked again "
+                        "(default %(default)s, as the closed loop)")
     args = p.parse_args(argv)
+    if args.dagger and (args.rerender or args.segments_patch):
+        p.error("--dagger records new episodes: not with --rerender or --segments-patch")
+    if not 0 <= args.beta <= 1:
+        p.error(f"--beta must be in [0, 1], got {args.beta}")
     if args.segments_patch and not args.rerender:
         p.error("--segments-patch draws the segmentation from recorded positions: it needs --rerender")
-    if args.segments_patch and args.resolution % args.segments_patch:
-        p.error(f"--segments-patch {args.segments_patch} must divide --resolution {args.resolution}")
     if args.smoke:
         apply_smoke(args, "demos")
+        args.resolution = None if args.dagger else args.resolution  # an agent's episodes: at its resolution
+    if args.dagger:
+        try:
+            args.agent = load_agent(args.dagger)
+        except (OSError, ValueError) as e:
+            p.error(f"--dagger: {e}")
+        if args.resolution not in (None, args.agent.resolution):
+            p.error(f"--resolution {args.resolution}: the agent {args.dagger} sees {args.agent.resolution} px, and "
+                    "its episodes are recorded at that")
+        if not 1 <= args.replan <= args.agent.horizon:
+            p.error(f"--replan must be in [1, {args.agent.horizon}] (the agent's horizon), got {args.replan}")
+        args.resolution = args.agent.resolution
+    args.resolution = args.resolution or 128
+    if args.segments_patch and args.resolution % args.segments_patch:
+        p.error(f"--segments-patch {args.segments_patch} must divide --resolution {args.resolution}")
     if args.rerender and args.first_seed and args.episodes is None:
         p.error(f"--first-seed {args.first_seed} with --rerender picks seeds only with --episodes")
     # what --rerender draws: everything, unless a suite, tasks or seeds are given
@@ -97,8 +134,15 @@ def main(argv=None) -> int:
             raise SystemExit(f"stmerge-demos: {e}") from None
         print(f"dataset: {args.out} ({added} episodes added, {len(writer.meta['episodes'])} in all)")
         return 0
-    successes = demos.record(args.task_list, args.episodes, writer, args.batch, args.noise, desc=f"{args.suite} demos",
-                               first_seed=args.first_seed)
+    driven = None if not args.dagger else functools.partial(
+        dagger.policy_demonstrations, args.agent, batch=args.batch, noise=args.noise, beta=args.beta,
+        replan=args.replan)
+    try:
+        successes = demos.record(args.task_list, args.episodes, writer, args.batch, args.noise,
+                                 desc=f"{args.suite} {'dagger' if args.dagger else 'demos'}", first_seed=args.first_seed,
+                                 driven=driven, driver=os.path.normpath(args.dagger) if args.dagger else None)
+    except ValueError as e:
+        raise SystemExit(f"stmerge-demos: {e}") from None
     for name, s in successes.items():
         print(f"{name}: {sum(s)}/{len(s)} successful")
     print(f"dataset: {args.out} ({len(writer.meta['episodes'])} episodes)")

@@ -2,7 +2,7 @@
 
 Layout (format 2):
   <root>/dataset.json        {"format": 2, "resolution", "cameras", "control_hz", "tasks": [{suite, name,
-                             language}], "episodes": [{file, task, seed, length, success, sha256}]}
+                             language}], "episodes": [{file, task, seed, length, success, sha256, [driver]}]}
   <root>/episodes/<task>_<seed>.npz
       agentview, wrist   uint8 [T, R, R, 3]   the cameras before each step (upright, as openpi's
                                               LIBERO client sends them after its 180-degree turn)
@@ -15,6 +15,13 @@ Layout (format 2):
       agentview_things,  int16 [T, R/p, R/p]  only in a dataset whose manifest has "segments_patch": p: the
       wrist_things                            thing each p x p patch shows (`sim.segments.patch_labels`; -1:
                                               the background), for `policy.key_objective`
+
+An episode with a "driver" was driven by that agent while the expert, run beside it on the states the agent
+reached, gave every step's label (DAgger, `data.demos.policy_demonstrations`); its executed actions are the agent's.
+Such an episode is kept for training even when it failed: its labels are still the expert's.
+
+A `Dataset` may read several folders of the same resolution, cameras and rate as one (demonstrations and the
+episodes an agent drove, say).
 
 Every file is written to a temporary name in the same folder and renamed into place, the
 manifest last, so a killed writer never leaves a half-written file under a final name and the
@@ -30,7 +37,7 @@ import json
 import os
 import pathlib
 import zipfile
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 
 import numpy as np
 
@@ -39,6 +46,7 @@ from stmerge_eval.files import atomic_write
 FORMAT = 2
 ARRAYS = ("agentview", "wrist", "state", "actions", "labels", "qpos", "mocap_pos", "mocap_quat", "success")
 THINGS = ("agentview_things", "wrist_things")  # with "segments_patch" in the manifest
+SHARED = ("resolution", "cameras", "control_hz", "segments_patch")  # what folders read as one dataset must share
 
 
 class DatasetError(ValueError):
@@ -69,8 +77,10 @@ class DatasetWriter:
     def has(self, task: str, seed: int) -> bool:
         return any(e["task"] == task and e["seed"] == seed for e in self.meta["episodes"])
 
-    def add(self, suite: str, task: str, language: str, seed: int, episode: dict[str, np.ndarray]) -> None:
-        """Write one episode (arrays named as in the module docstring) and update the manifest."""
+    def add(self, suite: str, task: str, language: str, seed: int, episode: dict[str, np.ndarray],
+            driver: str | None = None) -> None:
+        """Write one episode (arrays named as in the module docstring) and update the manifest; driver: the agent
+        that drove it, where the expert only labelled it (module docstring)."""
         names = ARRAYS + (THINGS if self.meta.get("segments_patch") else ())
         missing = [k for k in names if k not in episode]
         if missing:
@@ -90,7 +100,8 @@ class DatasetWriter:
             self.meta["tasks"].append({"suite": suite, "name": task, "language": language})
         self.meta["episodes"].append({"file": name, "task": task, "seed": int(seed), "length": int(length),
                                       "success": bool(episode["success"]),
-                                      "sha256": hashlib.sha256(payload).hexdigest()})
+                                      "sha256": hashlib.sha256(payload).hexdigest(),
+                                      **({"driver": driver} if driver is not None else {})})
         atomic_write(self.root / "dataset.json", json.dumps(self.meta, indent=1).encode())
 
 
@@ -115,15 +126,43 @@ def _read_manifest(root: pathlib.Path) -> dict:
 class Dataset:
     """A demonstration dataset read back: episodes checked against the manifest, frames batched.
 
-    successful_only: keep only the episodes that reached their goal (what a policy should imitate).
+    root: one dataset folder, or several of the same resolution, cameras and rate read as one (their episodes in
+    the order given). successful_only: keep only the episodes that reached their goal (what a policy should
+    imitate) and those an agent drove, which the expert labelled throughout.
     """
 
-    def __init__(self, root: str | os.PathLike, successful_only: bool = True):
-        self.root = pathlib.Path(root)
-        self.meta = _read_manifest(self.root)
-        self.language = {t["name"]: t["language"] for t in self.meta["tasks"]}
-        self.episodes = [e for e in self.meta["episodes"] if e["success"] or not successful_only]
-        self._cache: dict[str, dict[str, np.ndarray]] = {}
+    def __init__(self, root: str | os.PathLike | Sequence[str | os.PathLike], successful_only: bool = True):
+        self.roots = [pathlib.Path(r) for r in ([root] if isinstance(root, (str, os.PathLike)) else root)]
+        if not self.roots:
+            raise DatasetError("no dataset folder given")
+        self.root = self.roots[0]
+        metas = [_read_manifest(r) for r in self.roots]
+        want = {k: metas[0].get(k) for k in SHARED}
+        for other, meta in zip(self.roots[1:], metas[1:]):
+            if (have := {k: meta.get(k) for k in SHARED}) != want:
+                raise DatasetError(f"{other} holds episodes with {have}, {self.root} with {want}: only folders that "
+                                   "agree on these read as one dataset")
+        self.language, tasks = {}, []
+        for folder, meta in zip(self.roots, metas):
+            for t in meta["tasks"]:
+                if t["name"] not in self.language:
+                    self.language[t["name"]] = t["language"]
+                    tasks.append(t)
+                elif self.language[t["name"]] != t["language"]:
+                    raise DatasetError(f"{folder} gives task {t['name']} the instruction {t['language']!r}, "
+                                       f"another folder {self.language[t['name']]!r}")
+        kept = [(folder, e) for folder, meta in zip(self.roots, metas) for e in meta["episodes"]
+                if e["success"] or "driver" in e or not successful_only]
+        self._folders = [folder for folder, _ in kept]
+        self.episodes = [e for _, e in kept]
+        self.meta = {**metas[0], "tasks": tasks, "episodes": self.episodes}
+        self._cache: dict[tuple[pathlib.Path, str], dict[str, np.ndarray]] = {}
+
+    @property
+    def source(self) -> str | list[str]:
+        """The folder it reads (normalised), or the list of them: what names the data in a run's description."""
+        names = [os.path.normpath(r) for r in self.roots]
+        return names[0] if len(names) == 1 else names
 
     @property
     def resolution(self) -> int:
@@ -139,10 +178,10 @@ class Dataset:
 
     def episode(self, i: int) -> dict[str, np.ndarray]:
         """Episode i's arrays, checked: checksum, names, shapes."""
-        entry = self.episodes[i]
-        if entry["file"] in self._cache:
-            return self._cache[entry["file"]]
-        path = self.root / entry["file"]
+        entry, folder = self.episodes[i], self._folders[i]
+        if (folder, entry["file"]) in self._cache:
+            return self._cache[folder, entry["file"]]
+        path = folder / entry["file"]
         try:
             payload = path.read_bytes()
         except FileNotFoundError:
@@ -164,7 +203,7 @@ class Dataset:
                 raise DatasetError(f"{path}: {k} should have shape {shape}, got "
                                    f"{arrays[k].shape if k in arrays else 'nothing'}")
         arrays["prompt"] = self.language[entry["task"]]
-        self._cache[entry["file"]] = arrays
+        self._cache[folder, entry["file"]] = arrays
         return arrays
 
     def batches(self, batch_size: int, horizon: int, seed: int = 0, start: int = 0) -> Iterator[dict[str, np.ndarray]]:

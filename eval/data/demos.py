@@ -12,6 +12,7 @@ import numpy as np
 from tqdm import tqdm
 
 from stmerge_eval.data import dataset
+from stmerge_eval.presets import SPLITS
 from stmerge_eval.sim import experts, render, scenes, segments
 from stmerge_eval.sim.env import Env, release_compiled
 
@@ -59,7 +60,7 @@ def rerender(source: dataset.Dataset, writer: dataset.DatasetWriter, task_names:
                     side = bodies.shape[1] // patch
                     labels = segments.patch_labels(bodies, patch, robot)
                     episode[f"{camera}_things"] = labels.reshape(len(bodies), side, side).astype(np.int16)
-            writer.add(task["suite"], task["name"], task["language"], entry["seed"], episode)
+            writer.add(task["suite"], task["name"], task["language"], entry["seed"], episode, entry.get("driver"))
     finally:
         for r in renderers.values():
             r.close()
@@ -67,15 +68,24 @@ def rerender(source: dataset.Dataset, writer: dataset.DatasetWriter, task_names:
 
 
 def record(tasks, episodes: int, writer: dataset.DatasetWriter, batch: int, noise: float,
-           desc: str = "demos", first_seed: int = 0) -> dict[str, list[bool]]:
-    """Add seeds first_seed..first_seed+episodes-1 of each task that `writer` lacks; returns each task's successes."""
+           desc: str = "demos", first_seed: int = 0, driven=None, driver: str | None = None) -> dict[str, list[bool]]:
+    """Add seeds first_seed..first_seed+episodes-1 of each task that `writer` lacks; returns each task's successes.
+
+    driven(task, seeds): where the episodes come from instead of the expert alone (e.g. an agent driving while the
+    expert labels, `loops.dagger.policy_demonstrations`), yielding (seed, episode) as `demonstrations` does;
+    driver: the agent named in their manifest entries."""
+    if first_seed + episodes > SPLITS["validation"]:
+        raise ValueError(f"seeds {first_seed}..{first_seed + episodes - 1} reach the evaluation's seeds (from "
+                         f"{SPLITS['validation']}): demonstrations must stay below them")
     seeds = range(first_seed, first_seed + episodes)
     wanted = [(t, [s for s in seeds if not writer.has(t.name, s)]) for t in tasks]
     successes: dict[str, list[bool]] = {}
     with tqdm(total=sum(len(s) for _, s in wanted), desc=desc, unit="ep") as bar:
         for task, seeds in wanted:
-            for seed, episode in demonstrations(task, seeds, batch, writer.meta["resolution"], noise):
-                writer.add(task.suite, task.name, task.language, seed, episode)
+            made = driven(task, seeds) if driven else demonstrations(task, seeds, batch, writer.meta["resolution"],
+                                                                     noise)
+            for seed, episode in made:
+                writer.add(task.suite, task.name, task.language, seed, episode, driver)
                 successes.setdefault(task.name, []).append(bool(episode["success"]))
                 bar.set_postfix(task=task.name[:30], success=f"{np.mean(successes[task.name]):.2f}")
                 bar.update()

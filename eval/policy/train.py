@@ -223,7 +223,7 @@ def describe(agent: Agent, config: TrainConfig, data: Dataset, init: str | None,
              schedules: Sequence[MergeSchedule] = (), key_objective: float = 0.0) -> dict:
     """What identifies a run: a rerun in the same directory must describe itself the same way."""
     out = {"train": dataclasses.asdict(config), "model": agent.policy.config.to_dict(), "agent": agent.meta(),
-           "data": {"root": os.path.normpath(data.root), "episodes": len(data),
+           "data": {"root": data.source, "episodes": len(data),
                     "resolution": data.resolution}, "init": init}
     if schedules:
         out["random_schedules"] = [s.to_dict() for s in schedules]

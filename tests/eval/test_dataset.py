@@ -67,6 +67,32 @@ def test_resume_adds_only_new_episodes(tmp_path):
     assert len(json.loads((tmp_path / "dataset.json").read_text())["episodes"]) == 1
 
 
+def test_folders_read_as_one_and_driven_episodes_kept_when_they_fail(tmp_path):
+    _write(tmp_path / "demos")  # seed 2 failed: left out
+    driven = dataset.DatasetWriter(tmp_path / "driven", 8, ("agentview", "wrist"), 20)
+    driven.add("libero_spatial", "task_a", "do it", 50, _episode(6, 2), driver="agents/x")  # failed, kept
+    driven.add("libero_spatial", "task_b", "do that", 51, _episode(2, 5), driver="agents/x")
+    ds = dataset.Dataset([tmp_path / "demos", tmp_path / "driven"])
+    assert [(e["task"], e["seed"]) for e in ds.episodes] == [("task_a", 0), ("task_a", 1), ("task_a", 50),
+                                                            ("task_b", 51)]
+    assert ds.episodes[2]["driver"] == "agents/x" and not ds.episodes[2]["success"]
+    np.testing.assert_array_equal(ds.episode(2)["labels"], _episode(6, 2)["labels"])  # read from its own folder
+    assert ds.language == {"task_a": "do it", "task_b": "do that"} and ds.episode(3)["prompt"] == "do that"
+    assert ds.source == [str(tmp_path / "demos"), str(tmp_path / "driven")]
+    assert dataset.Dataset(tmp_path / "demos").source == str(tmp_path / "demos")
+    assert {b for batch in [next(ds.batches(64, 2, seed=1))] for b in batch["prompt"]} == {"do it", "do that"}
+    dataset.DatasetWriter(tmp_path / "other", 16, ("agentview", "wrist"), 20).add(
+        "libero_spatial", "task_a", "do it", 0, _episode(3, 0, res=16))
+    with pytest.raises(dataset.DatasetError, match="only folders that agree on these read as one dataset"):
+        dataset.Dataset([tmp_path / "demos", tmp_path / "other"])
+    dataset.DatasetWriter(tmp_path / "renamed", 8, ("agentview", "wrist"), 20).add(
+        "libero_spatial", "task_a", "do something else", 0, _episode(3, 0))
+    with pytest.raises(dataset.DatasetError, match="gives task task_a the instruction 'do something else'"):
+        dataset.Dataset([tmp_path / "demos", tmp_path / "renamed"])
+    with pytest.raises(dataset.DatasetError, match="no dataset folder given"):
+        dataset.Dataset([])
+
+
 def test_corrupt_and_truncated_files(tmp_path):
     _write(tmp_path)
     path = tmp_path / "episodes" / "task_a_0.npz"
