@@ -23,7 +23,7 @@ def modules() -> dict[str, pathlib.Path]:
     return out
 
 
-@pytest.mark.filterwarnings("ignore:Support for `\[tool.setuptools\]`")
+@pytest.mark.filterwarnings(r"ignore:Support for `\[tool.setuptools\]`")
 def test_every_package_is_installed_under_a_namespaced_name():
     from setuptools.config.pyprojecttoml import read_configuration
 

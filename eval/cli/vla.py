@@ -53,7 +53,7 @@ from stmerge_eval.presets import (
 from stmerge_eval.report import plots
 from stmerge_eval.report.files import replace_block
 from stmerge_eval.report.results import ClosedLoopResults, combine
-from stmerge_eval.report.tables import client_table, curve_table, describe_schedule, tables, task_table
+from stmerge_eval.report.tables import client_table, curve_table, describe_schedule, recipe_table, tables, task_table
 from stmerge_eval.report.timing import machine_info
 from stmerge_eval.sim import scenes
 from stmerge_jax.flops import constant_r_schedule
@@ -203,17 +203,55 @@ def evaluate_command(args: argparse.Namespace) -> int:
                                     resume=progress)
     except ValueError as e:
         raise SystemExit(f"evaluate: {e}")
-    first = agents[0]
+    result = results_record(rows, tasks, args, agents[0], args.agents, args.merge_trained, time.perf_counter() - start)
+    write_outputs(result, pathlib.Path(args.out), args.stem, args.readme, args.plot)
+    progress.unlink()
+    return 0
+
+
+def results_record(rows, tasks, args: argparse.Namespace, agent: agent_lib.Agent, agents, merge_trained,
+                   seconds: float) -> ClosedLoopResults:
+    """An evaluation's rows with the settings they were measured under (`evaluate`'s and `compare`'s arguments;
+    `agent`: the first of `agents`, the directories evaluated)."""
     suites = list(dict.fromkeys(t.suite for t in tasks))
-    result = ClosedLoopResults(
+    return ClosedLoopResults(
         rows=tuple(rows), suites=tuple(suites), tasks=tuple(t.name for t in tasks),
         task_counts={s: sum(t.suite == s for t in tasks) for s in suites}, episodes=args.episodes,
         split=args.split, first_seed=SPLITS[args.split], max_steps=args.max_steps, replan=args.replan,
-        horizon=first.horizon, repeats=args.repeats, num_steps=first.num_steps, demo_seeds=args.demo_seeds,
-        agents=tuple(str(a) for a in args.agents), merge_trained=tuple(str(a) for a in args.merge_trained),
-        seconds=time.perf_counter() - start, machine=machine_info())
-    write_outputs(result, pathlib.Path(args.out), args.stem, args.readme, args.plot)
+        horizon=agent.horizon, repeats=args.repeats, num_steps=agent.num_steps, demo_seeds=args.demo_seeds,
+        agents=tuple(str(a) for a in agents), merge_trained=tuple(str(a) for a in merge_trained),
+        seconds=seconds, machine=machine_info())
+
+
+# -- recipes side by side ----------------------------------------------------------------------------------------
+def compare_command(args: argparse.Namespace) -> int:
+    """Agents (training recipes) unmerged on the same episodes, each paired with the first one."""
+    names = args.names or [os.path.normpath(a) for a in args.agents]
+    if len(names) != len(args.agents) or len(set(names)) != len(names):
+        raise SystemExit(f"--names: one distinct name per agent ({len(args.agents)}), got {names}")
+    try:
+        agents = [agent_lib.load_agent(a) for a in args.agents]
+    except (OSError, ValueError) as e:
+        raise SystemExit(f"--agents: {e}")
+    tasks = [t for t in scenes.covered_tasks() if t.suite in args.suites][:args.tasks]
+    start = time.perf_counter()
+    progress = pathlib.Path(args.out) / f"{args.stem}.progress.json"
+    todo = [closed_loop.Entry(name, agent.with_config(schedule=MergeSchedule()), os.path.normpath(path))
+            for name, agent, path in zip(names, agents, args.agents)]
+    try:
+        rows = closed_loop.evaluate(todo, tasks, args.episodes, args.replan, args.repeats, batch=args.batch,
+                                    max_steps=args.max_steps, split=args.split, resume=progress)
+    except ValueError as e:
+        raise SystemExit(f"compare: {e}")
+    result = results_record(rows, tasks, args, agents[0], args.agents, [], time.perf_counter() - start)
+    out = pathlib.Path(args.out)
+    result.write(out / f"{args.stem}.json")
+    table = recipe_table(result)
+    atomic_write(out / f"{args.stem}.md", (table + "\n" + task_table(result)).encode())
+    if args.readme:
+        replace_block(args.readme, args.stem, table)
     progress.unlink()
+    print(table)
     return 0
 
 
@@ -450,6 +488,24 @@ def parser() -> argparse.ArgumentParser:
     devices.add_arguments(e, hosts=False)
     e.add_argument("--smoke", action="store_true", help="one task, two episodes, three timed calls (CI)")
     e.set_defaults(run=evaluate_command)
+
+    cm = sub.add_parser("compare", help="training recipes side by side: agents unmerged on the same episodes, paired")
+    cm.add_argument("--agents", required=True, nargs="+", help="agent directories; the first is the reference")
+    cm.add_argument("--names", nargs="+", help="a name for each agent in the table (default: its directory)")
+    task_arguments(cm, episodes=5, what="episodes per task")
+    cm.add_argument("--split", choices=sorted(SPLITS), default="validation",
+                    help="seed range: validation (choose recipes on it) or test (report once); default validation")
+    cm.add_argument("--batch", type=positive_int, help="episodes simulated at once (default: all of a task's)")
+    cm.add_argument("--max-steps", type=positive_int, help="end episodes after this many steps")
+    cm.add_argument("--replan", type=positive_int, default=REPLAN_STEPS, help="actions executed per call")
+    cm.add_argument("--repeats", type=positive_int, default=5, help="timed batch-1 calls per agent")
+    cm.add_argument("--demo-seeds", type=positive_int, default=50,
+                    help="episodes per task in the training data (for the results file)")
+    cm.add_argument("--out", default="results", help="folder for the results JSON and markdown (and, while it runs, "
+                    "<stem>.progress.json: a killed comparison started again resumes from it)")
+    cm.add_argument("--stem", default="compare", help="results file names")
+    cm.add_argument("--readme", type=pathlib.Path, help="markdown page whose <stem> block to refresh")
+    cm.set_defaults(run=compare_command)
 
     c = sub.add_parser("client", help="episodes through the websocket server with openpi's real client")
     c.add_argument("--agent", required=True, help="agent directory")

@@ -108,6 +108,25 @@ def curve_table(result: dict) -> str:
                                f"{result['split']} seeds from {result['first_seed']}; average: over all episodes.\n")
 
 
+def recipe_table(result: ClosedLoopResults) -> str:
+    """Training recipes side by side (`stmerge-vla compare`): each agent's success per suite and over all of them
+    (95% CI), and its paired difference to the first agent on the same episodes."""
+    rows, suites = result.rows, result.suites
+    first = rows[0]
+    lines = ["| agent | weights | px | " + " | ".join(suites) + f" | average (95% CI) | vs {first.name}, paired "
+             "(95% CI) |", "|---|---|---|" + "---|" * len(suites) + "---|---|"]
+    for r in rows:
+        cells = [f"{r.suites[s].rate:.1%}" if s in r.suites else "-" for s in suites]
+        lines.append(f"| {r.name} | `{r.trained}` | {r.resolution} | " + " | ".join(cells) + f" | {_pct(r.success)} | "
+                     + ("-" if r is first else _points(paired(r, first))) + " |")
+    return "\n".join(lines) + (f"\n\nUnmerged, {result.episodes} episodes per task ({len(result.tasks)} tasks: "
+                               f"{', '.join(f'{n} {s}' for s, n in result.task_counts.items())}), {result.split} "
+                               f"seeds from {result.first_seed}, the same seeds and policy noise for every agent; "
+                               f"{result.replan} of {result.horizon} predicted actions executed per call; paired: the "
+                               "mean of the episodes' success differences. "
+                               f"Took {result.seconds / 60:.0f} min on {describe_machine(result.machine)}.\n")
+
+
 def tuner_table(rows: list[TunerRow]) -> str:
     """The tuner's closed-loop comparison (notebook 3's results file): each schedule's merges, cost, calibration
     scores, success and latency, the speed-up over its "baseline" row."""

@@ -252,7 +252,7 @@ def test_snapshots_make_a_learning_curve(data, tmp_path):
         vla.main([*args, "--every", "12", "--measured-only"])
     with pytest.raises(SystemExit, match="has no snapshots"):
         vla.main(["curve", "--run", str(tmp_path / "res")])
-    with pytest.raises(SystemExit, match="stmerge-vla train: snapshot_every \(4\) must be a multiple of checkpoint_every"):
+    with pytest.raises(SystemExit, match=r"stmerge-vla train: snapshot_every \(4\) must be a multiple of checkpoint_every"):
         vla.main(["train", "--smoke", "--data", str(data.root), "--out", str(tmp_path / "x"), "--snapshot-every", "4"])
 
 
@@ -323,6 +323,28 @@ def test_commands_train_evaluate_and_tables(data, tmp_path, capsys):
     (tmp_path / "broken.json").write_text("{")
     with pytest.raises(SystemExit, match="broken.json is not JSON"):
         vla.main(["tables", "--results", str(tmp_path / "broken.json")])
+
+
+def test_compare_pairs_recipes_on_the_same_episodes(data, tmp_path, capsys):
+    """`compare`: agents unmerged on the same episodes, each paired with the first (itself again: exactly 0)."""
+    paths = []
+    for seed in (0, 1):
+        agent = train.new_agent(presets.MODELS["smoke"], data, presets.PROMPT_TOKENS["smoke"], seed=seed)
+        paths.append(str(tmp_path / f"agent{seed}"))
+        agent.save(paths[-1])
+    args = ["compare", "--suites", TASK.suite, "--tasks", "1", "--episodes", "2", "--max-steps", "10", "--repeats", "1",
+            "--out", str(tmp_path / "res"), "--stem", "recipes"]
+    with pytest.raises(SystemExit, match="one distinct name per agent"):
+        vla.main(args + ["--agents", *paths, "--names", "a"])
+    assert vla.main(args + ["--agents", paths[0], *paths, "--names", "first", "again", "other"]) == 0
+    record = results.ClosedLoopResults.read(tmp_path / "res" / "recipes.json")
+    assert [(r.name, r.trained) for r in record.rows] == [("first", paths[0]), ("again", paths[0]),
+                                                         ("other", paths[1])]
+    assert record.agents == (paths[0], *paths) and all(r.tasks[TASK.name].episodes == 2 for r in record.rows)
+    md = (tmp_path / "res" / "recipes.md").read_text()
+    assert tables.recipe_table(record) in md and "vs first, paired (95% CI)" in md
+    assert "| again | " in md and "+0.0 (+0.0 to +0.0) |" in md.split("| again | ")[1].split("\n")[0]
+    assert not (tmp_path / "res" / "recipes.progress.json").exists()
 
 
 def test_tuner_table_gives_each_schedule_its_speed_up_over_the_baseline():
