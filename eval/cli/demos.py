@@ -23,9 +23,10 @@ records each task's seeds 50..59: episodes no dataset of seeds 0..49 holds (a va
 
     stmerge-demos --dagger agents/base32 --suite libero_spatial --episodes 10 --first-seed 50000 --out data/dagger32
 
-lets the agent drive while the expert labels every state it reaches (DAgger: `stmerge_eval.loops.dagger`), at
-the agent's resolution; `--beta 0.5` hands half the chunks to the expert. `stmerge-vla train --data
-data/demos32 data/dagger32 --init agents/base32 ...` then trains on both. Demonstrations of every kind stay below
+lets the agent drive each episode up to a step drawn in the first half of the step limit (`--takeover 0.5`),
+then the expert take over from where the agent went and finish it, recorded from the takeover on, at the agent's
+resolution (`stmerge_eval.loops.dagger`). `stmerge-vla train --data data/demos32 data/dagger32 --init
+agents/base32 ...` then trains on both. Demonstrations of every kind stay below
 the evaluation's seeds (from 100000).
 """
 
@@ -72,18 +73,18 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="with --rerender: also keep what each P x P patch shows (the simulator's segmentation), "
                         "for training with --key-objective (P: the agent's patch size)")
     p.add_argument("--dagger", metavar="AGENT",
-                   help="agent directory: it drives, the expert labels every state it reaches (DAgger)")
-    p.add_argument("--beta", type=float, default=0.0,
-                   help="with --dagger: the share of chunks the expert drives instead, drawn per episode and call "
-                        "(default 0: the agent alone)")
+                   help="agent directory: it drives each episode's first steps, then the expert takes over")
+    p.add_argument("--takeover", type=float, default=0.5,
+                   help="with --dagger: the latest takeover step as a share of the step limit, each episode's drawn "
+                        "uniformly up to it (default %(default)s)")
     p.add_argument("--replan", type=positive_int, default=REPLAN_STEPS,
                    help="with --dagger: actions of each predicted chunk executed before the agent is asked again "
                         "(default %(default)s, as the closed loop)")
     args = p.parse_args(argv)
     if args.dagger and (args.rerender or args.segments_patch):
         p.error("--dagger records new episodes: not with --rerender or --segments-patch")
-    if not 0 <= args.beta <= 1:
-        p.error(f"--beta must be in [0, 1], got {args.beta}")
+    if not 0 <= args.takeover < 1:
+        p.error(f"--takeover must be in [0, 1), got {args.takeover}")
     if args.segments_patch and not args.rerender:
         p.error("--segments-patch draws the segmentation from recorded positions: it needs --rerender")
     if args.smoke:
@@ -135,12 +136,12 @@ def main(argv=None) -> int:
         print(f"dataset: {args.out} ({added} episodes added, {len(writer.meta['episodes'])} in all)")
         return 0
     driven = None if not args.dagger else functools.partial(
-        dagger.policy_demonstrations, args.agent, batch=args.batch, noise=args.noise, beta=args.beta,
-        replan=args.replan)
+        dagger.policy_demonstrations, args.agent, batch=args.batch, noise=args.noise, takeover=args.takeover,
+        replan=args.replan, driver=os.path.normpath(args.dagger))
     try:
         successes = demos.record(args.task_list, args.episodes, writer, args.batch, args.noise,
                                  desc=f"{args.suite} {'dagger' if args.dagger else 'demos'}", first_seed=args.first_seed,
-                                 driven=driven, driver=os.path.normpath(args.dagger) if args.dagger else None)
+                                 driven=driven)
     except ValueError as e:
         raise SystemExit(f"stmerge-demos: {e}") from None
     for name, s in successes.items():

@@ -404,6 +404,21 @@ def client_command(args: argparse.Namespace) -> int:
     return 0
 
 
+def episode_arguments(p: argparse.ArgumentParser, repeats: int) -> None:
+    """How `evaluate` and `compare` run their episodes: the seed range, the batch, the step limit, the replanning,
+    the timed calls."""
+    p.add_argument("--split", choices=sorted(SPLITS), default="validation",
+                   help="seed range: validation (choose recipes and schedules on it) or test (measure a reported "
+                        "table once, with what validation chose); default validation")
+    p.add_argument("--batch", type=positive_int, help="episodes simulated at once (default: all of a task's)")
+    p.add_argument("--max-steps", type=positive_int,
+                   help="end episodes after this many steps (default: the suite's limit, 220 / 280 / 300 / 520)")
+    p.add_argument("--replan", type=positive_int, default=REPLAN_STEPS, help="actions executed per call")
+    p.add_argument("--repeats", type=positive_int, default=repeats, help="timed batch-1 calls per policy")
+    p.add_argument("--demo-seeds", type=positive_int, default=50,
+                   help="episodes per task in the training data (for the table's note)")
+
+
 def task_arguments(p: argparse.ArgumentParser, episodes: int, what: str) -> None:
     """--suites, --tasks and --episodes: which covered tasks, and how many episodes of each."""
     p.add_argument("--suites", nargs="+", choices=scenes.COVERED_SUITES, default=["libero_spatial", "libero_object"])
@@ -470,16 +485,7 @@ def parser() -> argparse.ArgumentParser:
                    help="add each method again with proportional attention in the language model (Pi05Config.size_bias)")
     e.add_argument("--merge-trained", nargs="*", default=[], help="agents fine-tuned with merging (own schedule)")
     task_arguments(e, episodes=20, what="episodes per task")
-    e.add_argument("--split", choices=sorted(SPLITS), default="validation",
-                   help="seed range: validation (choose recipes and schedules on it) or test (measure a reported "
-                        "table once, with what validation chose); default validation")
-    e.add_argument("--batch", type=positive_int, help="episodes simulated at once (default: all of a task's)")
-    e.add_argument("--max-steps", type=positive_int,
-                   help="end episodes after this many steps (default: the suite's limit, 220 / 280 / 300 / 520)")
-    e.add_argument("--replan", type=positive_int, default=REPLAN_STEPS, help="actions executed per call")
-    e.add_argument("--repeats", type=positive_int, default=20, help="timed batch-1 calls per policy")
-    e.add_argument("--demo-seeds", type=positive_int, default=50,
-                   help="episodes per task in the training data (for the table's note)")
+    episode_arguments(e, repeats=20)
     e.add_argument("--out", default="results", help="folder for the results JSON, markdown and plot (and, while it "
                    "runs, <stem>.progress.json: a killed evaluation started again resumes from it)")
     e.add_argument("--stem", default="vla", help="results file names")
@@ -493,14 +499,7 @@ def parser() -> argparse.ArgumentParser:
     cm.add_argument("--agents", required=True, nargs="+", help="agent directories; the first is the reference")
     cm.add_argument("--names", nargs="+", help="a name for each agent in the table (default: its directory)")
     task_arguments(cm, episodes=5, what="episodes per task")
-    cm.add_argument("--split", choices=sorted(SPLITS), default="validation",
-                    help="seed range: validation (choose recipes on it) or test (report once); default validation")
-    cm.add_argument("--batch", type=positive_int, help="episodes simulated at once (default: all of a task's)")
-    cm.add_argument("--max-steps", type=positive_int, help="end episodes after this many steps")
-    cm.add_argument("--replan", type=positive_int, default=REPLAN_STEPS, help="actions executed per call")
-    cm.add_argument("--repeats", type=positive_int, default=5, help="timed batch-1 calls per agent")
-    cm.add_argument("--demo-seeds", type=positive_int, default=50,
-                    help="episodes per task in the training data (for the results file)")
+    episode_arguments(cm, repeats=5)
     cm.add_argument("--out", default="results", help="folder for the results JSON and markdown (and, while it runs, "
                     "<stem>.progress.json: a killed comparison started again resumes from it)")
     cm.add_argument("--stem", default="compare", help="results file names")

@@ -2,7 +2,7 @@
 
 Layout (format 2):
   <root>/dataset.json        {"format": 2, "resolution", "cameras", "control_hz", "tasks": [{suite, name,
-                             language}], "episodes": [{file, task, seed, length, success, sha256, [driver]}]}
+                             language}], "episodes": [{file, task, seed, length, success, sha256, ...}]}
   <root>/episodes/<task>_<seed>.npz
       agentview, wrist   uint8 [T, R, R, 3]   the cameras before each step (upright, as openpi's
                                               LIBERO client sends them after its 180-degree turn)
@@ -16,9 +16,8 @@ Layout (format 2):
       wrist_things                            thing each p x p patch shows (`sim.segments.patch_labels`; -1:
                                               the background), for `policy.key_objective`
 
-An episode with a "driver" was driven by that agent while the expert, run beside it on the states the agent
-reached, gave every step's label (DAgger, `data.demos.policy_demonstrations`); its executed actions are the agent's.
-Such an episode is kept for training even when it failed: its labels are still the expert's.
+An entry may say more about where its episode came from: "driver" and "takeover" for one the expert took over
+from an agent at that step (`loops.dagger`; the episode is recorded from there on).
 
 A `Dataset` may read several folders of the same resolution, cameras and rate as one (demonstrations and the
 episodes an agent drove, say).
@@ -46,6 +45,7 @@ from stmerge_eval.files import atomic_write
 FORMAT = 2
 ARRAYS = ("agentview", "wrist", "state", "actions", "labels", "qpos", "mocap_pos", "mocap_quat", "success")
 THINGS = ("agentview_things", "wrist_things")  # with "segments_patch" in the manifest
+ENTRY = {"file", "task", "seed", "length", "success", "sha256"}  # a manifest entry's own fields
 SHARED = ("resolution", "cameras", "control_hz", "segments_patch")  # what folders read as one dataset must share
 
 
@@ -78,9 +78,9 @@ class DatasetWriter:
         return any(e["task"] == task and e["seed"] == seed for e in self.meta["episodes"])
 
     def add(self, suite: str, task: str, language: str, seed: int, episode: dict[str, np.ndarray],
-            driver: str | None = None) -> None:
-        """Write one episode (arrays named as in the module docstring) and update the manifest; driver: the agent
-        that drove it, where the expert only labelled it (module docstring)."""
+            provenance: dict | None = None) -> None:
+        """Write one episode (arrays named as in the module docstring) and update the manifest; provenance: more
+        fields of its manifest entry, where it came from (module docstring)."""
         names = ARRAYS + (THINGS if self.meta.get("segments_patch") else ())
         missing = [k for k in names if k not in episode]
         if missing:
@@ -91,6 +91,9 @@ class DatasetWriter:
                 raise ValueError(f"episode array {k} has {len(episode[k])} steps, actions have {length}")
         if self.has(task, seed):
             raise DatasetError(f"{self.root} already has episode {task} seed {seed}")
+        clash = set(provenance or {}) & ENTRY
+        if clash:
+            raise ValueError(f"provenance may not set the manifest's own fields {sorted(clash)}")
         buffer = io.BytesIO()
         np.savez_compressed(buffer, **{k: np.asarray(episode[k]) for k in names})
         payload = buffer.getvalue()
@@ -100,8 +103,7 @@ class DatasetWriter:
             self.meta["tasks"].append({"suite": suite, "name": task, "language": language})
         self.meta["episodes"].append({"file": name, "task": task, "seed": int(seed), "length": int(length),
                                       "success": bool(episode["success"]),
-                                      "sha256": hashlib.sha256(payload).hexdigest(),
-                                      **({"driver": driver} if driver is not None else {})})
+                                      "sha256": hashlib.sha256(payload).hexdigest(), **(provenance or {})})
         atomic_write(self.root / "dataset.json", json.dumps(self.meta, indent=1).encode())
 
 
@@ -128,7 +130,7 @@ class Dataset:
 
     root: one dataset folder, or several of the same resolution, cameras and rate read as one (their episodes in
     the order given). successful_only: keep only the episodes that reached their goal (what a policy should
-    imitate) and those an agent drove, which the expert labelled throughout.
+    imitate).
     """
 
     def __init__(self, root: str | os.PathLike | Sequence[str | os.PathLike], successful_only: bool = True):
@@ -152,7 +154,7 @@ class Dataset:
                     raise DatasetError(f"{folder} gives task {t['name']} the instruction {t['language']!r}, "
                                        f"another folder {self.language[t['name']]!r}")
         kept = [(folder, e) for folder, meta in zip(self.roots, metas) for e in meta["episodes"]
-                if e["success"] or "driver" in e or not successful_only]
+                if e["success"] or not successful_only]
         self._folders = [folder for folder, _ in kept]
         self.episodes = [e for _, e in kept]
         self.meta = {**metas[0], "tasks": tasks, "episodes": self.episodes}

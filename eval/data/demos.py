@@ -60,7 +60,8 @@ def rerender(source: dataset.Dataset, writer: dataset.DatasetWriter, task_names:
                     side = bodies.shape[1] // patch
                     labels = segments.patch_labels(bodies, patch, robot)
                     episode[f"{camera}_things"] = labels.reshape(len(bodies), side, side).astype(np.int16)
-            writer.add(task["suite"], task["name"], task["language"], entry["seed"], episode, entry.get("driver"))
+            writer.add(task["suite"], task["name"], task["language"], entry["seed"], episode,
+                       {k: v for k, v in entry.items() if k not in dataset.ENTRY})
     finally:
         for r in renderers.values():
             r.close()
@@ -68,12 +69,12 @@ def rerender(source: dataset.Dataset, writer: dataset.DatasetWriter, task_names:
 
 
 def record(tasks, episodes: int, writer: dataset.DatasetWriter, batch: int, noise: float,
-           desc: str = "demos", first_seed: int = 0, driven=None, driver: str | None = None) -> dict[str, list[bool]]:
+           desc: str = "demos", first_seed: int = 0, driven=None) -> dict[str, list[bool]]:
     """Add seeds first_seed..first_seed+episodes-1 of each task that `writer` lacks; returns each task's successes.
 
-    driven(task, seeds): where the episodes come from instead of the expert alone (e.g. an agent driving while the
-    expert labels, `loops.dagger.policy_demonstrations`), yielding (seed, episode) as `demonstrations` does;
-    driver: the agent named in their manifest entries."""
+    driven(task, seeds): where the episodes come from instead of the expert alone (e.g. the expert taking over from
+    an agent, `loops.dagger.policy_demonstrations`), yielding (seed, episode as `demonstrations` gives it, more
+    fields of its manifest entry); a seed it yields nothing for is not recorded."""
     if first_seed + episodes > SPLITS["validation"]:
         raise ValueError(f"seeds {first_seed}..{first_seed + episodes - 1} reach the evaluation's seeds (from "
                          f"{SPLITS['validation']}): demonstrations must stay below them")
@@ -82,10 +83,11 @@ def record(tasks, episodes: int, writer: dataset.DatasetWriter, batch: int, nois
     successes: dict[str, list[bool]] = {}
     with tqdm(total=sum(len(s) for _, s in wanted), desc=desc, unit="ep") as bar:
         for task, seeds in wanted:
-            made = driven(task, seeds) if driven else demonstrations(task, seeds, batch, writer.meta["resolution"],
-                                                                     noise)
-            for seed, episode in made:
-                writer.add(task.suite, task.name, task.language, seed, episode, driver)
+            made = driven(task, seeds) if driven else (
+                (seed, episode, None) for seed, episode in demonstrations(task, seeds, batch, writer.meta["resolution"],
+                                                                          noise))
+            for seed, episode, provenance in made:
+                writer.add(task.suite, task.name, task.language, seed, episode, provenance)
                 successes.setdefault(task.name, []).append(bool(episode["success"]))
                 bar.set_postfix(task=task.name[:30], success=f"{np.mean(successes[task.name]):.2f}")
                 bar.update()

@@ -67,16 +67,20 @@ def test_resume_adds_only_new_episodes(tmp_path):
     assert len(json.loads((tmp_path / "dataset.json").read_text())["episodes"]) == 1
 
 
-def test_folders_read_as_one_and_driven_episodes_kept_when_they_fail(tmp_path):
+def test_folders_read_as_one_and_entries_keep_their_provenance(tmp_path):
     _write(tmp_path / "demos")  # seed 2 failed: left out
     driven = dataset.DatasetWriter(tmp_path / "driven", 8, ("agentview", "wrist"), 20)
-    driven.add("libero_spatial", "task_a", "do it", 50, _episode(6, 2), driver="agents/x")  # failed, kept
-    driven.add("libero_spatial", "task_b", "do that", 51, _episode(2, 5), driver="agents/x")
+    taken = {"driver": "agents/x", "takeover": 12}
+    driven.add("libero_spatial", "task_a", "do it", 50, _episode(6, 3), taken)
+    driven.add("libero_spatial", "task_a", "do it", 52, _episode(6, 2), taken)  # failed: left out too
+    driven.add("libero_spatial", "task_b", "do that", 51, _episode(2, 5), taken)
+    with pytest.raises(ValueError, match=r"may not set the manifest's own fields \['seed'\]"):
+        driven.add("libero_spatial", "task_b", "do that", 53, _episode(2, 5), {"seed": 1})
     ds = dataset.Dataset([tmp_path / "demos", tmp_path / "driven"])
     assert [(e["task"], e["seed"]) for e in ds.episodes] == [("task_a", 0), ("task_a", 1), ("task_a", 50),
                                                             ("task_b", 51)]
-    assert ds.episodes[2]["driver"] == "agents/x" and not ds.episodes[2]["success"]
-    np.testing.assert_array_equal(ds.episode(2)["labels"], _episode(6, 2)["labels"])  # read from its own folder
+    assert {k: ds.episodes[2][k] for k in taken} == taken and "driver" not in ds.episodes[0]
+    np.testing.assert_array_equal(ds.episode(2)["labels"], _episode(6, 3)["labels"])  # read from its own folder
     assert ds.language == {"task_a": "do it", "task_b": "do that"} and ds.episode(3)["prompt"] == "do that"
     assert ds.source == [str(tmp_path / "demos"), str(tmp_path / "driven")]
     assert dataset.Dataset(tmp_path / "demos").source == str(tmp_path / "demos")
