@@ -4,9 +4,9 @@ A policy trained on the expert's states drifts, in the closed loop, into states 
 nothing in its data shows how to get out of them. DAgger (Ross et al. 2011) asks the expert what to do in the
 states the agent reaches; the scripted experts cannot answer that for a state they did not drive to: each is a
 phase machine whose phase advances only when the hand reaches the phase's goal, so run beside an agent it stays in
-its first phase and labels every step "rise to the approach height, fingers open" (measured: none of 13410 such
-labels closed the fingers, against 64% of the demonstrations'; an agent fine-tuned on them succeeded 0 times in
-200, docs/closed_loop.md). Here the expert takes over instead (as in human-gated DAgger, where a person takes the
+its first phase and labels nearly every step "rise to the approach height, fingers open" (measured: 0.1% of 41318
+such labels closed the fingers, against 64% of the demonstrations'; an agent fine-tuned on them succeeded 0 times
+in 200, docs/closed_loop.md). Here the expert takes over instead (as in human-gated DAgger, where a person takes the
 controls): each episode is driven by the agent as in the closed loop (`loops.closed_loop`: both cameras and the
 state at each call, a chunk predicted, its first `replan` actions executed) up to a takeover step drawn per
 episode, then the expert, its phase machine started afresh from the state the agent left, drives it to the end.
