@@ -20,7 +20,7 @@ An entry may say more about where its episode came from: "driver" and "takeover"
 from an agent at that step (`loops.dagger`; the episode is recorded from there on).
 
 A `Dataset` may read several folders of the same resolution, cameras and rate as one (demonstrations and the
-episodes an agent drove, say).
+expert's takeovers from an agent, say).
 
 Every file is written to a temporary name in the same folder and renamed into place, the
 manifest last, so a killed writer never leaves a half-written file under a final name and the
@@ -157,7 +157,7 @@ class Dataset:
                 if e["success"] or not successful_only]
         self._folders = [folder for folder, _ in kept]
         self.episodes = [e for _, e in kept]
-        self.meta = {**metas[0], "tasks": tasks, "episodes": self.episodes}
+        self.meta = {**metas[0], "tasks": tasks, "episodes": [e for meta in metas for e in meta["episodes"]]}
         self._cache: dict[tuple[pathlib.Path, str], dict[str, np.ndarray]] = {}
 
     @property
