@@ -433,7 +433,7 @@ def parser() -> argparse.ArgumentParser:
     t = sub.add_parser("train", help="train an agent on a demonstration dataset (resumes a killed run)")
     t.add_argument("--data", required=True, nargs="+", metavar="FOLDER",
                    help="dataset folder (stmerge_eval.data.demos), or several read as one (e.g. the demonstrations "
-                        "and the episodes an agent drove: stmerge-demos --dagger)")
+                        "and the expert's takeovers from an agent: stmerge-demos --dagger)")
     t.add_argument("--out", required=True, help="run directory (created, or resumed)")
     t.add_argument("--model", choices=sorted(MODELS), help="model size for a new agent (default cpu; not with --init)")
     t.add_argument("--init", help="agent directory to start from (fine-tuning; its resolution is resampled)")

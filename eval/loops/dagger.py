@@ -73,9 +73,10 @@ def policy_demonstrations(agent: Agent, task, seeds: list[int], batch: int, nois
                     obs = agent.observation(renderer.render_state(state), np.asarray(env.robot_state(state)), prompts)
                     actions, _ = agent.actions(agent.sample(run_keys[0], obs, noise=policy_noise(agent, run_keys,
                                                                                                   t // replan)))
-                taking = jnp.asarray(handover == t)  # the expert's machine starts afresh where the agent left off
-                carry = jax.tree.map(lambda f, c: jnp.where(taking.reshape((-1,) + (1,) * (c.ndim - 1)), f, c),
-                                     fresh, carry)
+                if (handover == t).any():  # the expert's machine starts afresh where the agent left off
+                    taking = jnp.asarray(handover == t)
+                    carry = jax.tree.map(lambda f, c: jnp.where(taking.reshape((-1,) + (1,) * (c.ndim - 1)), f, c),
+                                         fresh, carry)
                 carry, executed, intent = act(carry, state, jax.vmap(jax.random.fold_in, (0, None))(run_keys, t))
                 if t < handover.max():
                     executed = jnp.where(jnp.asarray(handover <= t)[:, None], executed,

@@ -336,6 +336,8 @@ def test_compare_pairs_recipes_on_the_same_episodes(data, tmp_path, capsys):
             "--out", str(tmp_path / "res"), "--stem", "recipes"]
     with pytest.raises(SystemExit, match="one distinct name per agent"):
         vla.main(args + ["--agents", *paths, "--names", "a"])
+    with pytest.raises(SystemExit, match="--agents: .*nowhere is not an agent directory"):
+        vla.main(args + ["--agents", paths[0], str(tmp_path / "nowhere")])
     assert vla.main(args + ["--agents", paths[0], *paths, "--names", "first", "again", "other"]) == 0
     record = results.ClosedLoopResults.read(tmp_path / "res" / "recipes.json")
     assert [(r.name, r.trained) for r in record.rows] == [("first", paths[0]), ("again", paths[0]),
