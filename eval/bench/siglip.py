@@ -46,7 +46,8 @@ from stmerge_eval.policy.agent import load_agent
 from stmerge_eval.presets import apply_smoke
 from stmerge_eval.report.files import write_results
 from stmerge_eval.report.profile import CATEGORIES, op_profile
-from stmerge_eval.report.timing import describe_machine, machine_info, time_interleaved
+from stmerge_eval.report.stats import median_interval
+from stmerge_eval.report.timing import describe_machine, machine_info, time_rounds
 from stmerge_jax.flops import ViTSize, constant_r_schedule, vit_flops
 from stmerge_jax.models import pi05, siglip
 from stmerge_jax.schedule import METHODS, MergeSchedule, method_schedule, tome_config
@@ -169,25 +170,31 @@ def run(variant: str, resolutions, keeps, layers, count: int, repeats: int, agen
             calls.append((model, jax.jit(lambda p, x, model=model: model.apply({"params": p}, x)[0]).lower(
                 trees[layout], images).compile()))
         # timed in rounds that call every row in turn, so the machine's drifting load falls on all rows alike
-        times = time_interleaved([lambda e=encode, p=trees[layout]: e(p, images)
-                                  for (layout, _, _), (_, encode) in zip(runs, calls)], repeats)
-        base, stacked_ms = {}, {}  # per layout its baseline (ms, FLOPs); per method its stacked row's ms
-        for (layout, name, schedule), (model, encode), ms in zip(runs, calls, times):
+        rounds = np.asarray(time_rounds([lambda e=encode, p=trees[layout]: e(p, images)
+                                         for (layout, _, _), (_, encode) in zip(runs, calls)], repeats))
+        base, stacked_ms = {}, {}  # per layout its baseline (column of rounds, FLOPs); per method its stacked row's ms
+        for (layout, name, schedule), (model, encode), times in zip(runs, calls, rounds.T):
             flops = count * vit_flops(model.size, grid, schedule)["total"]
-            base_ms, base_flops = base.setdefault(layout, (ms, flops))
+            base_times, base_flops = base.setdefault(layout, (times, flops))
+            ms = float(np.median(times))
             if layout == "stacked":
                 stacked_ms[name] = ms
             tokens = schedule.plan(grid, model.depth)[-1][1]
+            predicted = base_flops / flops
+            # The speed-up of each round (the baseline's call over this row's, a few seconds apart): paired, so a
+            # load that drifts between rounds cancels; its median with a distribution-free interval.
+            speedup, low, high, coverage = median_interval(base_times / times)
             rows.append({
                 "resolution": resolution, "method": name, "layout": layout, "tokens_per_view": tokens, "ms": ms,
                 "over_stacked": stacked_ms[name] / ms if layout != "stacked" and name in stacked_ms else None,
-                "speedup": base_ms / ms, "predicted_speedup": base_flops / flops,
-                "measured_over_predicted": (base_ms / ms) / (base_flops / flops), "gflops": flops / 1e9,
+                "speedup": speedup, "speedup_interval": [low, high], "interval_coverage": coverage,
+                "predicted_speedup": predicted, "measured_over_predicted": speedup / predicted,
+                "measured_over_predicted_interval": [low / predicted, high / predicted], "gflops": flops / 1e9,
                 "cosine": scores[name], "schedule": [(s.layer, s.r, s.config.stride) for s in schedule.steps],
                 "profile": op_profile(encode, trees[layout], images, calls=repeats) if profile else None,
             })
     return {"variant": variant, "views": count, "layers": list(layers), "repeats": repeats, "layouts": list(layouts),
-            "fidelity_agent": agent_name, "profiled": profile, "interleaved": True,
+            "fidelity_agent": agent_name, "profiled": profile, "interleaved": True, "paired_rounds": True,
             "machine": machine_info(), "rows": rows}
 
 
@@ -198,14 +205,22 @@ def markdown(result: dict) -> str:
     for r in result["rows"]:
         method = f"{r['method']}, {r['layout']} ({r['over_stacked']:.2f}x the stacked row)" if several and r.get(
             "over_stacked") else r["method"]
+        ratio = f"{r['measured_over_predicted']:.2f}"
+        if r.get("measured_over_predicted_interval") and r["method"] != "baseline":
+            ratio += " ({:.2f}-{:.2f})".format(*r["measured_over_predicted_interval"])
         lines.append(f"| {r['resolution']} | {method} | {r['tokens_per_view']} | {r['ms']:.0f} | "
-                     f"{r['speedup']:.2f}x | {r['predicted_speedup']:.2f}x | {r['measured_over_predicted']:.2f} | "
+                     f"{r['speedup']:.2f}x | {r['predicted_speedup']:.2f}x | {ratio} | "
                      f"{'-' if r['cosine'] is None else format(r['cosine'], '.3f')} |")
     m = result["machine"]
     lines += ["", f"{result['variant']}, {result['views']} views per batch, float32, parameters "
               f"{' and '.join(result.get('layouts', ['stacked']))}, merges in layers "
               f"{result['layers']}; "
-              + (f"compiled ahead of time, one untimed call each, then the median of {result['repeats']} rounds that call "
+              + (f"compiled ahead of time, one untimed call each, then {result['repeats']} rounds that call every row of "
+                 "a resolution in turn: ms the median of a row's rounds, speed-up the median of its rounds' own "
+                 "(the baseline's call over the row's in the same round), in brackets a distribution-free interval of "
+                 f"that median ({min(r['interval_coverage'] for r in result['rows']):.0%} coverage or more);"
+                 if result.get("paired_rounds") else
+                 f"compiled ahead of time, one untimed call each, then the median of {result['repeats']} rounds that call "
                  "every row of a resolution in turn;" if result.get("interleaved") else
                  f"median of {result['repeats']} calls after one compile call;") + f" jax {m['jax']} on "
               f"{m['backend']} ({describe_machine(m)}), {m['date']}. Cosine: the trained SigLIP of "

@@ -1,4 +1,4 @@
-"""Confidence intervals of success rates and accuracies, and of paired differences; rank correlation."""
+"""Confidence intervals of success rates and accuracies, of paired differences and of medians; rank correlation."""
 
 from __future__ import annotations
 
@@ -23,6 +23,23 @@ def paired_difference(correct: np.ndarray, base: np.ndarray) -> tuple[float, flo
     d = (correct.astype(np.float64) - base.astype(np.float64)).ravel()
     half = 1.96 * d.std(ddof=1) / math.sqrt(d.size) if d.size > 1 else float("inf")
     return float(d.mean()), float(d.mean() - half), float(d.mean() + half)
+
+
+def median_interval(x, level: float = 0.95) -> tuple[float, float, float, float]:
+    """The median of a sample with a distribution-free interval (order statistics: the median lies between the
+    j-th smallest and the j-th largest values with binomial(n, 1/2) probability), the narrowest whose coverage is
+    at least `level`: (median, low, high, coverage). Where n is too small for `level` (n < 6 at 95%), the whole range
+    and its own coverage, 1 - 2^(1-n) (0 for one value)."""
+    x = np.sort(np.asarray(x, np.float64).ravel())
+    n = x.size
+    if n == 0 or not 0 < level < 1:
+        raise ValueError(f"need a non-empty sample and level in (0, 1), got {n} values and level {level}")
+    cdf = np.cumsum([math.comb(n, k) for k in range(n + 1)]) / 2.0 ** n  # cdf[j] = P(Binomial(n, 1/2) <= j)
+    j = 0  # 0-based: the interval is [x[j], x[n-1-j]], its coverage 1 - 2 cdf[j]
+    while j + 1 <= (n - 1) // 2 and 1 - 2 * cdf[j + 1] >= level:
+        j += 1
+    coverage = 1.0 - 2 * cdf[j]
+    return float(np.median(x)), float(x[j]), float(x[n - 1 - j]), float(coverage)
 
 
 def ranks(x: np.ndarray) -> np.ndarray:

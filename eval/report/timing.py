@@ -26,20 +26,28 @@ def time_call(fn, *args, repeats: int = 5, warmup: int = 1) -> float:
     return statistics.median(times)
 
 
-def time_interleaved(fns, repeats: int = 5) -> list[float]:
-    """Median milliseconds per call of each zero-argument function, after one call each (compilation),
-    timed in `repeats` rounds that call each once in turn, so the machine's drifting load falls on all alike."""
+def time_rounds(fns, repeats: int = 5) -> list[list[float]]:
+    """Milliseconds of each zero-argument function in each of `repeats` rounds ([round][function]), after one
+    call each (compilation); a round calls each once in turn, so the machine's drifting load falls on all alike
+    and a function's time can be paired with another's of the same round."""
     if repeats < 1 or not fns:
         raise ValueError(f"need functions and repeats >= 1, got {len(fns)} and {repeats}")
     for fn in fns:
         jax.block_until_ready(fn())
-    times = [[] for _ in fns]
+    rounds = []
     for _ in range(repeats):
-        for fn, out in zip(fns, times):
+        times = []
+        for fn in fns:
             start = time.perf_counter()
             jax.block_until_ready(fn())
-            out.append((time.perf_counter() - start) * 1e3)
-    return [statistics.median(t) for t in times]
+            times.append((time.perf_counter() - start) * 1e3)
+        rounds.append(times)
+    return rounds
+
+
+def time_interleaved(fns, repeats: int = 5) -> list[float]:
+    """Median milliseconds per call of each zero-argument function over `time_rounds`' rounds."""
+    return [statistics.median(t) for t in zip(*time_rounds(fns, repeats))]
 
 
 class PeakRSS:

@@ -121,6 +121,27 @@ def test_bench_siglip_smoke(tmp_path):
             assert rows[(res, f"{method} 50%")]["predicted_speedup"] > 1.0
             assert 0.0 < rows[(res, f"{method} 50%")]["cosine"] <= 1.0 + 1e-6
     assert result["interleaved"] and "rounds that call every row" in (tmp_path / "bench_siglip_smoke.md").read_text()
+    for r in result["rows"]:  # one round (the smoke size): the interval is that round's own speed-up
+        low, high = r["speedup_interval"]
+        assert low <= r["speedup"] <= high and r["interval_coverage"] == 0.0
+        assert r["measured_over_predicted_interval"][0] == pytest.approx(low / r["predicted_speedup"])
+    assert rows[(112, "baseline")]["speedup_interval"] == [1.0, 1.0]
+
+
+def test_median_interval_covers_as_the_binomial_says():
+    """The median's order-statistic interval: the narrowest of [x(j), x(n+1-j)] whose binomial coverage is >= 95%
+    (n = 15: the 4th to the 12th smallest, 96.5%); checked against a simulated coverage, and the small-n rule."""
+    x = np.arange(15.0)[::-1]  # unsorted input
+    median, low, high, coverage = stats.median_interval(x)
+    assert (median, low, high) == (7.0, 3.0, 11.0) and coverage == pytest.approx(1 - 2 * 576 / 2 ** 15)
+    rng = np.random.default_rng(0)
+    samples = rng.exponential(size=(4000, 15))  # skewed, median log 2
+    hits = [lo <= np.log(2) <= hi for lo, hi in (stats.median_interval(s)[1:3] for s in samples)]
+    assert abs(np.mean(hits) - coverage) < 0.015
+    assert stats.median_interval([2.0, 1.0, 3.0, 5.0, 4.0])[1:] == (1.0, 5.0, 1 - 2 / 2 ** 5)  # too few for 95%
+    assert stats.median_interval([3.0]) == (3.0, 3.0, 3.0, 0.0)
+    with pytest.raises(ValueError, match="non-empty sample"):
+        stats.median_interval([])
 
 
 def test_bench_siglip_times_and_profiles_both_parameter_layouts(tmp_path):
