@@ -9,7 +9,10 @@ such labels closed the fingers, against 64% of the demonstrations'; an agent fin
 in 200, docs/closed_loop.md). Here the expert takes over instead (as in human-gated DAgger, where a person takes the
 controls): each episode is driven by the agent as in the closed loop (`loops.closed_loop`: both cameras and the
 state at each call, a chunk predicted, its first `replan` actions executed) up to a takeover step drawn per
-episode, then the expert, its phase machine started afresh from the state the agent left, drives it to the end.
+episode, then the expert drives it to the end from the state the agent left, its phase machine started afresh but
+going on from the phase that state is in (`sim.experts`: from the lift with the object already between closed
+fingers, from the descent with open fingers over its grasp point; started from its approach instead, the first form
+opened the fingers on a held object in a quarter of the takeovers, docs/closed_loop.md).
 The episode is recorded from the takeover on, as demonstrations are (`data.dataset`; its frames drawn afterwards
 from the recorded positions, its labels the expert's intent, its manifest entry naming the agent and the step),
 so that training reads the expert's recoveries from the agent's own mistakes like any other demonstration (the
@@ -73,7 +76,7 @@ def policy_demonstrations(agent: Agent, task, seeds: list[int], batch: int, nois
                     obs = agent.observation(renderer.render_state(state), np.asarray(env.robot_state(state)), prompts)
                     actions, _ = agent.actions(agent.sample(run_keys[0], obs, noise=policy_noise(agent, run_keys,
                                                                                                   t // replan)))
-                if (handover == t).any():  # the expert's machine starts afresh where the agent left off
+                if (handover == t).any():  # the expert's machine starts afresh (at the state's phase) here
                     taking = jnp.asarray(handover == t)
                     carry = jax.tree.map(lambda f, c: jnp.where(taking.reshape((-1,) + (1,) * (c.ndim - 1)), f, c),
                                          fresh, carry)

@@ -382,6 +382,19 @@ class Expert(Policy):
         holding = (jnp.linalg.norm(grasped[:2]) < 0.03) & (jnp.abs(grasped[2]) < 0.03)
         xy_err = jnp.linalg.norm(grip_pos[:2] - grasp_xy)
         yaw_err = jnp.abs(grasp_yaw - hand_yaw)
+        fingers = data.qpos[GANTRY:GANTRY + 2]
+        # The pads have reached the object's sides (a thin one, a book, takes longer than a full stroke's wait).
+        closed_on = jnp.max(fingers) < min(hx, hy) + 0.004
+        # A machine at its first step (phase APPROACH, timer 0) where another driver left the hand (the expert taking
+        # over from an agent, `loops.dagger`) goes on from the phase the state is in: from the lift with the object
+        # between closed fingers, from the descent with the open fingers over its grasp point and turned to it; not
+        # from opening the fingers and rising to the approach height. A demonstration's start, with the hand at home,
+        # meets neither, nor does a restart after a drop (the fingers are still shut then).
+        starting = (carry.phase == APPROACH) & (carry.timer == 0)
+        over = ((xy_err < 0.008) & (yaw_err < 0.08) & (jnp.min(fingers) > min(hx, hy) + 0.01)
+                & (grip_pos[2] > grasp_z) & (grip_pos[2] < approach_z + 0.03))
+        carry = carry.replace(phase=jnp.select([starting & holding & closed_on, starting & over], [LIFT, DESCEND],
+                                               carry.phase))
         p = carry.phase
         goal = jnp.select(
             [p == APPROACH, p == DESCEND, p == CLOSE, p == LIFT, p == CARRY, p == LOWER, p == RELEASE,
@@ -407,8 +420,6 @@ class Expert(Policy):
                                           fine=(p == DESCEND) | (p == CLOSE) | (p == LOWER) | (p == RELEASE)
                                           | (p == INSERT) | (p == WITHDRAW))
         dropped = (((p >= LIFT) & (p <= LOWER)) | (p == INSERT)) & ~holding & (carry.timer > 2)
-        # The pads have reached the object's sides (a thin one, a book, takes longer than a full stroke's wait).
-        closed_on = jnp.max(data.qpos[GANTRY:GANTRY + 2]) < min(hx, hy) + 0.004
         advance = jnp.select(
             [p == APPROACH, p == DESCEND, p == CLOSE, p == LIFT, p == CARRY, p == LOWER, p == RELEASE],
             [(xy_err < 0.008) & (yaw_err < 0.08) & (jnp.abs(grip_pos[2] - approach_z) < 0.03),

@@ -132,3 +132,35 @@ def test_segment_box_distance_matches_dense_sampling():
     want = np.linalg.norm(np.maximum(np.abs(pts) - half[:, None], 0), axis=-1).min(-1)
     np.testing.assert_allclose(got, want, atol=1e-4)
     assert (want == 0).sum() > 20  # some cross their box
+
+
+def test_an_expert_taking_over_mid_task_goes_on_from_the_states_phase():
+    """A fresh machine started where another driver left the hand (`loops.dagger`'s takeover) goes on from the
+    state's phase: with the object between closed fingers, from the lift (the fingers stay shut: started afresh
+    from its approach it would open them and drop the object); with the open fingers over the grasp point, from the
+    descent; from the reset, from the approach as ever. From the held state it still finishes the task."""
+    env = Env(scenes.get_task("libero_spatial", "3"))
+    expert = experts.Expert(env, noise=0.0)
+    keys = jax.random.split(jax.random.key(7), 1)
+    act, step = jax.jit(expert.__call__), jax.jit(env.step)
+    state = env.reset_seed(5, 1)
+    fresh = carry = expert.init(state, keys)
+    entered = {}  # phase -> the state at the first step of that phase
+    for _ in range(200):
+        phase = int(carry.phase[0])
+        entered.setdefault(phase, state)
+        if experts.CARRY in entered:
+            break
+        carry, executed, _ = act(carry, state, keys)
+        state = step(state, executed)
+    for phase, goes_on, down, grip in ((experts.APPROACH, experts.APPROACH, None, -1.0),
+                                       (experts.DESCEND, experts.DESCEND, True, -1.0),
+                                       (experts.CARRY, experts.LIFT, False, 1.0)):
+        started, _, intent = act(fresh, entered[phase], keys)
+        assert int(started.phase[0]) == goes_on, phase
+        assert float(intent[0, 6]) == grip and down in (None, float(intent[0, 2]) < -0.05), (phase, intent)
+    carry, state = fresh, entered[experts.CARRY]
+    for _ in range(200):
+        carry, executed, _ = act(carry, state, keys)
+        state = step(state, executed)
+    assert bool(state.success[0])
