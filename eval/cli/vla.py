@@ -265,6 +265,9 @@ def tables_command(args: argparse.Namespace) -> int:
 
 
 # -- learning curve ----------------------------------------------------------------------------------------------
+LOSS_WINDOW = 1000  # the training steps whose logged losses a curve point averages
+
+
 def curve_command(args: argparse.Namespace) -> int:
     """Each snapshot of a run on the same validation episodes, unmerged. A snapshot's result is kept in the run's
     `curve/<settings>/<step>.json`, so a rerun while training goes on evaluates only the new snapshots, and a point
@@ -302,9 +305,10 @@ def curve_command(args: argparse.Namespace) -> int:
             atomic_write(cache, json.dumps(dataclasses.asdict(row), indent=1).encode())
             progress.unlink()
         row = json.loads(cache.read_text())
-        logged = [s for s in losses if s <= step]
+        # One logged batch's loss moves by half its value between logs: the mean of those of the last LOSS_WINDOW steps.
+        logged = [loss for s, loss in losses.items() if step - LOSS_WINDOW < s <= step]
         points.append({"step": step, **row["suites"]["all"], "suites": row["suites"],
-                       "loss": losses[max(logged)] if logged else None})
+                       "loss": sum(logged) / len(logged) if logged else None, "loss_window": LOSS_WINDOW})
     result = {"run": os.path.normpath(args.run_dir), **settings, "first_seed": SPLITS["validation"],
               "points": points, "machine": machine_info()}
     out = pathlib.Path(args.out)

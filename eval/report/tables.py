@@ -95,7 +95,8 @@ def tables(result: ClosedLoopResults) -> str:
 
 def curve_table(result: dict) -> str:
     """A learning curve's markdown table (`stmerge-vla curve`'s result): per snapshot the success of each suite and
-    over all of them (95% CI), as LIBERO papers report a policy, and the training loss at that step."""
+    over all of them (95% CI), as LIBERO papers report a policy, and the training loss: the mean of the logged losses
+    of the `loss_window` steps up to it (files from before the window: the last logged loss)."""
     suites = [s for s in result["suites"] if any(s in p["suites"] for p in result["points"])]  # those with tasks
     lines = ["| step | " + " | ".join(suites) + " | average (95% CI) | training loss |",
              "|---|" + "---|" * len(suites) + "---|---|"]
@@ -104,8 +105,12 @@ def curve_table(result: dict) -> str:
         lo, hi = p["ci95"]
         loss = "-" if p["loss"] is None else f"{p['loss']:.4f}"
         lines.append(f"| {p['step']} | " + " | ".join(cells) + f" | {p['rate']:.1%} ({lo:.0%}-{hi:.0%}) | {loss} |")
+    window = {p.get("loss_window") for p in result["points"]} - {None}
+    loss_note = (f"; training loss: the mean of those logged over the {' / '.join(map(str, sorted(window)))} steps "
+                 "up to the snapshot" if window else "; training loss: the one logged last before the snapshot")
     return "\n".join(lines) + (f"\n\nUnmerged, {result['episodes']} episodes per task ({len(result['tasks'])} tasks), "
-                               f"{result['split']} seeds from {result['first_seed']}; average: over all episodes.\n")
+                               f"{result['split']} seeds from {result['first_seed']}; average: over all episodes"
+                               f"{loss_note}.\n")
 
 
 def recipe_table(result: ClosedLoopResults) -> str:
