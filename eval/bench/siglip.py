@@ -206,7 +206,7 @@ def markdown(result: dict) -> str:
         method = f"{r['method']}, {r['layout']} ({r['over_stacked']:.2f}x the stacked row)" if several and r.get(
             "over_stacked") else r["method"]
         ratio = f"{r['measured_over_predicted']:.2f}"
-        if r.get("measured_over_predicted_interval") and r["method"] != "baseline":
+        if r["method"] != "baseline":
             ratio += " ({:.2f}-{:.2f})".format(*r["measured_over_predicted_interval"])
         lines.append(f"| {r['resolution']} | {method} | {r['tokens_per_view']} | {r['ms']:.0f} | "
                      f"{r['speedup']:.2f}x | {r['predicted_speedup']:.2f}x | {ratio} | "
@@ -215,14 +215,10 @@ def markdown(result: dict) -> str:
     lines += ["", f"{result['variant']}, {result['views']} views per batch, float32, parameters "
               f"{' and '.join(result.get('layouts', ['stacked']))}, merges in layers "
               f"{result['layers']}; "
-              + (f"compiled ahead of time, one untimed call each, then {result['repeats']} rounds that call every row of "
-                 "a resolution in turn: ms the median of a row's rounds, speed-up the median of its rounds' own "
-                 "(the baseline's call over the row's in the same round), in brackets a distribution-free interval of "
-                 f"that median ({min(r['interval_coverage'] for r in result['rows']):.0%} coverage or more);"
-                 if result.get("paired_rounds") else
-                 f"compiled ahead of time, one untimed call each, then the median of {result['repeats']} rounds that call "
-                 "every row of a resolution in turn;" if result.get("interleaved") else
-                 f"median of {result['repeats']} calls after one compile call;") + f" jax {m['jax']} on "
+              f"compiled ahead of time, one untimed call each, then {result['repeats']} rounds that call every row of "
+              "a resolution in turn: ms the median of a row's rounds, speed-up the median of its rounds' own "
+              "(the baseline's call over the row's in the same round), in brackets a distribution-free interval of "
+              f"that median ({min(r['interval_coverage'] for r in result['rows']):.0%} coverage or more); jax {m['jax']} on "
               f"{m['backend']} ({describe_machine(m)}), {m['date']}. Cosine: the trained SigLIP of "
               f"`{result['fidelity_agent']}` (position embedding resampled) on tabletop images at the same patch grid, "
               "merged tokens unmerged to the patch grid (-: the schedule merges in a layer that encoder lacks); the timed "
