@@ -53,7 +53,15 @@ from stmerge_eval.presets import (
 from stmerge_eval.report import plots
 from stmerge_eval.report.files import replace_block
 from stmerge_eval.report.results import ClosedLoopResults, combine
-from stmerge_eval.report.tables import client_table, curve_table, describe_schedule, recipe_table, tables, task_table
+from stmerge_eval.report.tables import (
+    client_table,
+    curve_table,
+    describe_schedule,
+    ends_table,
+    recipe_table,
+    tables,
+    task_table,
+)
 from stmerge_eval.report.timing import machine_info
 from stmerge_eval.sim import scenes
 from stmerge_jax.flops import constant_r_schedule
@@ -160,12 +168,17 @@ def own_tome_schedule(agent: agent_lib.Agent, keep: float) -> tuple[int, MergeSc
                                cost(merge_schedule("st-merge", keep, config)), tome_config(), cost)
 
 
+def markdown(table: str, result: ClosedLoopResults) -> bytes:
+    """A results file's markdown: its main table, how the episodes ended, success per task."""
+    return "\n".join(t for t in (table, ends_table(result), task_table(result)) if t).encode()
+
+
 def write_outputs(result: ClosedLoopResults, out: pathlib.Path, stem: str, readme: pathlib.Path | None,
                   plot: pathlib.Path | None):
-    """results JSON, markdown (tables and per-task success), the success-vs-latency plot, the docs page's block."""
+    """results JSON, markdown (`markdown`), the success-vs-latency plot, the docs page's block."""
     table = tables(result)
     result.write(out / f"{stem}.json")
-    atomic_write(out / f"{stem}.md", (table + "\n" + task_table(result)).encode())
+    atomic_write(out / f"{stem}.md", markdown(table, result))
     plot = plot or out / f"{stem}.png"
     plots.success_latency(result.rows, plot, title="closed-loop success against policy latency")
     if readme is not None:
@@ -247,7 +260,7 @@ def compare_command(args: argparse.Namespace) -> int:
     out = pathlib.Path(args.out)
     result.write(out / f"{args.stem}.json")
     table = recipe_table(result)
-    atomic_write(out / f"{args.stem}.md", (table + "\n" + task_table(result)).encode())
+    atomic_write(out / f"{args.stem}.md", markdown(table, result))
     if args.readme:
         replace_block(args.readme, args.stem, table)
     progress.unlink()

@@ -30,7 +30,7 @@ from stmerge_eval.parallel import DataParallel
 from stmerge_eval.policy.agent import Agent
 from stmerge_eval.presets import SPLITS
 from stmerge_eval.report.files import Progress
-from stmerge_eval.report.results import Row, TaskResult, summarise
+from stmerge_eval.report.results import MOVED_M, Row, TaskResult, summarise
 from stmerge_eval.report.timing import time_interleaved
 from stmerge_eval.sim.bddl import Task
 from stmerge_eval.sim.env import Env, release_compiled
@@ -56,6 +56,23 @@ def policy_noise(agent: Agent, keys: jax.Array, call: int) -> jax.Array:
     return jax.vmap(lambda k: jax.random.normal(jax.random.fold_in(k, call), (c.action_horizon, c.action_dim)))(keys)
 
 
+def episode_ends(success: np.ndarray, target_moved: np.ndarray | None, other_moved: np.ndarray) -> list[str]:
+    """How each of B episodes ended (one of `report.results.ENDS`): success; else whether a target of the goal's
+    On / In predicates left its place (`target_moved` [B], None where the goal has no such predicate: then the fixture's
+    part was not moved as asked), else whether another object did (`other_moved` [B]), else nothing moved."""
+    ends = []
+    for b, ok in enumerate(success):
+        if ok:
+            ends.append("success")
+        elif target_moved is None:
+            ends.append("fixture not done")
+        elif target_moved[b]:
+            ends.append("target moved, not placed")
+        else:
+            ends.append("other object moved" if other_moved[b] else "nothing moved")
+    return ends
+
+
 def run_episodes(agent: Agent, env: Env, renderer: Renderer, seeds: list[int], replan: int,
                  max_steps: int | None = None, parallel: DataParallel | None = None) -> dict:
     """Episodes of the given seeds, all in one batch, each until success or the suite's step limit (or
@@ -64,7 +81,8 @@ def run_episodes(agent: Agent, env: Env, renderer: Renderer, seeds: list[int], r
     parallel: the policy's calls split over its devices (the agent's parameters replicated on them, see
     `replicated`); the simulation and the cameras stay on this host's first device, as they do without it.
 
-    Returns per-episode success [B], length [B] and final robot state [B, 8]; the policy calls' count
+    Returns per-episode success [B], length [B], final robot state [B, 8] and how it ended (`episode_ends`;
+    an object's travel is read after each call, so every `replan` steps); the policy calls' count
     and wall milliseconds each (batched); the executed action entries of live episodes and how many
     of them were clipped; the invalid actions (none, as the agent clips)."""
     if renderer.resolution != agent.resolution:
@@ -78,6 +96,11 @@ def run_episodes(agent: Agent, env: Env, renderer: Renderer, seeds: list[int], r
     parallel.check_batch(len(seeds), "number of episodes in a batch")
     reset_keys, run_keys = episode_keys(env.task.name, seeds)
     state = env.reset(reset_keys)
+    objects = list(env.scene.dynamic)
+    targets = {p[1] for p in env.task.goal if p[0] in ("On", "In")}
+    ids = np.array([env.body[name] for name in objects], np.int32)
+    start_pos = np.asarray(state.data.xpos[:, ids])
+    travel = np.zeros(start_pos.shape[:2])  # [B, objects] the farthest each object has been from its start
     prompts = [env.task.language] * len(seeds)
     call_ms, clipped, executed, call = [], 0, 0, 0
     while not bool(np.all(state.done)) and call * replan < limit:
@@ -93,10 +116,16 @@ def run_episodes(agent: Agent, env: Env, renderer: Renderer, seeds: list[int], r
         executed += int(live.sum()) * n * was_clipped.shape[-1]
         for k in range(n):
             state = env.step(state, jnp.asarray(actions[:, k]))
+        travel = np.maximum(travel, np.linalg.norm(np.asarray(state.data.xpos[:, ids]) - start_pos, axis=-1))
         call += 1
     robot_state = np.asarray(env.robot_state(state))
     state = jax.device_get(state)  # success counts only what happened within the limit
+    moved = travel >= MOVED_M
+    is_target = np.array([name in targets for name in objects], bool)
+    ends = episode_ends(np.asarray(state.success), moved[:, is_target].any(-1) if targets else None,
+                        moved[:, ~is_target].any(-1))
     return {"success": np.asarray(state.success), "length": np.asarray(state.t), "robot_state": robot_state,
+            "ends": ends,
             "calls": call, "call_ms": call_ms, "clipped": clipped, "action_entries": executed,
             "invalid_actions": int(np.sum(state.invalid_actions))}
 
@@ -139,13 +168,13 @@ def task_run(agent: Agent, env: Env, renderer: Renderer, seeds: list[int], batch
              max_steps: int | None, parallel: DataParallel) -> dict:
     """All of one task's episodes for one agent, `batch` at a time: successes and the calls' counts (plain JSON)."""
     start = time.perf_counter()
-    done = {"successes": 0, "outcomes": [], "calls": 0, "clipped": 0, "action_entries": 0, "invalid_actions": 0,
-            "call_ms": []}
+    done = {"successes": 0, "outcomes": [], "ends": [], "calls": 0, "clipped": 0, "action_entries": 0,
+            "invalid_actions": 0, "call_ms": []}
     for b in range(0, len(seeds), batch):
         out = run_episodes(agent, env, renderer, seeds[b:b + batch], replan, max_steps, parallel)
         done["successes"] += int(out["success"].sum())
         done["outcomes"] += [int(s) for s in out["success"]]
-        for k in ("calls", "clipped", "action_entries", "invalid_actions", "call_ms"):
+        for k in ("ends", "calls", "clipped", "action_entries", "invalid_actions", "call_ms"):
             done[k] += out[k]
     return {**done, "seconds": time.perf_counter() - start}
 
@@ -208,7 +237,8 @@ def evaluate(entries: list[Entry], tasks: list[Task], episodes: int, replan: int
                         for k in ("calls", "clipped", "action_entries", "invalid_actions", "call_ms", "seconds"):
                             result[k] += done[k]
                         result["tasks"][task.name] = TaskResult(task.suite, done["successes"], episodes,
-                                                                     tuple(done["outcomes"]))
+                                                                     tuple(done["outcomes"]),
+                                                                     tuple(done.get("ends", ())))
                         bar.set_postfix(entry=f"{entry.name}@{res}", success=f"{done['successes'] / episodes:.2f}")
                         bar.update()
                     if res not in samples:

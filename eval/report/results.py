@@ -20,6 +20,12 @@ from stmerge_eval.files import atomic_write
 from stmerge_eval.presets import SPLITS
 from stmerge_eval.report.stats import paired_difference, wilson
 
+# How far (m) an object must leave its starting place to count as moved: in the expert's demonstrations every target
+# travels farther, 98.4% of the other objects less (median 2 mm; docs/results/demo_travel.json).
+MOVED_M = 0.03
+# How a closed-loop episode ended (`loops.closed_loop.episode_ends`), in the order the tables give them.
+ENDS = ("success", "target moved, not placed", "other object moved", "nothing moved", "fixture not done")
+
 
 @dataclasses.dataclass(frozen=True)
 class Summary:
@@ -43,12 +49,17 @@ class TaskResult:
     successes: int
     episodes: int
     outcomes: tuple[int, ...] = ()  # each episode's success (1) or not (0), in seed order; () in older files
+    ends: tuple[str, ...] = ()  # how each episode ended (`ENDS`), in seed order; () in older files
 
     def __post_init__(self):
         if self.outcomes and (len(self.outcomes) != self.episodes or sum(self.outcomes) != self.successes
                               or not set(self.outcomes) <= {0, 1}):
             raise ValueError(f"outcomes must be {self.episodes} zeros and ones summing to {self.successes}, got "
                              f"{list(self.outcomes)}")
+        if self.ends and (len(self.ends) != len(self.outcomes) or not set(self.ends) <= set(ENDS) or
+                          any((e == "success") != bool(o) for e, o in zip(self.ends, self.outcomes))):
+            raise ValueError(f"ends must be one of {ENDS} per episode, 'success' where the outcome is 1 (outcomes "
+                             f"{list(self.outcomes)}), got {list(self.ends)}")
 
 
 def summarise(tasks: dict[str, TaskResult]) -> dict[str, Summary]:
@@ -163,7 +174,8 @@ class ClosedLoopResults(_ResultsFile):
         rows = []
         for i, r in enumerate(data["rows"]):
             _check_keys(Row, r, f"{source}, row {i}", "a closed-loop row")
-            tasks = {k: TaskResult(**{**v, "outcomes": tuple(v.get("outcomes", ()))}) for k, v in r["tasks"].items()}
+            tasks = {k: TaskResult(**{**v, **{f: tuple(v.get(f, ())) for f in ("outcomes", "ends")}})
+                     for k, v in r["tasks"].items()}
             suites = {k: Summary(v["successes"], v["episodes"], v["rate"], tuple(v["ci95"])) for k, v in r["suites"].items()}
             rows.append(Row(**{**r, "tasks": tasks, "suites": suites}))
         return cls(**{**data, "rows": tuple(rows), **{k: tuple(data[k]) for k in ("suites", "tasks", "agents",

@@ -6,7 +6,7 @@ from __future__ import annotations
 import re
 
 from stmerge_eval.presets import MERGE_LAYERS
-from stmerge_eval.report.results import ClosedLoopResults, Summary, TunerRow, VideoResults, paired
+from stmerge_eval.report.results import ENDS, MOVED_M, ClosedLoopResults, Summary, TunerRow, VideoResults, paired
 from stmerge_eval.report.timing import describe_machine
 from stmerge_jax.models import pi05
 
@@ -147,6 +147,22 @@ def tuner_table(rows: list[TunerRow]) -> str:
                      f"{r.fidelity:.3f} | {r.action_error:.3f} | {s.successes}/{s.episodes}, {_pct(s)} | "
                      f"{r.latency_ms:.1f} | {base.latency_ms / r.latency_ms:.2f}x |")
     return "\n".join(lines) + "\n"
+
+
+def ends_table(result: ClosedLoopResults) -> str:
+    """How each evaluated policy's episodes ended (`results.ENDS`: where the failures stopped), as shares of all its
+    episodes; "" where no row kept them (files from before they were)."""
+    kept = [r for r in result.rows if all(t.ends for t in r.tasks.values()) and r.tasks]
+    if not kept:
+        return ""
+    lines = ["| policy | px | " + " | ".join(ENDS) + " |", "|---|---|" + "---|" * len(ENDS)]
+    for r in kept:
+        ends = [e for t in r.tasks.values() for e in t.ends]
+        lines.append(f"| {r.name} | {r.resolution} | " + " | ".join(f"{ends.count(k) / len(ends):.1%}" for k in ENDS)
+                     + " |")
+    return "\n".join(lines) + (f"\n\nMoved: farther than {MOVED_M * 100:.0f} cm from its starting place at some call; "
+                               "target: an object the goal's On / In predicates place; fixture not done: a goal of "
+                               "moving a fixture's part only (a drawer, a knob), not reached.\n")
 
 
 def task_table(result: ClosedLoopResults) -> str:

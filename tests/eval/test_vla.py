@@ -375,6 +375,7 @@ def test_a_killed_evaluation_resumes_from_its_progress_file(data, tmp_path, monk
     assert list(json.loads(progress.read_text())["done"]) == [f"x@{RES}|{TASK.name}"]
     done = rows[0].tasks[TASK.name]
     assert len(done.outcomes) == 2 and sum(done.outcomes) == done.successes  # each episode's, in seed order
+    assert len(done.ends) == 2 and set(done.ends) <= set(results.ENDS)  # and how it ended ('success' where it did)
 
     def no_episodes(*args, **kwargs):
         raise AssertionError("a run the progress file holds was run again")
@@ -540,6 +541,27 @@ def test_paired_differences_are_episode_by_episode():
     assert "| 64 | 16 | st-merge 30% | no merging | 62.5% | 62.5% (31%-86%) | -12.5 (-37.0 to +12.0) |" in text
     assert "| 64 | 30% | no merging | 62.5% (31%-86%) | 25.0% (7%-59%) | +37.5 (" in text
     assert results.ClosedLoopResults.from_dict(json.loads(json.dumps(record.to_dict()))) == record
+
+
+def test_an_episode_ends_as_success_or_where_its_failure_stopped():
+    success, target, other = np.array([1, 0, 0, 0]), np.array([1, 1, 0, 0]), np.array([0, 0, 1, 0])
+    assert closed_loop.episode_ends(success, target, other) == \
+        ["success", "target moved, not placed", "other object moved", "nothing moved"]
+    assert closed_loop.episode_ends(success, None, other) == ["success"] + ["fixture not done"] * 3
+    with pytest.raises(ValueError, match="ends must be one of"):  # a failed episode cannot end in success
+        results.TaskResult("libero_spatial", 1, 2, (1, 0), ("success", "success"))
+    row = _row("baseline", [(1, 0), (0, 0)])
+    ends = {"task0": ("success", "nothing moved"), "task1": ("target moved, not placed", "nothing moved")}
+    row = dataclasses.replace(row, tasks={k: dataclasses.replace(v, ends=ends[k]) for k, v in row.tasks.items()})
+    record = results.ClosedLoopResults(rows=(row,), suites=("libero_spatial",), tasks=("task0", "task1"),
+                                       task_counts={"libero_spatial": 2}, episodes=2, max_steps=None, replan=5,
+                                       horizon=10, repeats=3, num_steps=10, demo_seeds=50, agents=("a",),
+                                       merge_trained=(), seconds=60.0,
+                                       machine={"jax": "0", "backend": "cpu", "cpu": "x86_64", "date": "2026-12-25"})
+    assert "| baseline | 64 | 25.0% | 25.0% | 0.0% | 50.0% | 0.0% |" in tables.ends_table(record)
+    assert results.ClosedLoopResults.from_dict(json.loads(json.dumps(record.to_dict()))) == record
+    older = dataclasses.replace(record, rows=(_row("baseline", [(1, 0), (0, 0)]),))  # kept no ends
+    assert tables.ends_table(older) == ""
 
 
 def test_evaluate_entries_cover_every_keep_layer_and_variant(data):
