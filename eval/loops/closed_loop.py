@@ -56,18 +56,22 @@ def policy_noise(agent: Agent, keys: jax.Array, call: int) -> jax.Array:
     return jax.vmap(lambda k: jax.random.normal(jax.random.fold_in(k, call), (c.action_horizon, c.action_dim)))(keys)
 
 
-def episode_ends(success: np.ndarray, target_moved: np.ndarray | None, other_moved: np.ndarray) -> list[str]:
+def episode_ends(success: np.ndarray, target_lifted: np.ndarray | None, target_moved: np.ndarray | None,
+                 other_moved: np.ndarray) -> list[str]:
     """How each of B episodes ended (one of `report.results.ENDS`): success; else whether a target of the goal's
-    On / In predicates left its place (`target_moved` [B], None where the goal has no such predicate: then the fixture's
-    part was not moved as asked), else whether another object did (`other_moved` [B]), else nothing moved."""
+    On / In predicates was lifted (`target_lifted` [B]), or left its place otherwise (`target_moved` [B]; both None
+    where the goal has no such predicate: then the fixture's part was not moved as asked), else whether another
+    object did (`other_moved` [B]), else nothing moved."""
     ends = []
     for b, ok in enumerate(success):
         if ok:
             ends.append("success")
         elif target_moved is None:
             ends.append("fixture not done")
+        elif target_lifted[b]:
+            ends.append("target lifted, not placed")
         elif target_moved[b]:
-            ends.append("target moved, not placed")
+            ends.append("target moved, not lifted")
         else:
             ends.append("other object moved" if other_moved[b] else "nothing moved")
     return ends
@@ -101,6 +105,7 @@ def run_episodes(agent: Agent, env: Env, renderer: Renderer, seeds: list[int], r
     ids = np.array([env.body[name] for name in objects], np.int32)
     start_pos = np.asarray(state.data.xpos[:, ids])
     travel = np.zeros(start_pos.shape[:2])  # [B, objects] the farthest each object has been from its start
+    rise = np.zeros(start_pos.shape[:2])  # [B, objects] the highest it has been above its start
     prompts = [env.task.language] * len(seeds)
     call_ms, clipped, executed, call = [], 0, 0, 0
     while not bool(np.all(state.done)) and call * replan < limit:
@@ -116,13 +121,15 @@ def run_episodes(agent: Agent, env: Env, renderer: Renderer, seeds: list[int], r
         executed += int(live.sum()) * n * was_clipped.shape[-1]
         for k in range(n):
             state = env.step(state, jnp.asarray(actions[:, k]))
-        travel = np.maximum(travel, np.linalg.norm(np.asarray(state.data.xpos[:, ids]) - start_pos, axis=-1))
+        offset = np.asarray(state.data.xpos[:, ids]) - start_pos
+        travel, rise = np.maximum(travel, np.linalg.norm(offset, axis=-1)), np.maximum(rise, offset[..., 2])
         call += 1
     robot_state = np.asarray(env.robot_state(state))
     state = jax.device_get(state)  # success counts only what happened within the limit
     moved = travel >= MOVED_M
     is_target = np.array([name in targets for name in objects], bool)
-    ends = episode_ends(np.asarray(state.success), moved[:, is_target].any(-1) if targets else None,
+    lifted = (rise[:, is_target] >= MOVED_M).any(-1) if targets else None
+    ends = episode_ends(np.asarray(state.success), lifted, moved[:, is_target].any(-1) if targets else None,
                         moved[:, ~is_target].any(-1))
     return {"success": np.asarray(state.success), "length": np.asarray(state.t), "robot_state": robot_state,
             "ends": ends,

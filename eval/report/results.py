@@ -20,11 +20,13 @@ from stmerge_eval.files import atomic_write
 from stmerge_eval.presets import SPLITS
 from stmerge_eval.report.stats import paired_difference, wilson
 
-# How far (m) an object must leave its starting place to count as moved: in the expert's demonstrations every target
-# travels farther, 98.4% of the other objects less (median 2 mm; docs/results/demo_travel.json).
+# How far (m) an object must leave its starting place to count as moved, and rise above it to count as lifted: in the
+# expert's demonstrations every target travels farther, 98.4% of the other objects less (median 2 mm;
+# docs/results/demo_travel.json).
 MOVED_M = 0.03
 # How a closed-loop episode ended (`loops.closed_loop.episode_ends`), in the order the tables give them.
-ENDS = ("success", "target moved, not placed", "other object moved", "nothing moved", "fixture not done")
+ENDS = ("success", "target lifted, not placed", "target moved, not lifted", "other object moved", "nothing moved",
+        "fixture not done")
 
 
 @dataclasses.dataclass(frozen=True)

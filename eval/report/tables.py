@@ -160,9 +160,9 @@ def ends_table(result: ClosedLoopResults) -> str:
         ends = [e for t in r.tasks.values() for e in t.ends]
         lines.append(f"| {r.name} | {r.resolution} | " + " | ".join(f"{ends.count(k) / len(ends):.1%}" for k in ENDS)
                      + " |")
-    return "\n".join(lines) + (f"\n\nMoved: farther than {MOVED_M * 100:.0f} cm from its starting place at some call; "
-                               "target: an object the goal's On / In predicates place; fixture not done: a goal of "
-                               "moving a fixture's part only (a drawer, a knob), not reached.\n")
+    return "\n".join(lines) + (f"\n\nLifted / moved: {MOVED_M * 100:.0f} cm above / away from its starting place at "
+                               "some call; target: an object the goal's On / In predicates place; fixture not done: a "
+                               "goal of moving a fixture's part only (a drawer, a knob), not reached.\n")
 
 
 def task_table(result: ClosedLoopResults) -> str:

@@ -544,21 +544,22 @@ def test_paired_differences_are_episode_by_episode():
 
 
 def test_an_episode_ends_as_success_or_where_its_failure_stopped():
-    success, target, other = np.array([1, 0, 0, 0]), np.array([1, 1, 0, 0]), np.array([0, 0, 1, 0])
-    assert closed_loop.episode_ends(success, target, other) == \
-        ["success", "target moved, not placed", "other object moved", "nothing moved"]
-    assert closed_loop.episode_ends(success, None, other) == ["success"] + ["fixture not done"] * 3
+    success, lifted = np.array([1, 0, 0, 0, 0]), np.array([1, 1, 0, 0, 0])
+    target, other = np.array([1, 1, 1, 0, 0]), np.array([0, 0, 0, 1, 0])
+    assert closed_loop.episode_ends(success, lifted, target, other) == \
+        ["success", "target lifted, not placed", "target moved, not lifted", "other object moved", "nothing moved"]
+    assert closed_loop.episode_ends(success, None, None, other) == ["success"] + ["fixture not done"] * 4
     with pytest.raises(ValueError, match="ends must be one of"):  # a failed episode cannot end in success
         results.TaskResult("libero_spatial", 1, 2, (1, 0), ("success", "success"))
     row = _row("baseline", [(1, 0), (0, 0)])
-    ends = {"task0": ("success", "nothing moved"), "task1": ("target moved, not placed", "nothing moved")}
+    ends = {"task0": ("success", "nothing moved"), "task1": ("target lifted, not placed", "nothing moved")}
     row = dataclasses.replace(row, tasks={k: dataclasses.replace(v, ends=ends[k]) for k, v in row.tasks.items()})
     record = results.ClosedLoopResults(rows=(row,), suites=("libero_spatial",), tasks=("task0", "task1"),
                                        task_counts={"libero_spatial": 2}, episodes=2, max_steps=None, replan=5,
                                        horizon=10, repeats=3, num_steps=10, demo_seeds=50, agents=("a",),
                                        merge_trained=(), seconds=60.0,
                                        machine={"jax": "0", "backend": "cpu", "cpu": "x86_64", "date": "2026-12-25"})
-    assert "| baseline | 64 | 25.0% | 25.0% | 0.0% | 50.0% | 0.0% |" in tables.ends_table(record)
+    assert "| baseline | 64 | 25.0% | 25.0% | 0.0% | 0.0% | 50.0% | 0.0% |" in tables.ends_table(record)
     assert results.ClosedLoopResults.from_dict(json.loads(json.dumps(record.to_dict()))) == record
     older = dataclasses.replace(record, rows=(_row("baseline", [(1, 0), (0, 0)]),))  # kept no ends
     assert tables.ends_table(older) == ""
