@@ -86,7 +86,7 @@ def run_episodes(agent: Agent, env: Env, renderer: Renderer, seeds: list[int], r
     `replicated`); the simulation and the cameras stay on this host's first device, as they do without it.
 
     Returns per-episode success [B], length [B], final robot state [B, 8] and how it ended (`episode_ends`;
-    an object's travel is read after each call, so every `replan` steps); the policy calls' count
+    every object's travel and rise are read after each step); the policy calls' count
     and wall milliseconds each (batched); the executed action entries of live episodes and how many
     of them were clipped; the invalid actions (none, as the agent clips)."""
     if renderer.resolution != agent.resolution:
@@ -121,8 +121,8 @@ def run_episodes(agent: Agent, env: Env, renderer: Renderer, seeds: list[int], r
         executed += int(live.sum()) * n * was_clipped.shape[-1]
         for k in range(n):
             state = env.step(state, jnp.asarray(actions[:, k]))
-        offset = np.asarray(state.data.xpos[:, ids]) - start_pos
-        travel, rise = np.maximum(travel, np.linalg.norm(offset, axis=-1)), np.maximum(rise, offset[..., 2])
+            offset = np.asarray(state.data.xpos[:, ids]) - start_pos
+            travel, rise = np.maximum(travel, np.linalg.norm(offset, axis=-1)), np.maximum(rise, offset[..., 2])
         call += 1
     robot_state = np.asarray(env.robot_state(state))
     state = jax.device_get(state)  # success counts only what happened within the limit
