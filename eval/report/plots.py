@@ -108,7 +108,8 @@ def learning_curve(points: list[dict], path=None, title: str | None = None) -> F
     loss.plot(steps, [p["loss"] for p in points], "s--", color="tab:blue", ms=4, lw=1, label="training loss")
     loss.set_yscale("log")
     loss.set_ylabel("training loss")
-    fig.legend(loc="center right", fontsize=8)
+    handles = ax.get_legend_handles_labels()[0] + loss.get_legend_handles_labels()[0]
+    loss.legend(handles, [h.get_label() for h in handles], fontsize=8, loc="upper center")  # clear of both axes' labels
     return _finish(fig, path, title, ax)
 
 
