@@ -321,7 +321,8 @@ def curve_command(args: argparse.Namespace) -> int:
         # One logged batch's loss moves by half its value between logs: the mean of those of the last LOSS_WINDOW steps.
         logged = [loss for s, loss in losses.items() if step - LOSS_WINDOW < s <= step]
         points.append({"step": step, **row["suites"]["all"], "suites": row["suites"],
-                       "loss": sum(logged) / len(logged) if logged else None, "loss_window": LOSS_WINDOW})
+                       "loss": sum(logged) / len(logged) if logged else None, "loss_window": LOSS_WINDOW,
+                       "row": row})  # the episodes' outcomes and ends: `results.Row.from_dict`, to pair with
     result = {"run": os.path.normpath(args.run_dir), **settings, "first_seed": SPLITS["validation"],
               "points": points, "machine": machine_info()}
     out = pathlib.Path(args.out)

@@ -96,6 +96,15 @@ class Row:
     def success(self) -> Summary:
         return self.suites["all"]
 
+    @classmethod
+    def from_dict(cls, data: Any, source: str = "the row") -> Row:
+        """A row as `dataclasses.asdict` writes it (a results file's rows, a learning curve's points)."""
+        _check_keys(cls, data, source, "a closed-loop row")
+        tasks = {k: TaskResult(**{**v, **{f: tuple(v.get(f, ())) for f in ("outcomes", "ends")}})
+                 for k, v in data["tasks"].items()}
+        suites = {k: Summary(v["successes"], v["episodes"], v["rate"], tuple(v["ci95"])) for k, v in data["suites"].items()}
+        return cls(**{**data, "tasks": tasks, "suites": suites})
+
 
 def paired(row: Row, other: Row) -> tuple[float, float, float] | None:
     """Success difference of `row` to `other` on the same episodes, episode by episode, and its 95% interval;
@@ -173,15 +182,8 @@ class ClosedLoopResults(_ResultsFile):
     @classmethod
     def from_dict(cls, data: Any, source: str = "the results") -> ClosedLoopResults:
         _check_keys(cls, data, source, "an evaluate results file")
-        rows = []
-        for i, r in enumerate(data["rows"]):
-            _check_keys(Row, r, f"{source}, row {i}", "a closed-loop row")
-            tasks = {k: TaskResult(**{**v, **{f: tuple(v.get(f, ())) for f in ("outcomes", "ends")}})
-                     for k, v in r["tasks"].items()}
-            suites = {k: Summary(v["successes"], v["episodes"], v["rate"], tuple(v["ci95"])) for k, v in r["suites"].items()}
-            rows.append(Row(**{**r, "tasks": tasks, "suites": suites}))
-        return cls(**{**data, "rows": tuple(rows), **{k: tuple(data[k]) for k in ("suites", "tasks", "agents",
-                                                                                  "merge_trained")}})
+        rows = tuple(Row.from_dict(r, f"{source}, row {i}") for i, r in enumerate(data["rows"]))
+        return cls(**{**data, "rows": rows, **{k: tuple(data[k]) for k in ("suites", "tasks", "agents", "merge_trained")}})
 
 
 def _check_keys(cls, data: Any, source: str, what: str) -> None:

@@ -229,6 +229,9 @@ def test_snapshots_make_a_learning_curve(data, tmp_path):
     assert [p["step"] for p in result["points"]] == [6, 12] and result["split"] == "validation"
     for p in result["points"]:
         assert p["episodes"] == 2 and 0 <= p["ci95"][0] <= p["rate"] <= p["ci95"][1] and p["loss"] > 0
+        row = results.Row.from_dict(p["row"])  # each episode kept: a point pairs with other evaluations
+        assert row.success.successes == p["successes"] and len(row.tasks) == 1
+        assert results.paired(row, row)[0] == 0
     logged = [r["loss"] for r in train.read_metrics(run) if r["step"] <= 12]  # all within the window of step 12
     assert len(logged) > 1 and result["points"][1]["loss"] == pytest.approx(sum(logged) / len(logged))
     assert (tmp_path / "res" / "c.png").stat().st_size > 5000
