@@ -77,6 +77,12 @@ def panels(items: list[tuple[str, np.ndarray]], path=None, title: str | None = N
     return _finish(fig, path, title)
 
 
+def _twin_legend(ax, twin, loc: str) -> None:
+    """One legend inside the axes for the lines of both y axes (a figure legend overlaps the right axis' label)."""
+    handles = ax.get_legend_handles_labels()[0] + twin.get_legend_handles_labels()[0]
+    twin.legend(handles, [h.get_label() for h in handles], fontsize=8, loc=loc)
+
+
 def training_curve(rows: list[dict], path=None, title: str | None = None) -> Figure:
     """Loss (log scale) and learning rate against the step, from training's metrics rows."""
     steps = [r["step"] for r in rows]
@@ -88,7 +94,7 @@ def training_curve(rows: list[dict], path=None, title: str | None = None) -> Fig
     lr = ax.twinx()
     lr.plot(steps, [r["lr"] for r in rows], color="tab:gray", lw=0.8, ls="--", label="learning rate")
     lr.set_ylabel("learning rate")
-    fig.legend(loc="upper right", fontsize=8)
+    _twin_legend(ax, lr, "upper right")  # the loss falls and the rate decays away from that corner
     return _finish(fig, path, title, ax)
 
 
@@ -108,8 +114,7 @@ def learning_curve(points: list[dict], path=None, title: str | None = None) -> F
     loss.plot(steps, [p["loss"] for p in points], "s--", color="tab:blue", ms=4, lw=1, label="training loss")
     loss.set_yscale("log")
     loss.set_ylabel("training loss")
-    handles = ax.get_legend_handles_labels()[0] + loss.get_legend_handles_labels()[0]
-    loss.legend(handles, [h.get_label() for h in handles], fontsize=8, loc="upper center")  # clear of both axes' labels
+    _twin_legend(ax, loss, "upper center")  # success rises from the left, the loss falls to the right
     return _finish(fig, path, title, ax)
 
 
