@@ -103,9 +103,9 @@ def run_episodes(agent: Agent, env: Env, renderer: Renderer, seeds: list[int], r
     objects = list(env.scene.dynamic)
     targets = {p[1] for p in env.task.goal if p[0] in ("On", "In")}
     ids = np.array([env.body[name] for name in objects], np.int32)
-    start_pos = np.asarray(state.data.xpos[:, ids])
-    travel = np.zeros(start_pos.shape[:2])  # [B, objects] the farthest each object has been from its start
-    rise = np.zeros(start_pos.shape[:2])  # [B, objects] the highest it has been above its start
+    start_pos = state.data.xpos[:, ids]
+    # [B, objects] the farthest each object has been from its start, the highest above it; kept on the device
+    travel, rise = jnp.zeros(start_pos.shape[:2]), jnp.zeros(start_pos.shape[:2])
     prompts = [env.task.language] * len(seeds)
     call_ms, clipped, executed, call = [], 0, 0, 0
     while not bool(np.all(state.done)) and call * replan < limit:
@@ -121,11 +121,12 @@ def run_episodes(agent: Agent, env: Env, renderer: Renderer, seeds: list[int], r
         executed += int(live.sum()) * n * was_clipped.shape[-1]
         for k in range(n):
             state = env.step(state, jnp.asarray(actions[:, k]))
-            offset = np.asarray(state.data.xpos[:, ids]) - start_pos
-            travel, rise = np.maximum(travel, np.linalg.norm(offset, axis=-1)), np.maximum(rise, offset[..., 2])
+            offset = state.data.xpos[:, ids] - start_pos
+            travel, rise = jnp.maximum(travel, jnp.linalg.norm(offset, axis=-1)), jnp.maximum(rise, offset[..., 2])
         call += 1
     robot_state = np.asarray(env.robot_state(state))
     state = jax.device_get(state)  # success counts only what happened within the limit
+    travel, rise = np.asarray(travel), np.asarray(rise)
     moved = travel >= MOVED_M
     is_target = np.array([name in targets for name in objects], bool)
     lifted = (rise[:, is_target] >= MOVED_M).any(-1) if targets else None
