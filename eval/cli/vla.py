@@ -322,7 +322,7 @@ def curve_command(args: argparse.Namespace) -> int:
         logged = [loss for s, loss in losses.items() if step - LOSS_WINDOW < s <= step]
         points.append({"step": step, **row["suites"]["all"], "suites": row["suites"],
                        "loss": sum(logged) / len(logged) if logged else None, "loss_window": LOSS_WINDOW,
-                       "row": row})  # the episodes' outcomes and ends: `results.Row.from_dict`, to pair with
+                       "row": row})  # each episode's outcome and end (`results.Row.from_dict`), to pair with other runs
     result = {"run": os.path.normpath(args.run_dir), **settings, "first_seed": SPLITS["validation"],
               "points": points, "machine": machine_info()}
     out = pathlib.Path(args.out)

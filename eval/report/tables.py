@@ -161,7 +161,7 @@ def ends_table(result: ClosedLoopResults) -> str:
         lines.append(f"| {r.name} | {r.resolution} | " + " | ".join(f"{ends.count(k) / len(ends):.1%}" for k in ENDS)
                      + " |")
     return "\n".join(lines) + (f"\n\nLifted / moved: {MOVED_M * 100:.0f} cm above / away from its starting place at "
-                               "some call; target: an object the goal's On / In predicates place; fixture not done: a "
+                               "some step; target: an object the goal's On / In predicates place; fixture not done: a "
                                "goal of moving a fixture's part only (a drawer, a knob), not reached.\n")
 
 
