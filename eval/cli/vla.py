@@ -114,20 +114,22 @@ def every_budget(agent: agent_lib.Agent, keeps, starts) -> list[MergeSchedule]:
 # -- evaluate ----------------------------------------------------------------------------------------------------
 def entries(agents: list[agent_lib.Agent], keeps: list[list[float]], methods: list[str], ablation: bool,
             merge_trained: list[agent_lib.Agent], size_bias: bool = False, starts: list[int] | None = None,
-            raster_output: bool = False) -> list[closed_loop.Entry]:
+            raster_output: bool = False, weights: list[str] | None = None) -> list[closed_loop.Entry]:
     """What to evaluate: per agent (one per resolution) the baseline and each method at each of its `keeps`,
     merging in the `len(MERGE_LAYERS)` SigLIP layers from each of `starts` (named "... @a-b" where that is not
     the default; `probe` names its rows the same way); with `size_bias`, each method again with proportional
     attention in the language model; with `raster_output`, again with the merged tokens in their centroids'
     raster order; at each keep ToMe with its own schedule at ST-Merge's policy FLOPs (with both methods) and, at
     the highest resolution with `ablation`, the "+queues" stage (ST-Merge's config without its prior); agents
-    fine-tuned with merging under their own schedule."""
+    fine-tuned with merging under their own schedule. `weights` says how each agent was trained (default "no
+    merging"; `train.weights_label`)."""
     starts = starts or [MERGE_LAYERS[0]]
+    weights = weights or ["no merging"] * len(agents)
     out = []
     top = max(a.resolution for a in agents)
-    for agent, agent_keeps in zip(agents, keeps):
+    for agent, agent_keeps, trained in zip(agents, keeps, weights):
         base = agent.with_config(schedule=MergeSchedule())
-        out.append(closed_loop.Entry("baseline", base, "no merging"))
+        out.append(closed_loop.Entry("baseline", base, trained))
         for keep in agent_keeps:
             for start in starts:
                 layers = range(start, start + len(MERGE_LAYERS))
@@ -135,22 +137,22 @@ def entries(agents: list[agent_lib.Agent], keeps: list[list[float]], methods: li
                 for method in methods:
                     schedule = merge_schedule(method, keep, base.policy.config, layers)
                     name = f"{method} {keep:.0%}{where}"
-                    out.append(closed_loop.Entry(name, base.with_config(schedule=schedule), "no merging"))
+                    out.append(closed_loop.Entry(name, base.with_config(schedule=schedule), trained))
                     if size_bias:
                         out.append(closed_loop.Entry(f"{name} + LM size bias",
-                                                     base.with_config(schedule=schedule, size_bias=True), "no merging"))
+                                                     base.with_config(schedule=schedule, size_bias=True), trained))
                     if raster_output:
                         ordered = dataclasses.replace(schedule, raster_output=True)
                         out.append(closed_loop.Entry(f"{name} in raster order", base.with_config(schedule=ordered),
-                                                     "no merging"))
+                                                     trained))
             if {"tome", "st-merge"} <= set(methods):  # the ToMe a user tries first: r in every layer, ST-Merge's FLOPs
                 r, own = own_tome_schedule(base, keep)
-                out.append(closed_loop.Entry(f"tome own r={r}", base.with_config(schedule=own), "no merging"))
+                out.append(closed_loop.Entry(f"tome own r={r}", base.with_config(schedule=own), trained))
             if ablation and agent.resolution == top:
                 grid = base.policy.config.grid
                 queues = dataclasses.replace(method_config("st-merge", grid), sigma=None, window=None)
                 schedule = keep_ratio_schedule(grid, keep, queues, MERGE_LAYERS)
-                out.append(closed_loop.Entry(f"+queues {keep:.0%}", base.with_config(schedule=schedule), "no merging"))
+                out.append(closed_loop.Entry(f"+queues {keep:.0%}", base.with_config(schedule=schedule), trained))
     for agent in merge_trained:
         label = describe_schedule(agent.policy.config)
         out.append(closed_loop.Entry(f"{label} (fine-tuned with it)", agent, label))
@@ -210,7 +212,8 @@ def evaluate_command(args: argparse.Namespace) -> int:
     progress = pathlib.Path(args.out) / f"{args.stem}.progress.json"  # a killed run, started again, resumes
     try:
         todo = entries(agents, keeps, args.methods, args.ablation, merge_trained, args.size_bias,
-                       list(dict.fromkeys(args.layers)), args.raster_output)
+                       list(dict.fromkeys(args.layers)), args.raster_output,
+                       [train_lib.weights_label(a) for a in args.agents])
         rows = closed_loop.evaluate(todo, tasks, args.episodes, args.replan, args.repeats, batch=args.batch,
                                     max_steps=args.max_steps, split=args.split, devices=args.devices,
                                     resume=progress)

@@ -335,6 +335,25 @@ def snapshots(workdir: str | pathlib.Path) -> dict[int, pathlib.Path]:
     return {int(p.name): p for p in found if (p / "agent.json").is_file()}
 
 
+def run_description(agent_dir: str | pathlib.Path) -> dict | None:
+    """The run.json of the run that made an agent directory: shipped beside its weights (agents/...), or the run's
+    own for its final `agent/` or one of its `snapshots/`; None where none is recorded."""
+    agent_dir = pathlib.Path(agent_dir)
+    places = [agent_dir] + ([agent_dir.parent] if agent_dir.name == "agent" else []) + \
+        ([agent_dir.parent.parent] if agent_dir.parent.name == "snapshots" else [])
+    for place in places:
+        if (path := place / "run.json").is_file():
+            return json.loads(path.read_text())
+    return None
+
+
+def weights_label(agent_dir: str | pathlib.Path) -> str:
+    """How an agent's weights were trained, as a results row's "weights" says it: "every budget" for a run that
+    drew a merge schedule per batch (`--every-budget`), "no merging" otherwise."""
+    run = run_description(agent_dir)
+    return "every budget" if run and run.get("random_schedules") else "no merging"
+
+
 def start_run(workdir: pathlib.Path, description: dict) -> None:
     """Create the run directory with its run.json, or check that the run there is this one (on several
     processes, every one checks; the main one writes)."""

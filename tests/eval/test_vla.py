@@ -583,6 +583,21 @@ def test_evaluate_entries_cover_every_keep_layer_and_variant(data):
     assert ordered.raster_output and ordered.steps == next(e for e in todo if e.name == "st-merge 30%").agent.policy.config.schedule.steps
 
 
+def test_rows_say_how_the_weights_were_trained(tmp_path, data):
+    run = tmp_path / "run"
+    (run / "agent").mkdir(parents=True)
+    (run / "snapshots" / "0001000").mkdir(parents=True)
+    assert train.weights_label(run / "agent") == "no merging"  # no run recorded
+    (run / "run.json").write_text(json.dumps({"train": {}, "random_schedules": [{"steps": []}]}))
+    assert train.weights_label(run / "agent") == train.weights_label(run / "snapshots" / "0001000") == "every budget"
+    shipped = ROOT / "agents"
+    assert train.weights_label(shipped / "every32") == "every budget"
+    assert train.weights_label(shipped / "base30_state") == "no merging"
+    agent = _fresh(data)
+    todo = vla.entries([agent], [[0.5]], ["tome", "st-merge"], False, [], weights=["every budget"])
+    assert len(todo) == 4 and {e.trained for e in todo} == {"every budget"}
+
+
 def test_spearman_and_the_probe_against_the_closed_loop(tmp_path):
     assert stats.ranks(np.array([3.0, 1.0, 3.0, 2.0])).tolist() == [3.5, 1.0, 3.5, 2.0]
     rho, p = stats.spearman([1, 2, 3, 4], [10, 20, 30, 40])
