@@ -9,13 +9,14 @@ import numpy as np
 
 
 def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """95% Wilson score interval of a success rate."""
+    """95% Wilson score interval of a success rate. It always holds the rate itself; the bounds are held to it so
+    that rounding cannot put the rate outside (at 0 of 270 the lower bound came out 8.7e-19)."""
     if n == 0:
         return 0.0, 1.0
     p = successes / n
     centre = (p + z * z / (2 * n)) / (1 + z * z / n)
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return max(0.0, centre - half), min(1.0, centre + half)
+    return min(p, max(0.0, centre - half)), max(p, min(1.0, centre + half))
 
 
 def paired_difference(correct: np.ndarray, base: np.ndarray) -> tuple[float, float, float]:

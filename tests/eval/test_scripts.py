@@ -343,6 +343,7 @@ def test_expert_success_smoke(tmp_path):
     assert row["most_contacts"] >= 5 and row["crowded_steps"] == 0  # its five objects each rest on something
     assert "| **spatial** | all 1 tasks | **2/2 (100.0%)** |" in (tmp_path / "expert_success_smoke.md").read_text()
     assert stats.wilson(0, 10)[0] == 0.0 and stats.wilson(10, 10)[1] == 1.0
+    assert stats.wilson(0, 270)[0] == 0.0 and stats.wilson(270, 270)[1] == 1.0  # exact, not rounded off
     assert "(seeds 0 to 1)" in (tmp_path / "expert_success_smoke.md").read_text()
     with pytest.raises(SystemExit):
         expert_success.main(["--first-seed", "-1", "--out", str(tmp_path)])
