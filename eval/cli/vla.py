@@ -346,9 +346,13 @@ def probe_command(args: argparse.Namespace) -> int:
     if max(args.layers) + span > depth:
         raise SystemExit(f"--layers: merging in {span} layers from {max(args.layers)} needs more than the agent's "
                          f"{depth} SigLIP layers (first layers up to {depth - span})")
-    schedules = {f"{method} {keep:.0%}" + (f" @{start}-{start + span - 1}" if args.layers != [MERGE_LAYERS[0]] else ""):
-                 merge_schedule(method, keep, agent.policy.config, range(start, start + span))
-                 for start in args.layers for method in args.methods for keep in args.keeps}
+    try:
+        schedules = {f"{method} {keep:.0%}" + (f" @{start}-{start + span - 1}" if args.layers != [MERGE_LAYERS[0]]
+                                               else ""):
+                     merge_schedule(method, keep, agent.policy.config, range(start, start + span))
+                     for start in args.layers for method in args.methods for keep in args.keeps}
+    except ValueError as e:  # a keep the method cannot reach in these layers
+        raise SystemExit(f"--keeps / --layers: {e}")
     result = probe.action_change(agent, schedules, probe.observations(agent, tasks, args.episodes), tuple(args.variants))
     result = {"agent": str(args.agent), "tasks": [t.name for t in tasks], "episodes": args.episodes,
               "split": "validation", "first_seed": SPLITS["validation"], **result, "machine": machine_info()}

@@ -438,6 +438,9 @@ def test_probe_scores_each_schedule_and_its_two_sides(tmp_path, capsys):
     assert rows[1]["method_gflops"] > rows[0]["method_gflops"]  # merging later saves less
     with pytest.raises(SystemExit, match="--layers: merging in 2 layers from 3 needs more than the agent's 4"):
         vla.main(["probe", "--agent", str(ROOT / "agents" / "base32"), "--layers", "3"])
+    with pytest.raises(SystemExit, match="--keeps / --layers: keep=0.1 is out of reach for ToMe's split"):
+        vla.main(["probe", "--agent", str(ROOT / "agents" / "base32"), "--methods", "tome", "--keeps", "0.1",
+                  "--layers", "2"])
 
 
 def test_bad_command_lines_exit_with_a_message(data, tmp_path, capsys):
